@@ -1,0 +1,181 @@
+"""Scene files (TOML) -> validated specs, with ``path=value`` overrides.
+
+A scene file holds the simulation (:class:`sim.SceneSpec`) plus two optional tables the
+pipeline owns: ``[recording]`` and ``[audio]``.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from sim.spec import SceneSpec, SpecError, param, parse
+
+
+class SceneError(ValueError):
+    """A scene file cannot be used; ``str()`` is the one line shown to the user."""
+
+    def __init__(self, source: str, path: str, message: str):
+        self.source, self.path, self.message = source, path, message
+        where = f"{source}: {path}" if path else source
+        super().__init__(f"{where}: {message}")
+
+
+@dataclass(frozen=True)
+class RecordingSpec:
+    """What the sinks log: every ``every``-th step; mist puffs drawn ``mist_display_radius`` m
+    wide (the physical puffs are tens of microns)."""
+
+    every: int = param(1, ge=1)
+    mist_display_radius: float = param(0.01, gt=0, doc="m")
+    arrow_radius: float = param(0.0015, gt=0, doc="m")
+    event_marker_lifetime: float = param(0.1, ge=0, doc="s an impact marker stays visible")
+
+
+@dataclass(frozen=True)
+class AudioSpec:
+    """Impact sound: a noise burst per impact of ``burst_duration`` s, loudness ~ impact
+    energy^``loudness_exponent``, band centred on the Minnaert pitch of the drop."""
+
+    enabled: bool = True
+    sample_rate: int = param(48_000, ge=8_000, le=192_000)
+    burst_duration: float = param(0.012, gt=0, le=0.5, doc="s")
+    loudness_exponent: float = param(0.5, gt=0, le=2)
+    gain: float = param(1.0, gt=0)
+    max_bursts_per_step: int = param(400, ge=1)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """A loaded scene file: the simulation, recording and audio settings, where it came from."""
+
+    scene: SceneSpec
+    recording: RecordingSpec
+    audio: AudioSpec
+    source: str
+    source_text: str
+    overrides: tuple[str, ...] = ()
+
+    @property
+    def source_hash(self) -> str:
+        return hashlib.sha256(self.source_text.encode()).hexdigest()
+
+
+def parse_value(text: str) -> Any:
+    """A TOML literal (``12``, ``1.5e-3``, ``true``, ``[0, 0, 1]``, ``"x"``) or a bare string."""
+    try:
+        return tomllib.loads(f"value = {text}")["value"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def split_override(item: str) -> tuple[str, str]:
+    """``"winds.0.speed=12"`` -> ``("winds.0.speed", "12")``."""
+    path, sep, value = item.partition("=")
+    if not sep or not path.strip():
+        raise SceneError("--set", item, "expected PATH=VALUE, e.g. winds.0.speed=12")
+    return path.strip(), value.strip()
+
+
+def apply_override(data: dict, path: str, value: Any, source: str) -> None:
+    """Set ``path`` (dotted, list indices as numbers) in ``data`` to ``value``, in place.
+
+    The parent of the last key must exist; the last key may be new (validation then decides
+    whether it is allowed).
+    """
+    keys = path.split(".")
+    node: Any = data
+    for depth, key in enumerate(keys[:-1]):
+        node = _child(node, key, ".".join(keys[: depth + 1]), source)
+    last = keys[-1]
+    if isinstance(node, list):
+        index = _index(node, last, path, source)
+        node[index] = value
+    elif isinstance(node, dict):
+        node[last] = value
+    else:
+        raise SceneError(source, path, f"cannot set a field inside {type(node).__name__}")
+
+
+def _index(node: list, key: str, path: str, source: str) -> int:
+    if not key.lstrip("-").isdigit() or not -len(node) <= int(key) < len(node):
+        raise SceneError(source, path, f"no item {key!r}: the list has {len(node)} items (0..{len(node) - 1})")
+    return int(key)
+
+
+def _child(node: Any, key: str, path: str, source: str) -> Any:
+    if isinstance(node, list):
+        return node[_index(node, key, path, source)]
+    if isinstance(node, dict):
+        if key not in node:
+            node[key] = {}
+        return node[key]
+    raise SceneError(source, path, f"cannot descend into a {type(node).__name__}")
+
+
+def _parse_table(cls, data: dict, key: str, source: str):
+    try:
+        return parse(cls, data.pop(key, {}), key)
+    except SpecError as error:
+        raise SceneError(source, error.path, error.message) from None
+
+
+def load_text(text: str, source: str = "<scene>", overrides: tuple[str, ...] = ()) -> RunSpec:
+    """Parse and validate scene TOML ``text``; raises :class:`SceneError`."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise SceneError(source, "", f"not valid TOML: {error}") from None
+    raw = copy.deepcopy(data)
+    set_paths = {}
+    for item in overrides:
+        path, value = split_override(item)
+        apply_override(raw, path, parse_value(value), f"--set {item}")
+        set_paths[path] = item
+    try:
+        recording = _parse_table(RecordingSpec, raw, "recording", source)
+        audio = _parse_table(AudioSpec, raw, "audio", source)
+        try:
+            scene = SceneSpec.from_dict(raw)
+        except SpecError as error:
+            raise SceneError(source, error.path, error.message) from None
+    except SceneError as error:
+        # Blame the --set that introduced the bad field, if one did.
+        for path, item in set_paths.items():
+            if error.path == path or error.path.startswith(path + "."):
+                raise SceneError(f"--set {item}", error.path, error.message) from None
+        raise
+    steps = scene.duration / scene.dt
+    if not math.isfinite(steps) or steps > 10_000_000:
+        raise SceneError(source, "dt", f"duration / dt = {steps:.3g} steps; at most 1e7 allowed")
+    return RunSpec(scene, recording, audio, source, text, tuple(overrides))
+
+
+def load(path: str | Path, overrides: tuple[str, ...] = ()) -> RunSpec:
+    """Read and validate the scene file at ``path``; raises :class:`SceneError`."""
+    path = Path(path)
+    if path.is_dir():
+        raise SceneError(str(path), "", "is a folder, expected a .toml scene file")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SceneError(str(path), "", "no such file") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise SceneError(str(path), "", f"cannot read: {error}") from None
+    return load_text(text, str(path), overrides)
+
+
+def find_scenes(paths: list[Path]) -> list[Path]:
+    """Scene files named by ``paths``: files as given, folders expanded to their ``*.toml``."""
+    found: list[Path] = []
+    for path in paths:
+        if path.is_dir():
+            found.extend(sorted(path.glob("*.toml")))
+        else:
+            found.append(path)
+    return found

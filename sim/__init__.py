@@ -1,0 +1,51 @@
+"""falls.sim: the pure particle model of Howes & Forrest (numpy + scipy, no I/O).
+
+spec = SceneSpec.from_dict(mapping)
+model, state = build(spec, rng=np.random.default_rng(seed))
+result = step(model, state, spec.dt, rng=rng)   # -> StepResult(state, events)
+"""
+
+from sim.events import (
+    STAT_NAMES,
+    ImpactEvents,
+    ImpactOutcome,
+    MistCause,
+    MistEvents,
+    Overflow,
+    PairEvents,
+    PairOutcome,
+    SplitEvents,
+    StepEvents,
+    kinetic_energy,
+    step_statistics,
+)
+from sim.model import Model, build, spawn_water
+from sim.spec import SceneSpec, SpecError
+from sim.state import Particles, ParticleState, Removal, State
+from sim.step import StepResult, step
+
+__all__ = [
+    "STAT_NAMES",
+    "ImpactEvents",
+    "ImpactOutcome",
+    "MistCause",
+    "MistEvents",
+    "Model",
+    "Overflow",
+    "PairEvents",
+    "PairOutcome",
+    "ParticleState",
+    "Particles",
+    "Removal",
+    "SceneSpec",
+    "SpecError",
+    "SplitEvents",
+    "State",
+    "StepEvents",
+    "StepResult",
+    "build",
+    "kinetic_energy",
+    "spawn_water",
+    "step",
+    "step_statistics",
+]

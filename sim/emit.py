@@ -1,0 +1,171 @@
+"""Emitters: nozzles, waterfall lips and rain areas. Emission is per unit time."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from sim.spec import AreaSpec, DropSizeSpec, EmitterSpec, LipSpec, NozzleSpec
+
+
+class Emitter(Protocol):
+    """Samples launch positions and velocities; ``rate`` drops/s inside [start, stop)."""
+
+    rate: float
+    start: float
+    stop: float
+    drops: DropSizeSpec
+
+    def sample(self, n: int, *, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """(n, 3) positions m and (n, 3) velocities m/s at the moment of launch."""
+        ...
+
+
+def orthonormal_basis(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit ``w`` along ``direction`` and two unit vectors ``u``, ``v`` perpendicular to it."""
+    w = direction / np.linalg.norm(direction)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(w[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(w, helper)
+    u /= np.linalg.norm(u)
+    return w, u, np.cross(w, u)
+
+
+def sample_radius(drops: DropSizeSpec, n: int, *, rng: np.random.Generator) -> np.ndarray:
+    """(n,) m log-normal radii clipped to the spec's range."""
+    low = drops.min_radius or drops.radius / 4
+    high = drops.max_radius if np.isfinite(drops.max_radius) else drops.radius * 4
+    return np.clip(drops.radius * np.exp(drops.spread * rng.standard_normal(n)), low, high)
+
+
+@dataclass(frozen=True)
+class Nozzle:
+    rate: float
+    start: float
+    stop: float
+    drops: DropSizeSpec
+    position: np.ndarray
+    basis: tuple[np.ndarray, np.ndarray, np.ndarray]
+    speed: float
+    speed_jitter: float
+    cos_spread: float
+    nozzle_radius: float
+
+    def sample(self, n, *, rng):
+        w, u, v = self.basis
+        # Uniform on the spherical cap of half-angle spread about w.
+        cos_theta = 1.0 - rng.random(n) * (1.0 - self.cos_spread)
+        sin_theta = np.sqrt(np.maximum(0.0, 1.0 - cos_theta**2))
+        phi = rng.random(n) * 2 * np.pi
+        directions = (
+            cos_theta[:, None] * w + (sin_theta * np.cos(phi))[:, None] * u + (sin_theta * np.sin(phi))[:, None] * v
+        )
+        speed = self.speed * (1.0 + self.speed_jitter * rng.standard_normal(n))
+        rho = self.nozzle_radius * np.sqrt(rng.random(n))
+        psi = rng.random(n) * 2 * np.pi
+        positions = self.position + (rho * np.cos(psi))[:, None] * u + (rho * np.sin(psi))[:, None] * v
+        return positions, directions * np.maximum(speed, 0.0)[:, None]
+
+
+@dataclass(frozen=True)
+class Lip:
+    rate: float
+    start: float
+    stop: float
+    drops: DropSizeSpec
+    segment_start: np.ndarray  # (S, 3)
+    segment_vector: np.ndarray  # (S, 3)
+    segment_cdf: np.ndarray  # (S,) cumulative length fraction
+    outward: np.ndarray  # (S, 3) unit horizontal normal, right of the walking direction
+    speed: float
+    velocity: np.ndarray
+    jitter: float
+    thickness: float
+
+    def sample(self, n, *, rng):
+        segment = np.minimum(np.searchsorted(self.segment_cdf, rng.random(n), side="right"), len(self.segment_cdf) - 1)
+        along = rng.random(n)[:, None]
+        positions = self.segment_start[segment] + along * self.segment_vector[segment]
+        positions[:, 2] += self.thickness * (rng.random(n) - 0.5)
+        velocities = self.speed * self.outward[segment] + self.velocity + self.jitter * rng.standard_normal((n, 3))
+        return positions, velocities
+
+
+@dataclass(frozen=True)
+class Area:
+    rate: float
+    start: float
+    stop: float
+    drops: DropSizeSpec
+    center: np.ndarray
+    size: np.ndarray
+    velocity: np.ndarray
+    jitter: float
+
+    def sample(self, n, *, rng):
+        offsets = (rng.random((n, 2)) - 0.5) * self.size
+        positions = np.repeat(self.center[None, :], n, axis=0)
+        positions[:, :2] += offsets
+        return positions, self.velocity + self.jitter * rng.standard_normal((n, 3))
+
+
+def compile_emitter(spec: EmitterSpec) -> Emitter:
+    """Turn an emitter spec into its sampler with precomputed arrays."""
+    common = dict(rate=spec.rate, start=spec.start, stop=spec.stop, drops=spec.drops)
+    if isinstance(spec, NozzleSpec):
+        return Nozzle(
+            **common,
+            position=np.array(spec.position),
+            basis=orthonormal_basis(np.array(spec.direction)),
+            speed=spec.speed,
+            speed_jitter=spec.speed_jitter,
+            cos_spread=float(np.cos(np.radians(spec.spread_deg))),
+            nozzle_radius=spec.nozzle_radius,
+        )
+    if isinstance(spec, LipSpec):
+        points = np.array(spec.points)
+        vectors = np.diff(points, axis=0)
+        lengths = np.linalg.norm(vectors, axis=1)
+        outward = np.cross(vectors, [0.0, 0.0, 1.0])
+        outward /= np.linalg.norm(outward, axis=1, keepdims=True)
+        return Lip(
+            **common,
+            segment_start=points[:-1],
+            segment_vector=vectors,
+            segment_cdf=np.cumsum(lengths) / lengths.sum(),
+            outward=outward,
+            speed=spec.speed,
+            velocity=np.array(spec.velocity),
+            jitter=spec.jitter,
+            thickness=spec.thickness,
+        )
+    if isinstance(spec, AreaSpec):
+        return Area(
+            **common,
+            center=np.array(spec.center),
+            size=np.array(spec.size),
+            velocity=np.array(spec.velocity),
+            jitter=spec.jitter,
+        )
+    raise TypeError(f"unknown emitter {spec!r}")
+
+
+def emission_counts(emitters, carry: np.ndarray, t0: float, dt: float) -> tuple[np.ndarray, np.ndarray, list]:
+    """Drops owed by each emitter over [t0, t0 + dt).
+
+    Returns:
+        counts (E,) int, the new carry (E,) and per emitter the active window (start, end) in s.
+    """
+    counts = np.zeros(len(emitters), dtype=np.int64)
+    new_carry = carry.copy()
+    windows = []
+    for k, emitter in enumerate(emitters):
+        begin, end = max(t0, emitter.start), min(t0 + dt, emitter.stop)
+        windows.append((begin, end))
+        if end <= begin:
+            continue
+        owed = carry[k] + emitter.rate * (end - begin)
+        counts[k] = int(np.floor(owed))
+        new_carry[k] = owed - counts[k]
+    return counts, new_carry, windows

@@ -1,0 +1,99 @@
+"""The static part of a simulation, compiled once from a validated scene."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.emit import Emitter, compile_emitter
+from sim.forces import Wind, compile_wind
+from sim.solids import Solids, compile_solids
+from sim.spec import CollisionSpec, MistSpec, PhysicsSpec, SceneSpec
+from sim.state import ParticleState, State, empty_state
+
+
+@dataclass(frozen=True)
+class Model:
+    """Everything that does not move.
+
+    Attributes:
+        spec: the scene it was built from.
+        gravity: (3,) m/s^2.
+        bounds_min, bounds_max: (3,) m, the box outside which particles are removed.
+        mist_mass: kg of one mist puff.
+    """
+
+    spec: SceneSpec
+    physics: PhysicsSpec
+    collision: CollisionSpec
+    mist: MistSpec
+    gravity: np.ndarray
+    bounds_min: np.ndarray
+    bounds_max: np.ndarray
+    emitters: tuple[Emitter, ...]
+    solids: Solids
+    winds: tuple[Wind, ...]
+    mist_mass: float
+
+    def water_mass(self, radius: np.ndarray) -> np.ndarray:
+        """kg of water drops of ``radius`` (m)."""
+        return self.physics.water_density * (4.0 / 3.0) * np.pi * radius**3
+
+    def water_radius(self, mass: np.ndarray) -> np.ndarray:
+        """m radius of water drops of ``mass`` (kg)."""
+        return np.cbrt(mass / (self.physics.water_density * (4.0 / 3.0) * np.pi))
+
+
+def build(spec: SceneSpec, *, rng: np.random.Generator) -> tuple[Model, State]:
+    """Compile ``spec`` into a :class:`Model` and an empty :class:`State`.
+
+    ``rng`` draws the scene's static randomness (the gust noise of the winds).
+    """
+    physics = spec.physics
+    model = Model(
+        spec=spec,
+        physics=physics,
+        collision=spec.collision,
+        mist=spec.mist,
+        gravity=np.array(physics.gravity, dtype=float),
+        bounds_min=np.array(spec.bounds.min, dtype=float),
+        bounds_max=np.array(spec.bounds.max, dtype=float),
+        emitters=tuple(compile_emitter(e) for e in spec.emitters),
+        solids=compile_solids(spec),
+        winds=tuple(compile_wind(w, spec.duration, rng=rng) for w in spec.winds),
+        mist_mass=float(physics.water_density * (4.0 / 3.0) * np.pi * spec.mist.radius**3),
+    )
+    return model, empty_state(spec.max_particles, spec.mist_capacity, len(spec.emitters))
+
+
+def spawn_water(
+    model: Model,
+    state: State,
+    position: np.ndarray,
+    velocity: np.ndarray,
+    radius: np.ndarray,
+) -> State:
+    """A copy of ``state`` with extra water drops at ``position``, ``velocity`` (K, 3) and
+    ``radius`` (K,) (for tests and scripted scenes); raises if they do not fit."""
+    position = np.atleast_2d(np.asarray(position, dtype=float))
+    velocity = np.atleast_2d(np.asarray(velocity, dtype=float))
+    radius = np.broadcast_to(np.asarray(radius, dtype=float), (len(position),))
+    out = state.copy()
+    water = out.water
+    k, start = len(position), water.count
+    if start + k > water.capacity:
+        raise ValueError(f"{k} drops do not fit: {start} of {water.capacity} slots used")
+    rows = slice(start, start + k)
+    water.position[rows] = position
+    water.velocity[rows] = velocity
+    water.displacement[rows] = 0.0
+    water.radius[rows] = radius
+    water.mass[rows] = model.water_mass(radius)
+    water.age[rows] = 0.0
+    water.state[rows] = ParticleState.FRESH
+    water.id[rows] = out.take_ids(k)
+    water.parent_id[rows] = -1
+    water.count += k
+    out.emitted_mass += float(water.mass[rows].sum())
+    return out

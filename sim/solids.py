@@ -1,0 +1,395 @@
+"""Solids: compiled geometry, swept particle-solid tests and the impact response.
+
+Every test is swept along the particle's path over the step, so nothing tunnels. A particle of
+radius r touches a sphere of radius R when its centre reaches R + r, and a plane or triangle
+when its centre comes within r of it (the surface seen shifted towards the particle by r).
+Planes are one-sided; rectangles, polygons and meshes are two-sided.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from sim import geometry, neighbors, vec
+from sim.spec import (
+    HeightfieldSpec,
+    MaterialSpec,
+    MeshSpec,
+    PlaneSpec,
+    PolygonSpec,
+    RectangleSpec,
+    SceneSpec,
+    SphereSpec,
+)
+
+_RESTITUTION_LAWS = {"smooth": 0, "bai-gosman": 1, "constant": 2}
+#: Distance (m) a particle is left off a surface after contact.
+CONTACT_GAP = 1e-6
+#: Triangle groups up to this size are culled by testing every bounding box; larger ones use a
+#: KD-tree over triangle centroids.
+DENSE_TRIANGLES = 256
+
+
+@dataclass(frozen=True)
+class TriangleGroup:
+    """The triangles of one solid: corner ``a`` (T, 3), edges ``e1``, ``e2`` (T, 3), unit
+    ``normal`` (T, 3), ``dual1``/``dual2`` (T, 3) with q . dual = barycentric coordinate,
+    bounding boxes ``low``/``high`` (T, 3), and a tree over centroids for large groups."""
+
+    solid: int
+    a: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+    normal: np.ndarray
+    dual1: np.ndarray
+    dual2: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    centroid: np.ndarray
+    reach: float  # max distance from a centroid to its corners, m
+    tree: cKDTree | None
+
+
+@dataclass(frozen=True)
+class Materials:
+    """Per-solid material arrays (S,), see :class:`sim.spec.MaterialSpec`."""
+
+    law: np.ndarray
+    grazing: np.ndarray
+    head_on: np.ndarray
+    value: np.ndarray
+    roughness: np.ndarray
+    friction: np.ndarray
+    split_speed: np.ndarray
+    split_min_radius: np.ndarray
+    split_spread: np.ndarray
+    absorb: np.ndarray
+    slide_speed: np.ndarray
+
+
+@dataclass(frozen=True)
+class Solids:
+    """All solids of a scene. ``names``/``kinds`` (S,) label each solid index; spheres and
+    planes as arrays; triangles grouped per solid; ``meshes`` holds the drawable triangles."""
+
+    names: tuple[str, ...]
+    kinds: tuple[str, ...]
+    sphere_center: np.ndarray
+    sphere_radius: np.ndarray
+    sphere_solid: np.ndarray
+    plane_point: np.ndarray
+    plane_normal: np.ndarray
+    plane_solid: np.ndarray
+    triangle_groups: tuple[TriangleGroup, ...]
+    meshes: tuple[tuple[int, np.ndarray, np.ndarray], ...]  # (solid, vertices, triangles)
+    materials: Materials
+
+    @property
+    def count(self) -> int:
+        return len(self.names)
+
+
+def _triangle_group(solid: int, vertices: np.ndarray, triangles: np.ndarray) -> TriangleGroup:
+    corners = vertices[triangles]
+    a, e1, e2 = corners[:, 0], corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+    normal = np.cross(e1, e2)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    # Dual basis in the plane: q = u e1 + v e2  =>  u = q . dual1, v = q . dual2.
+    dual1 = np.cross(e2, normal)
+    dual1 /= np.einsum("ij,ij->i", e1, dual1)[:, None]
+    dual2 = np.cross(normal, e1)
+    dual2 /= np.einsum("ij,ij->i", e2, dual2)[:, None]
+    centroid = corners.mean(axis=1)
+    reach = float(np.linalg.norm(corners - centroid[:, None, :], axis=2).max())
+    tree = cKDTree(centroid) if len(triangles) > DENSE_TRIANGLES else None
+    return TriangleGroup(
+        solid=solid,
+        a=a,
+        e1=e1,
+        e2=e2,
+        normal=normal,
+        dual1=dual1,
+        dual2=dual2,
+        low=corners.min(axis=1),
+        high=corners.max(axis=1),
+        centroid=centroid,
+        reach=reach,
+        tree=tree,
+    )
+
+
+def _materials(specs: list[MaterialSpec]) -> Materials:
+    column = lambda name: np.array([getattr(m, name) for m in specs], dtype=float)  # noqa: E731
+    return Materials(
+        law=np.array([_RESTITUTION_LAWS[m.restitution] for m in specs], dtype=np.int8),
+        grazing=column("restitution_grazing"),
+        head_on=column("restitution_head_on"),
+        value=column("restitution_value"),
+        roughness=column("roughness"),
+        friction=column("friction"),
+        split_speed=column("split_speed"),
+        split_min_radius=column("split_min_radius"),
+        split_spread=column("split_spread"),
+        absorb=np.array([m.absorb for m in specs], dtype=bool),
+        slide_speed=column("slide_speed"),
+    )
+
+
+def compile_solids(spec: SceneSpec) -> Solids:
+    spheres, planes, groups, meshes, names, kinds, materials = [], [], [], [], [], [], []
+    for index, solid in enumerate(spec.solids):
+        names.append(solid.name or f"{solid.kind}_{index}")
+        kinds.append(solid.kind)
+        materials.append(spec.material(solid.material))
+        if isinstance(solid, SphereSpec):
+            spheres.append((solid.center, solid.radius, index))
+            continue
+        if isinstance(solid, PlaneSpec):
+            planes.append((solid.point, np.array(solid.normal) / np.linalg.norm(solid.normal), index))
+            continue
+        if isinstance(solid, RectangleSpec):
+            vertices, triangles = geometry.rectangle_mesh(np.array(solid.center), np.array(solid.u), np.array(solid.v))
+        elif isinstance(solid, PolygonSpec):
+            vertices = np.array(solid.vertices, dtype=float)
+            triangles = geometry.triangulate_polygon(vertices)
+        elif isinstance(solid, MeshSpec):
+            vertices, triangles = np.array(solid.vertices, dtype=float), np.array(solid.triangles, dtype=np.int64)
+        elif isinstance(solid, HeightfieldSpec):
+            vertices, triangles = geometry.heightfield_mesh(
+                np.array(solid.origin), np.array(solid.cell), np.array(solid.heights, dtype=float)
+            )
+        else:
+            raise TypeError(f"unknown solid {solid!r}")
+        groups.append(_triangle_group(index, vertices, triangles))
+        meshes.append((index, vertices, triangles))
+    vec = lambda rows, k: np.array([r[k] for r in rows], dtype=float).reshape(-1, 3)  # noqa: E731
+    return Solids(
+        names=tuple(names),
+        kinds=tuple(kinds),
+        sphere_center=vec(spheres, 0),
+        sphere_radius=np.array([s[1] for s in spheres], dtype=float),
+        sphere_solid=np.array([s[2] for s in spheres], dtype=np.int32),
+        plane_point=vec(planes, 0),
+        plane_normal=vec(planes, 1),
+        plane_solid=np.array([p[2] for p in planes], dtype=np.int32),
+        triangle_groups=tuple(groups),
+        meshes=tuple(meshes),
+        materials=_materials(materials),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Swept tests
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Hits:
+    """Earliest contact along each path: ``fraction`` (N,) of the path (inf: none), unit
+    ``normal`` (N, 3) facing the particle, ``solid`` (N,) index, ``contact`` (N, 3) centre
+    position at contact (m)."""
+
+    fraction: np.ndarray
+    normal: np.ndarray
+    solid: np.ndarray
+    contact: np.ndarray
+
+    @classmethod
+    def none(cls, n: int) -> Hits:
+        return cls(np.full(n, np.inf), np.zeros((n, 3)), np.full(n, -1, dtype=np.int32), np.zeros((n, 3)))
+
+    def offer(self, index: np.ndarray, fraction: np.ndarray, normal: np.ndarray, solid, contact: np.ndarray) -> None:
+        """Keep the candidate contacts (for particles ``index``) that come earlier."""
+        if len(index) == 0:
+            return
+        # Several candidates may name the same particle: keep the earliest of them first.
+        order = np.lexsort((fraction, index))
+        index, fraction, normal, contact = index[order], fraction[order], normal[order], contact[order]
+        solid = np.broadcast_to(solid, order.shape)[order] if np.ndim(solid) else np.full(len(order), solid)
+        first = np.ones(len(index), dtype=bool)
+        first[1:] = index[1:] != index[:-1]
+        index, fraction, normal, solid, contact = (
+            index[first],
+            fraction[first],
+            normal[first],
+            solid[first],
+            contact[first],
+        )
+        better = fraction < self.fraction[index]
+        index = index[better]
+        self.fraction[index] = fraction[better]
+        self.normal[index] = normal[better]
+        self.solid[index] = solid[better]
+        self.contact[index] = contact[better]
+
+
+def _spheres(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, hits: Hits) -> None:
+    path_length = np.sqrt(np.einsum("ij,ij->i", path, path))
+    for center, sphere_radius, solid in zip(solids.sphere_center, solids.sphere_radius, solids.sphere_solid):
+        reach = sphere_radius + radius
+        relative = start - center
+        distance = np.sqrt(np.einsum("ij,ij->i", relative, relative))
+        near = np.flatnonzero(distance - path_length < reach)
+        if len(near) == 0:
+            continue
+        rel, d, r_total = relative[near], path[near], reach[near]
+        a = np.einsum("ij,ij->i", d, d)
+        b = np.einsum("ij,ij->i", rel, d)
+        c = np.einsum("ij,ij->i", rel, rel) - r_total**2
+        inside = c < 0
+        disc = b * b - a * c
+        root = (-b - np.sqrt(np.maximum(disc, 0.0))) / np.where(a > 0, a, 1.0)
+        hit = inside | ((a > 0) & (b < 0) & (disc >= 0) & (root <= 1.0))
+        fraction = np.where(inside, 0.0, root)[hit]
+        at = rel[hit] + fraction[:, None] * d[hit]
+        normal = vec.unit(at)
+        contact = center + normal * r_total[hit][:, None]
+        hits.offer(near[hit], fraction, normal, solid, contact)
+
+
+def _planes(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, hits: Hits) -> None:
+    for point, normal, solid in zip(solids.plane_point, solids.plane_normal, solids.plane_solid):
+        height = (start - point) @ normal - radius
+        rate = path @ normal
+        hit = np.flatnonzero((height < 0) | ((rate < 0) & (height + rate < 0)))
+        if len(hit) == 0:
+            continue
+        h, v = height[hit], rate[hit]
+        fraction = np.where(h < 0, 0.0, h / np.where(v < 0, -v, 1.0))
+        contact = start[hit] + fraction[:, None] * path[hit] - np.minimum(h, 0.0)[:, None] * normal
+        hits.offer(hit, fraction, np.broadcast_to(normal, (len(hit), 3)).copy(), solid, contact)
+
+
+def _triangle_candidates(group: TriangleGroup, start, end, radius, active) -> tuple[np.ndarray, np.ndarray]:
+    """(particle, triangle) index pairs whose bounding boxes overlap."""
+    margin = radius.max(initial=0.0)
+    low = np.minimum(start, end) - margin
+    high = np.maximum(start, end) + margin
+    group_low, group_high = group.low.min(axis=0), group.high.max(axis=0)
+    near = np.flatnonzero(
+        ~vec.outside_box(high, group_low, np.full(3, np.inf))
+        & ~vec.outside_box(low, np.full(3, -np.inf), group_high)
+        & active
+    )
+    if len(near) == 0:
+        return near, near
+    if group.tree is None:
+        low, high = low[near], high[near]
+        overlap = np.ones((len(near), len(group.a)), dtype=bool)
+        for k in range(3):
+            overlap &= high[:, k, None] >= group.low[None, :, k]
+            overlap &= low[:, k, None] <= group.high[None, :, k]
+        p, t = np.nonzero(overlap)
+        return near[p], t
+    middle = 0.5 * (start[near] + end[near])
+    half = 0.5 * vec.norm(end[near] - start[near]).max() + margin
+    pairs = neighbors.build_tree(middle).sparse_distance_matrix(group.tree, group.reach + half, output_type="ndarray")
+    return near[pairs["i"]], pairs["j"].astype(np.intp)
+
+
+def _triangles(solids: Solids, start, path, radius, hits: Hits, active) -> None:
+    end = start + path
+    for group in solids.triangle_groups:
+        p, t = _triangle_candidates(group, start, end, radius, active)
+        if len(p) == 0:
+            continue
+        x0, d, r = start[p], path[p], radius[p]
+        normal = group.normal[t]
+        offset = x0 - group.a[t]
+        side = np.where(np.einsum("ij,ij->i", offset, normal) >= 0, 1.0, -1.0)
+        normal = normal * side[:, None]
+        height = np.einsum("ij,ij->i", offset, normal) - r
+        rate = np.einsum("ij,ij->i", d, normal)
+        crossing = (rate < 0) & (height + rate < 0)
+        fraction = np.clip(height / np.where(crossing, -rate, 1.0), 0.0, 1.0)
+        q = offset + fraction[:, None] * d
+        u = np.einsum("ij,ij->i", q, group.dual1[t])
+        v = np.einsum("ij,ij->i", q, group.dual2[t])
+        eps = 1e-9
+        hit = crossing & (u >= -eps) & (v >= -eps) & (u + v <= 1 + eps)
+        if not hit.any():
+            continue
+        contact = x0[hit] + fraction[hit, None] * d[hit] - np.minimum(height[hit], 0.0)[:, None] * normal[hit]
+        hits.offer(p[hit], fraction[hit], normal[hit], group.solid, contact)
+
+
+def first_hits(
+    solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, active: np.ndarray | None = None
+) -> Hits:
+    """Earliest contact of each particle moving from ``start`` by ``path`` (N, 3) m with
+    ``radius`` (N,) m; only rows where ``active`` (N,) bool are tested."""
+    n = len(start)
+    hits = Hits.none(n)
+    if n == 0 or solids.count == 0:
+        return hits
+    if active is None:
+        active = np.ones(n, dtype=bool)
+    if len(solids.sphere_solid) or len(solids.plane_solid):
+        index = np.flatnonzero(active)
+        # Testing everyone and dropping the inactive is cheaper than gathering most rows.
+        everyone = len(index) > n // 2
+        sub = hits if everyone else Hits.none(len(index))
+        sub_start, sub_path, sub_radius = (
+            (start, path, radius) if everyone else (start[index], path[index], radius[index])
+        )
+        if len(solids.sphere_solid):
+            _spheres(solids, sub_start, sub_path, sub_radius, sub)
+        if len(solids.plane_solid):
+            _planes(solids, sub_start, sub_path, sub_radius, sub)
+        if everyone:
+            hits.fraction[~active] = np.inf
+        else:
+            found = np.isfinite(sub.fraction)
+            hits.offer(index[found], sub.fraction[found], sub.normal[found], sub.solid[found], sub.contact[found])
+    if solids.triangle_groups:
+        _triangles(solids, start, path, radius, hits, active)
+    return hits
+
+
+# ---------------------------------------------------------------------------------------------
+# Impact response
+# ---------------------------------------------------------------------------------------------
+
+
+def restitution(angle: np.ndarray, solid: np.ndarray, materials: Materials) -> np.ndarray:
+    """(K,) normal restitution at incidence ``angle`` (K,) rad from the surface."""
+    law = materials.law[solid]
+    grazing, head_on = materials.grazing[solid], materials.head_on[solid]
+    smooth = head_on + (grazing - head_on) * np.cos(angle) ** 2
+    bai_gosman = np.clip(0.993 - 1.76 * angle + 1.56 * angle**2 - 0.49 * angle**3, 0.0, 1.0)
+    return np.select([law == 0, law == 1], [smooth, bai_gosman], materials.value[solid])
+
+
+def perturbed_normals(
+    normal: np.ndarray, roughness: np.ndarray, velocity: np.ndarray, *, rng: np.random.Generator
+) -> np.ndarray:
+    """(K, 3) unit normals tilted at random by ``roughness`` (K,); a tilt that would face away
+    from the incoming velocity or flip the surface keeps the true normal."""
+    noise = rng.standard_normal(normal.shape) * roughness[:, None]
+    tilted = normal + noise
+    tilted = vec.unit(tilted)
+    keep = (np.einsum("ij,ij->i", tilted, normal) < 0.2) | (np.einsum("ij,ij->i", tilted, velocity) >= 0)
+    return np.where(keep[:, None], normal, tilted)
+
+
+def reflect(
+    velocity: np.ndarray, normal: np.ndarray, solid: np.ndarray, materials: Materials, *, rng: np.random.Generator
+):
+    """Rebound velocities (K, 3) about randomly perturbed normals, and the incidence angles (K,).
+
+    v_out = (1 - friction) v_t - e(theta) v_n, split about the perturbed normal; any part still
+    heading into the true surface is removed. |v_out| <= |v| always.
+    """
+    speed = vec.norm(velocity)
+    into = -np.einsum("ij,ij->i", velocity, normal)
+    angle = np.arcsin(np.clip(into / np.maximum(speed, 1e-300), 0.0, 1.0))
+    tilted = perturbed_normals(normal, materials.roughness[solid], velocity, rng=rng)
+    normal_part = np.einsum("ij,ij->i", velocity, tilted)[:, None] * tilted
+    tangential = velocity - normal_part
+    e = restitution(angle, solid, materials)
+    out = (1.0 - materials.friction[solid])[:, None] * tangential - e[:, None] * normal_part
+    inward = np.minimum(np.einsum("ij,ij->i", out, normal), 0.0)
+    return out - inward[:, None] * normal, angle

@@ -1,0 +1,650 @@
+"""Frozen scene specifications and their validation.
+
+A scene arrives as a plain mapping (parsed TOML) and leaves as a tree of frozen dataclasses.
+Every field is checked at this edge; a problem raises :class:`SpecError` naming the field path
+(``emitters.0.speed``) and what is allowed. Units are SI throughout (m, s, kg, m/s); angles
+whose name ends in ``_deg`` are in degrees. Z is up.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Literal, Union
+
+import numpy as np
+
+Vec3 = tuple[float, float, float]
+Vec2 = tuple[float, float]
+
+
+class SpecError(ValueError):
+    """A scene field is missing, unknown, mistyped or out of range.
+
+    Attributes:
+        path: dotted field path, e.g. ``"solids.2.vertices"``.
+        message: what is wrong and what is allowed.
+    """
+
+    def __init__(self, path: str, message: str):
+        self.path = path
+        self.message = message
+        super().__init__(f"{path}: {message}" if path else message)
+
+
+def param(default: Any = dataclasses.MISSING, *, ge=None, gt=None, le=None, lt=None, doc=""):
+    """A dataclass field with numeric bounds checked by :func:`parse`."""
+    bounds = {"ge": ge, "gt": gt, "le": le, "lt": lt}
+    metadata = {"bounds": {k: v for k, v in bounds.items() if v is not None}, "doc": doc}
+    if isinstance(default, (list, dict)):
+        raise TypeError("use a tuple default")
+    return field(default=default, metadata=metadata)
+
+
+# ---------------------------------------------------------------------------------------------
+# Physics, collisions, materials
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PhysicsSpec:
+    """Constants of the water and the air (defaults: DESIGN.md section 2)."""
+
+    gravity: Vec3 = (0.0, 0.0, -9.81)
+    air_density: float = param(1.204, gt=0, doc="kg/m^3")
+    air_viscosity: float = param(1.81e-5, gt=0, doc="Pa s")
+    water_density: float = param(998.0, gt=0, doc="kg/m^3")
+    surface_tension: float = param(0.0728, gt=0, doc="N/m")
+    drag: bool = True
+
+
+@dataclass(frozen=True)
+class CollisionSpec:
+    """Particle-particle contact: bounce when fast, coalesce when slow.
+
+    ``criterion``: ``speed`` (the paper: relative speed above ``bounce_speed`` bounces),
+    ``weber`` (We = rho U^2 D / sigma above ``weber_critical`` bounces, D the smaller diameter)
+    or ``orourke`` (coalesce with probability min(1, 2.4 f(gamma) / We)).
+    """
+
+    enabled: bool = True
+    criterion: Literal["speed", "weber", "orourke"] = "speed"
+    bounce_speed: float = param(1.0, ge=0, doc="m/s")
+    weber_critical: float = param(19.0, gt=0)
+    restitution: float = param(0.5, ge=0, le=1)
+
+
+@dataclass(frozen=True)
+class MaterialSpec:
+    """How a solid answers an impact.
+
+    ``restitution``: the normal restitution e(theta), theta the incidence angle from the
+    surface; ``smooth`` is e = head_on + (grazing - head_on) cos^2 theta, ``bai-gosman`` the
+    polynomial 0.993 - 1.76 theta + 1.56 theta^2 - 0.49 theta^3, ``constant`` is ``value``.
+    ``roughness`` is the standard deviation of the random perturbation added to the unit normal.
+    A contact approaching slower than ``slide_speed`` along the normal is sliding (water
+    running over the surface): its normal velocity is removed and it is not an impact.
+    """
+
+    restitution: Literal["smooth", "bai-gosman", "constant"] = "smooth"
+    restitution_grazing: float = param(1.0, ge=0, le=1)
+    restitution_head_on: float = param(0.05, ge=0, le=1)
+    restitution_value: float = param(0.5, ge=0, le=1)
+    roughness: float = param(0.1, ge=0, le=2)
+    friction: float = param(0.05, ge=0, le=1, doc="fraction of tangential speed lost")
+    split_speed: float = param(math.inf, gt=0, doc="m/s impact speed above which a drop splits")
+    split_min_radius: float = param(2.5e-4, ge=0, doc="m; smaller drops never split")
+    split_spread: float = param(0.3, ge=0, le=1, doc="child separation speed / rebound speed")
+    absorb: bool = False
+    slide_speed: float = param(0.25, ge=0, doc="m/s; slower normal approach is sliding, not an impact")
+
+
+# ---------------------------------------------------------------------------------------------
+# Emitters
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DropSizeSpec:
+    """Log-normal drop radius: median ``radius``, log standard deviation ``spread``, clipped
+    to [``min_radius``, ``max_radius``] (both default to a quarter and four times the median)."""
+
+    radius: float = param(1.5e-3, gt=0, doc="m")
+    spread: float = param(0.2, ge=0, le=2)
+    min_radius: float = param(0.0, ge=0, doc="m")
+    max_radius: float = param(math.inf, gt=0, doc="m")
+
+
+@dataclass(frozen=True)
+class NozzleSpec:
+    """A jet: drops leave a disc of ``nozzle_radius`` in a cone about ``direction``."""
+
+    kind: Literal["nozzle"]
+    position: Vec3
+    direction: Vec3 = (0.0, 0.0, 1.0)
+    speed: float = param(5.0, ge=0, doc="m/s")
+    speed_jitter: float = param(0.02, ge=0, le=1, doc="relative")
+    spread_deg: float = param(2.0, ge=0, le=90, doc="cone half-angle")
+    nozzle_radius: float = param(0.01, ge=0, doc="m")
+    rate: float = param(1000.0, ge=0, doc="drops/s")
+    drops: DropSizeSpec = DropSizeSpec()
+    start: float = param(0.0, ge=0, doc="s")
+    stop: float = param(math.inf, gt=0, doc="s")
+
+
+@dataclass(frozen=True)
+class LipSpec:
+    """A waterfall crest: drops leave a polyline, moving ``speed`` horizontally to the right of
+    the line (walking from the first point to the last, seen from above) plus ``velocity``."""
+
+    kind: Literal["lip"]
+    points: tuple[Vec3, ...]
+    speed: float = param(1.5, ge=0, doc="m/s")
+    velocity: Vec3 = (0.0, 0.0, 0.0)
+    jitter: float = param(0.05, ge=0, doc="m/s standard deviation")
+    thickness: float = param(0.02, ge=0, doc="m, sheet thickness")
+    rate: float = param(5000.0, ge=0, doc="drops/s")
+    drops: DropSizeSpec = DropSizeSpec()
+    start: float = param(0.0, ge=0, doc="s")
+    stop: float = param(math.inf, gt=0, doc="s")
+
+
+@dataclass(frozen=True)
+class AreaSpec:
+    """Rain or spray: drops appear uniformly over a horizontal rectangle."""
+
+    kind: Literal["area"]
+    center: Vec3
+    size: Vec2
+    velocity: Vec3 = (0.0, 0.0, 0.0)
+    jitter: float = param(0.1, ge=0, doc="m/s standard deviation")
+    rate: float = param(1000.0, ge=0, doc="drops/s")
+    drops: DropSizeSpec = DropSizeSpec()
+    start: float = param(0.0, ge=0, doc="s")
+    stop: float = param(math.inf, gt=0, doc="s")
+
+
+EmitterSpec = NozzleSpec | LipSpec | AreaSpec
+
+
+# ---------------------------------------------------------------------------------------------
+# Solids
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SphereSpec:
+    kind: Literal["sphere"]
+    center: Vec3
+    radius: float = param(gt=0, doc="m")
+    material: str = "default"
+    name: str = ""
+
+
+@dataclass(frozen=True)
+class PlaneSpec:
+    """An infinite one-sided plane; particles stay on the side ``normal`` points to."""
+
+    kind: Literal["plane"]
+    point: Vec3 = (0.0, 0.0, 0.0)
+    normal: Vec3 = (0.0, 0.0, 1.0)
+    material: str = "default"
+    name: str = ""
+
+
+@dataclass(frozen=True)
+class RectangleSpec:
+    """A bounded two-sided rectangle spanning ``center`` +- ``u``/2 +- ``v``/2."""
+
+    kind: Literal["rectangle"]
+    center: Vec3
+    u: Vec3
+    v: Vec3
+    material: str = "default"
+    name: str = ""
+
+
+@dataclass(frozen=True)
+class PolygonSpec:
+    """A planar simple polygon (convex or not), two-sided; triangulated by ear clipping."""
+
+    kind: Literal["polygon"]
+    vertices: tuple[Vec3, ...]
+    material: str = "default"
+    name: str = ""
+
+
+@dataclass(frozen=True)
+class MeshSpec:
+    """A two-sided triangle mesh: ``vertices`` (V, 3) and ``triangles`` (T, 3) indices."""
+
+    kind: Literal["mesh"]
+    vertices: tuple[Vec3, ...]
+    triangles: tuple[tuple[int, int, int], ...]
+    material: str = "default"
+    name: str = ""
+
+
+@dataclass(frozen=True)
+class HeightfieldSpec:
+    """Terrain z = origin.z + heights[row][col] at (origin.x + col*cell.x, origin.y + row*cell.y)."""
+
+    kind: Literal["heightfield"]
+    origin: Vec3
+    cell: Vec2
+    heights: tuple[tuple[float, ...], ...]
+    material: str = "default"
+    name: str = ""
+
+
+SolidSpec = SphereSpec | PlaneSpec | RectangleSpec | PolygonSpec | MeshSpec | HeightfieldSpec
+
+
+# ---------------------------------------------------------------------------------------------
+# Winds and mist
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class WindSpec:
+    """Moving air acting through drag.
+
+    ``kind``: ``uniform`` everywhere; ``region`` inside the box [``region_min``,
+    ``region_max``], fading over ``falloff`` metres at its faces; ``gust``: uniform, with speed
+    multiplied by 1 + ``gust`` * n(t), n a smooth seeded noise in [-1, 1] changing every
+    ``gust_period`` seconds.
+
+    Shielding (the paper's density damping): space is cut into cells aligned with the wind,
+    ``shield_depth`` deep along it and ``shield_width`` wide across, i.e. patches of the plane
+    normal to the wind. With n the other water drops in a drop's cell, the wind it feels is
+    multiplied by 1/(1 + n/``shield_count``) (``rational``), exp(-n/``shield_count``)
+    (``exponential``) or 1 (``none``): dense water masks the wind, lone drops are blown about.
+    Mist feels the full wind.
+    """
+
+    kind: Literal["uniform", "region", "gust"] = "uniform"
+    direction: Vec3 = (1.0, 0.0, 0.0)
+    speed: float = param(5.0, ge=0, doc="m/s")
+    region_min: Vec3 = (-math.inf, -math.inf, -math.inf)
+    region_max: Vec3 = (math.inf, math.inf, math.inf)
+    falloff: float = param(0.0, ge=0, doc="m")
+    gust: float = param(0.5, ge=0, le=1)
+    gust_period: float = param(1.0, gt=0, doc="s")
+    shield_law: Literal["rational", "exponential", "none"] = "rational"
+    shield_width: float = param(0.05, gt=0, doc="m, cell size across the wind")
+    shield_depth: float = param(0.02, gt=0, doc="m, cell size along the wind")
+    shield_count: float = param(4.0, gt=0)
+
+
+@dataclass(frozen=True)
+class MistSpec:
+    """Mist: a second, light particle class shed by water.
+
+    Causes: water faster than ``speed_threshold`` sheds at ``speed_rate`` puffs per second;
+    a solid impact faster than ``impact_speed`` sheds ``impact_count``; a split sheds
+    ``split_count``; a drop decelerating faster than ``deceleration_threshold`` (without
+    touching a solid) sheds ``deceleration_count``. A puff's mass is that of a water droplet of
+    ``radius``, taken from its parent (at most ``max_parent_fraction`` of it per step). Its
+    radius swells as (1 + ``swell`` sin(pi age / lifetime)); it feels the full wind, the air
+    dragged by the water sharing its grid cell ``entrainment_radius`` wide (weight
+    ``entrainment`` times their mean velocity), an upward
+    ``buoyancy`` and random ``turbulence``, and lives ``lifetime`` s (+- ``lifetime_jitter``).
+    """
+
+    enabled: bool = True
+    radius: float = param(1.0e-5, gt=0, doc="m (20 um droplets settle at ~1.2 cm/s)")
+    max_particles: int = param(0, ge=0, doc="capacity; 0 means the scene's max_particles")
+    lifetime: float = param(2.0, gt=0, doc="s")
+    lifetime_jitter: float = param(0.3, ge=0, le=1, doc="relative")
+    swell: float = param(1.5, ge=0)
+    buoyancy: float = param(0.5, doc="m/s^2 upward")
+    turbulence: float = param(0.1, ge=0, doc="m per sqrt(s) random walk")
+    entrainment: float = param(0.5, ge=0, le=1)
+    entrainment_radius: float = param(0.1, gt=0, doc="m")
+    inherit: float = param(0.3, ge=0, le=1, doc="fraction of the parent velocity")
+    ejection_speed: float = param(0.5, ge=0, doc="m/s random ejection")
+    speed_threshold: float = param(8.0, ge=0, doc="m/s")
+    speed_rate: float = param(2.0, ge=0, doc="puffs per second per drop")
+    impact_speed: float = param(2.0, ge=0, doc="m/s")
+    impact_count: int = param(2, ge=0)
+    split_count: int = param(2, ge=0)
+    deceleration_threshold: float = param(60.0, gt=0, doc="m/s^2")
+    deceleration_count: int = param(1, ge=0)
+    max_parent_fraction: float = param(0.2, gt=0, le=0.5)
+
+
+@dataclass(frozen=True)
+class BoundsSpec:
+    """Particles leaving the box are removed."""
+
+    min: Vec3 = (-10.0, -10.0, -1.0)
+    max: Vec3 = (10.0, 10.0, 20.0)
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """A whole scene: time step, capacity, bounds and every mechanism of the model."""
+
+    name: str
+    duration: float = param(gt=0, doc="s")
+    dt: float = param(gt=0, le=0.1, doc="s")
+    max_particles: int = param(gt=0)
+    description: str = ""
+    seed: int = param(0, ge=0)
+    bounds: BoundsSpec = BoundsSpec()
+    physics: PhysicsSpec = PhysicsSpec()
+    collision: CollisionSpec = CollisionSpec()
+    mist: MistSpec = MistSpec()
+    materials: tuple[tuple[str, MaterialSpec], ...] = ()
+    emitters: tuple[EmitterSpec, ...] = ()
+    solids: tuple[SolidSpec, ...] = ()
+    winds: tuple[WindSpec, ...] = ()
+
+    @property
+    def step_count(self) -> int:
+        """Number of steps covering ``duration``."""
+        return max(1, math.ceil(self.duration / self.dt - 1e-9))
+
+    @property
+    def mist_capacity(self) -> int:
+        return self.mist.max_particles or self.max_particles
+
+    def material(self, name: str) -> MaterialSpec:
+        return dict(self.materials).get(name, MaterialSpec())
+
+    @classmethod
+    def from_dict(cls, data: typing.Mapping[str, Any]) -> SceneSpec:
+        """Validate a parsed scene mapping into a spec; raises :class:`SpecError`."""
+        spec = parse(cls, data, "")
+        _check_scene(spec)
+        return spec
+
+
+# ---------------------------------------------------------------------------------------------
+# Generic parsing driven by the dataclass annotations
+# ---------------------------------------------------------------------------------------------
+
+_KINDED = (EmitterSpec, SolidSpec)
+
+
+def _describe(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if tp is float:
+        return "a number"
+    if tp is int:
+        return "an integer"
+    if tp is bool:
+        return "true or false"
+    if tp is str:
+        return "a string"
+    if tp in (Vec3, Vec2):
+        return f"a list of {len(typing.get_args(tp))} numbers"
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    if dataclasses.is_dataclass(tp):
+        return "a table"
+    return "a list"
+
+
+def _parse_number(value: Any, tp: type, path: str) -> float | int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SpecError(path, f"expected {_describe(tp)}, got {value!r}")
+    if tp is int:
+        if isinstance(value, float):
+            if not value.is_integer():
+                raise SpecError(path, f"expected an integer, got {value!r}")
+            value = int(value)
+        return value
+    value = float(value)
+    if math.isnan(value):
+        raise SpecError(path, "expected a number, got nan")
+    return value
+
+
+_BOUND_TESTS = {
+    "ge": (">=", lambda v, b: v >= b),
+    "gt": (">", lambda v, b: v > b),
+    "le": ("<=", lambda v, b: v <= b),
+    "lt": ("<", lambda v, b: v < b),
+}
+
+
+def _check_bounds(value: float, bounds: dict, path: str) -> None:
+    if all(_BOUND_TESTS[key][1](value, limit) for key, limit in bounds.items()):
+        return
+    allowed = " and ".join(f"{_BOUND_TESTS[k][0]} {v}" for k, v in bounds.items())
+    raise SpecError(path, f"must be {allowed}, got {value!r}")
+
+
+def parse(tp: Any, value: Any, path: str) -> Any:
+    """Convert ``value`` to type ``tp`` (a spec dataclass, tuple, Literal or scalar)."""
+    origin = typing.get_origin(tp)
+    if tp in _KINDED or origin in (Union, types.UnionType):
+        return _parse_kinded(tp, value, path)
+    if dataclasses.is_dataclass(tp):
+        return _parse_dataclass(tp, value, path)
+    if origin is Literal:
+        choices = typing.get_args(tp)
+        if value not in choices:
+            raise SpecError(path, f"expected {_describe(tp)}, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise SpecError(path, f"expected true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise SpecError(path, f"expected a string, got {value!r}")
+        return value
+    if tp in (int, float):
+        return _parse_number(value, tp, path)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise SpecError(path, f"expected {_describe(tp)}, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            if args[0] == tuple[str, MaterialSpec]:
+                return value  # already parsed by _parse_materials
+            return tuple(parse(args[0], item, f"{path}.{i}") for i, item in enumerate(value))
+        if len(value) != len(args):
+            raise SpecError(path, f"expected {_describe(tp)}, got {len(value)} items")
+        return tuple(parse(a, item, f"{path}.{i}") for i, (a, item) in enumerate(zip(args, value)))
+    raise TypeError(f"unsupported spec type {tp!r}")
+
+
+def _parse_kinded(tp: Any, value: Any, path: str) -> Any:
+    options = {typing.get_args(typing.get_type_hints(c)["kind"])[0]: c for c in typing.get_args(tp)}
+    if not isinstance(value, dict):
+        raise SpecError(path, f"expected a table with a 'kind', got {value!r}")
+    kind = value.get("kind")
+    if kind not in options:
+        allowed = ", ".join(repr(k) for k in options)
+        raise SpecError(f"{path}.kind" if path else "kind", f"expected one of {allowed}, got {kind!r}")
+    return _parse_dataclass(options[kind], value, path)
+
+
+def _parse_dataclass(cls: type, value: Any, path: str) -> Any:
+    if not isinstance(value, dict):
+        raise SpecError(path, f"expected a table, got {value!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(value) - set(fields))
+    if unknown:
+        where = f"{path}.{unknown[0]}" if path else unknown[0]
+        raise SpecError(where, f"unknown key; allowed keys: {', '.join(fields)}")
+    kwargs = {}
+    for name, f in fields.items():
+        sub = f"{path}.{name}" if path else name
+        if name not in value:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise SpecError(sub, f"missing; expected {_describe(hints[name])}")
+            continue
+        if cls is SceneSpec and name == "materials":
+            kwargs[name] = _parse_materials(value[name], sub)
+            continue
+        parsed = parse(hints[name], value[name], sub)
+        if isinstance(parsed, (int, float)) and not isinstance(parsed, bool):
+            _check_bounds(parsed, f.metadata.get("bounds", {}), sub)
+        kwargs[name] = parsed
+    spec = cls(**kwargs)
+    check = _CHECKS.get(cls)
+    if check is not None:
+        check(spec, path)
+    return spec
+
+
+def _parse_materials(value: Any, path: str) -> tuple[tuple[str, MaterialSpec], ...]:
+    if not isinstance(value, dict):
+        raise SpecError(path, f"expected a table of named materials, got {value!r}")
+    return tuple((name, _parse_dataclass(MaterialSpec, v, f"{path}.{name}")) for name, v in value.items())
+
+
+# ---------------------------------------------------------------------------------------------
+# Cross-field checks
+# ---------------------------------------------------------------------------------------------
+
+
+def _join(path: str, name: str) -> str:
+    return f"{path}.{name}" if path else name
+
+
+def _nonzero(vector: tuple[float, ...], path: str) -> None:
+    if not all(math.isfinite(c) for c in vector) or math.hypot(*vector) < 1e-12:
+        raise SpecError(path, f"must be a finite non-zero vector, got {list(vector)}")
+
+
+def _finite(vector: tuple[float, ...], path: str) -> None:
+    if not all(math.isfinite(c) for c in vector):
+        raise SpecError(path, f"must be finite, got {list(vector)}")
+
+
+def _check_drops(spec: DropSizeSpec, path: str) -> None:
+    low = spec.min_radius or spec.radius / 4
+    high = spec.max_radius if math.isfinite(spec.max_radius) else spec.radius * 4
+    if not low <= spec.radius <= high:
+        raise SpecError(_join(path, "radius"), f"must lie in [min_radius, max_radius] = [{low}, {high}]")
+
+
+def _check_window(spec: NozzleSpec | LipSpec | AreaSpec, path: str) -> None:
+    if spec.stop <= spec.start:
+        raise SpecError(_join(path, "stop"), f"must be > start ({spec.start}), got {spec.stop}")
+
+
+def _check_nozzle(spec: NozzleSpec, path: str) -> None:
+    _finite(spec.position, _join(path, "position"))
+    _nonzero(spec.direction, _join(path, "direction"))
+    _check_window(spec, path)
+
+
+def _check_lip(spec: LipSpec, path: str) -> None:
+    if len(spec.points) < 2:
+        raise SpecError(_join(path, "points"), "needs at least 2 points")
+    for i, p in enumerate(spec.points):
+        _finite(p, _join(path, f"points.{i}"))
+    segments = np.diff(np.array(spec.points)[:, :2], axis=0)
+    if np.any(np.hypot(segments[:, 0], segments[:, 1]) < 1e-9):
+        raise SpecError(_join(path, "points"), "consecutive points must differ horizontally")
+    _finite(spec.velocity, _join(path, "velocity"))
+    _check_window(spec, path)
+
+
+def _check_area(spec: AreaSpec, path: str) -> None:
+    _finite(spec.center, _join(path, "center"))
+    if min(spec.size) <= 0 or not all(math.isfinite(s) for s in spec.size):
+        raise SpecError(_join(path, "size"), f"must be two positive lengths, got {list(spec.size)}")
+    _finite(spec.velocity, _join(path, "velocity"))
+    _check_window(spec, path)
+
+
+def _check_sphere(spec: SphereSpec, path: str) -> None:
+    _finite(spec.center, _join(path, "center"))
+
+
+def _check_plane(spec: PlaneSpec, path: str) -> None:
+    _finite(spec.point, _join(path, "point"))
+    _nonzero(spec.normal, _join(path, "normal"))
+
+
+def _check_rectangle(spec: RectangleSpec, path: str) -> None:
+    _finite(spec.center, _join(path, "center"))
+    _nonzero(spec.u, _join(path, "u"))
+    _nonzero(spec.v, _join(path, "v"))
+    if np.linalg.norm(np.cross(spec.u, spec.v)) < 1e-9 * np.linalg.norm(spec.u) * np.linalg.norm(spec.v) + 1e-18:
+        raise SpecError(_join(path, "v"), "must not be parallel to u (degenerate rectangle)")
+
+
+def _check_polygon(spec: PolygonSpec, path: str) -> None:
+    from sim.geometry import GeometryError, triangulate_polygon
+
+    try:
+        triangulate_polygon(np.array(spec.vertices, dtype=float))
+    except GeometryError as error:
+        raise SpecError(_join(path, "vertices"), str(error)) from None
+
+
+def _check_mesh(spec: MeshSpec, path: str) -> None:
+    from sim.geometry import GeometryError, check_mesh
+
+    try:
+        check_mesh(np.array(spec.vertices, dtype=float).reshape(-1, 3), np.array(spec.triangles).reshape(-1, 3))
+    except GeometryError as error:
+        raise SpecError(_join(path, "triangles"), str(error)) from None
+
+
+def _check_heightfield(spec: HeightfieldSpec, path: str) -> None:
+    rows = {len(r) for r in spec.heights}
+    if len(spec.heights) < 2 or len(rows) != 1 or rows.pop() < 2:
+        raise SpecError(_join(path, "heights"), "must be a rectangular grid of at least 2 x 2 numbers")
+    if min(spec.cell) <= 0:
+        raise SpecError(_join(path, "cell"), f"must be two positive lengths, got {list(spec.cell)}")
+
+
+def _check_wind(spec: WindSpec, path: str) -> None:
+    _nonzero(spec.direction, _join(path, "direction"))
+    if spec.kind == "region":
+        if any(lo >= hi for lo, hi in zip(spec.region_min, spec.region_max)):
+            raise SpecError(_join(path, "region_max"), "must exceed region_min on every axis")
+        if all(math.isinf(c) for c in spec.region_min + spec.region_max):
+            raise SpecError(_join(path, "region_min"), "a region wind needs region_min/region_max")
+
+
+def _check_bounds_box(spec: BoundsSpec, path: str) -> None:
+    if any(lo >= hi for lo, hi in zip(spec.min, spec.max)):
+        raise SpecError(
+            _join(path, "max"), f"must exceed min on every axis, got min={list(spec.min)} max={list(spec.max)}"
+        )
+
+
+_CHECKS = {
+    DropSizeSpec: _check_drops,
+    NozzleSpec: _check_nozzle,
+    LipSpec: _check_lip,
+    AreaSpec: _check_area,
+    SphereSpec: _check_sphere,
+    PlaneSpec: _check_plane,
+    RectangleSpec: _check_rectangle,
+    PolygonSpec: _check_polygon,
+    MeshSpec: _check_mesh,
+    HeightfieldSpec: _check_heightfield,
+    WindSpec: _check_wind,
+    BoundsSpec: _check_bounds_box,
+}
+
+
+def _check_scene(spec: SceneSpec) -> None:
+    names = {name for name, _ in spec.materials} | {"default"}
+    for i, solid in enumerate(spec.solids):
+        if solid.material not in names:
+            raise SpecError(
+                f"solids.{i}.material", f"unknown material {solid.material!r}; defined: {', '.join(sorted(names))}"
+            )
+    per_step = sum(e.rate for e in spec.emitters) * spec.dt
+    if per_step > spec.max_particles:
+        raise SpecError(
+            "max_particles",
+            f"emitters release {per_step:.0f} drops per step (sum of rates x dt) which can never fit in "
+            f"max_particles = {spec.max_particles}; raise max_particles or lower the rates",
+        )

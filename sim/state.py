@@ -1,0 +1,168 @@
+"""Particle state: structure-of-arrays with a fixed capacity and a live count."""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class ParticleState(enum.IntEnum):
+    """What last happened to a particle (it sets the drawing colour)."""
+
+    FRESH = 0
+    STRUCK = 1
+    SPLIT = 2
+    COALESCED = 3
+    MIST = 4
+
+
+class Removal(enum.IntEnum):
+    """Why a particle left the simulation."""
+
+    BOUNDS = 0  # left the scene bounds
+    ABSORBED = 1  # water absorbed by a pool/sink solid
+    EXPIRED = 2  # mist at the end of its life
+
+
+@dataclass
+class Particles:
+    """One particle class (water or mist). Arrays have ``capacity`` rows; rows
+    ``[0, count)`` are live, the rest is scratch.
+
+    Attributes:
+        position: (N, 3) m, at the end of the last step.
+        velocity: (N, 3) m/s.
+        displacement: (N, 3) m travelled in the last step (the drawn vector).
+        radius: (N,) m.
+        mass: (N,) kg.
+        age: (N,) s since emission.
+        state: (N,) uint8 :class:`ParticleState`.
+        id: (N,) int64, unique over a run.
+        parent_id: (N,) int64, -1 for emitted particles.
+        count: number of live rows.
+    """
+
+    position: np.ndarray
+    velocity: np.ndarray
+    displacement: np.ndarray
+    radius: np.ndarray
+    mass: np.ndarray
+    age: np.ndarray
+    state: np.ndarray
+    id: np.ndarray
+    parent_id: np.ndarray
+    count: int = 0
+
+    FIELDS = ("position", "velocity", "displacement", "radius", "mass", "age", "state", "id", "parent_id")
+
+    @classmethod
+    def empty(cls, capacity: int) -> Particles:
+        vec = lambda: np.zeros((capacity, 3))  # noqa: E731
+        return cls(
+            position=vec(),
+            velocity=vec(),
+            displacement=vec(),
+            radius=np.zeros(capacity),
+            mass=np.zeros(capacity),
+            age=np.zeros(capacity),
+            state=np.zeros(capacity, dtype=np.uint8),
+            id=np.zeros(capacity, dtype=np.int64),
+            parent_id=np.zeros(capacity, dtype=np.int64),
+        )
+
+    @property
+    def capacity(self) -> int:
+        return len(self.radius)
+
+    def live(self, name: str) -> np.ndarray:
+        """View of the live rows of field ``name``."""
+        return getattr(self, name)[: self.count]
+
+    def copy(self) -> Particles:
+        """A new instance; live rows copied, the spare capacity left uninitialised."""
+        out = {}
+        for name in self.FIELDS:
+            src = getattr(self, name)
+            dst = np.empty_like(src)
+            dst[: self.count] = src[: self.count]
+            out[name] = dst
+        return Particles(**out, count=self.count)
+
+    def reorder(self, order: np.ndarray) -> None:
+        """Permute the live rows: row k becomes old row ``order[k]``."""
+        for name in self.FIELDS:
+            array = getattr(self, name)
+            array[: self.count] = array[order]
+
+    def remove(self, mask: np.ndarray) -> None:
+        """Drop live rows where ``mask`` (count,) is true, filling holes from the tail (O(k))."""
+        dead = np.flatnonzero(mask)
+        if len(dead) == 0:
+            return
+        new_count = self.count - len(dead)
+        holes = dead[dead < new_count]
+        tail = np.arange(new_count, self.count)
+        fillers = tail[~mask[new_count : self.count]]
+        for name in self.FIELDS:
+            array = getattr(self, name)
+            array[holes] = array[fillers]
+        self.count = new_count
+
+
+@dataclass
+class State:
+    """Everything that moves.
+
+    Attributes:
+        water, mist: the two particle classes.
+        time: s, simulated time at the end of the last step.
+        step_index: steps taken.
+        next_id: next unused particle id.
+        emitter_carry: (E,) fractional drops owed by each emitter (emission is per unit time).
+        emitted_mass: kg of water ever emitted.
+        removed_mass: (len(Removal),) kg removed, by cause.
+    """
+
+    water: Particles
+    mist: Particles
+    time: float = 0.0
+    step_index: int = 0
+    next_id: int = 0
+    emitter_carry: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    emitted_mass: float = 0.0
+    removed_mass: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(len(Removal)))
+
+    def copy(self) -> State:
+        return dataclasses.replace(
+            self,
+            water=self.water.copy(),
+            mist=self.mist.copy(),
+            emitter_carry=self.emitter_carry.copy(),
+            removed_mass=self.removed_mass.copy(),
+        )
+
+    def take_ids(self, n: int) -> np.ndarray:
+        """Reserve ``n`` fresh particle ids."""
+        ids = np.arange(self.next_id, self.next_id + n, dtype=np.int64)
+        self.next_id += n
+        return ids
+
+    def mass_ledger(self) -> dict[str, float]:
+        """kg: water, mist and removed mass, which sum to the emitted mass (to rounding)."""
+        return {
+            "water": float(self.water.live("mass").sum()),
+            "mist": float(self.mist.live("mass").sum()),
+            "removed": float(self.removed_mass.sum()),
+            "emitted": self.emitted_mass,
+        }
+
+
+def empty_state(water_capacity: int, mist_capacity: int, emitter_count: int) -> State:
+    return State(
+        water=Particles.empty(water_capacity),
+        mist=Particles.empty(mist_capacity),
+        emitter_carry=np.zeros(emitter_count),
+    )

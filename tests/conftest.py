@@ -1,0 +1,56 @@
+"""Shared helpers: small scenes built in code, and running them."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import sim
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES = ROOT / "scenes"
+
+BASE_SCENE = {
+    "name": "test",
+    "duration": 1.0,
+    "dt": 0.004,
+    "max_particles": 1000,
+    "seed": 1,
+    "bounds": {"min": [-50.0, -50.0, -50.0], "max": [50.0, 50.0, 50.0]},
+}
+
+
+def scene(**fields) -> sim.SceneSpec:
+    """A validated scene: BASE_SCENE updated with ``fields`` (tables replace tables)."""
+    data = copy.deepcopy(BASE_SCENE)
+    data.update(copy.deepcopy(fields))
+    return sim.SceneSpec.from_dict(data)
+
+
+def quiet(**fields) -> sim.SceneSpec:
+    """A scene with no collisions and no mist unless ``fields`` says otherwise."""
+    fields.setdefault("collision", {"enabled": False})
+    fields.setdefault("mist", {"enabled": False})
+    return scene(**fields)
+
+
+def run(spec: sim.SceneSpec, steps: int, state: sim.State | None = None, model: sim.Model | None = None, seed: int = 0):
+    """Step ``spec`` and return (model, final state, list of StepEvents)."""
+    rng = np.random.default_rng(seed)
+    if model is None:
+        model, fresh = sim.build(spec, rng=rng)
+        state = fresh if state is None else state
+    events = []
+    for _ in range(steps):
+        result = sim.step(model, state, spec.dt, rng=rng)
+        state = result.state
+        events.append(result.events)
+    return model, state, events
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(12345)

@@ -1,0 +1,76 @@
+"""Every bundled scene validates, runs headless and shows the events it is designed to show."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import SCENES
+
+import sim
+from pipeline import scenes
+
+BUNDLED = sorted(p.stem for p in SCENES.glob("*.toml"))
+
+
+def simulate(name: str) -> dict:
+    spec = scenes.load(SCENES / f"{name}.toml").scene
+    rng = np.random.default_rng(spec.seed)
+    model, state = sim.build(spec, rng=rng)
+    totals: dict[str, float] = {}
+    impacts_by_solid = np.zeros(model.solids.count, dtype=int)
+    for _ in range(spec.step_count):
+        result = sim.step(model, state, spec.dt, rng=rng)
+        state = result.state
+        for key, value in sim.step_statistics(state, result.events).items():
+            totals[key] = totals.get(key, 0) + value
+        impacts_by_solid += np.bincount(result.events.impacts.solid, minlength=model.solids.count)
+    return {"totals": totals, "state": state, "model": model, "impacts_by_solid": impacts_by_solid}
+
+
+@pytest.fixture(scope="module", params=BUNDLED)
+def outcome(request):
+    return request.param, simulate(request.param)
+
+
+def test_the_three_paper_scenes_and_two_more_ship():
+    assert {"fountain", "obstacle", "horseshoe"} <= set(BUNDLED)
+    assert len(BUNDLED) >= 5
+
+
+def test_bundled_scene_runs_and_conserves_mass(outcome):
+    name, result = outcome
+    ledger = result["state"].mass_ledger()
+    assert ledger["emitted"] > 0
+    assert ledger["water"] + ledger["mist"] + ledger["removed"] == pytest.approx(ledger["emitted"], rel=1e-12)
+    totals = result["totals"]
+    assert totals["impacts"] > 0, name
+    assert sum(totals[f"overflow_{c.name.lower()}"] for c in sim.Overflow) == 0, f"{name} hit its capacity"
+
+
+EXPECTED = {
+    "fountain": lambda t, r: t["coalescences"] > 1000 and t["merged"] > 1000 and t["impacts_absorbed"] > 0,
+    "obstacle": lambda t, r: t["splits"] > 500 and t["mist_split"] > 0 and t["mist_impact"] > 0,
+    "horseshoe": lambda t, r: all(t[f"mist_{c.name.lower()}"] > 0 for c in sim.MistCause) and t["splits"] > 0,
+    "cascade": lambda t, r: all(r["impacts_by_solid"][:3] > 100) and t["splits"] > 0,
+    "veil": lambda t, r: t["mist_speed"] > 0 and t["removed_bounds"] > 0,
+}
+
+
+def test_bundled_scene_shows_what_it_is_designed_to_show(outcome):
+    name, result = outcome
+    check = EXPECTED.get(name)
+    assert check is not None, f"add an expectation for scene {name}"
+    assert check(result["totals"], result), {k: v for k, v in result["totals"].items() if isinstance(v, int)}
+
+
+def test_veil_wind_blows_sparse_drops_further_than_the_dense_sheet():
+    spec = scenes.load(SCENES / "veil.toml").scene
+    rng = np.random.default_rng(spec.seed)
+    model, state = sim.build(spec, rng=rng)
+    for _ in range(300):
+        state = sim.step(model, state, spec.dt, rng=rng).state
+    water = state.water
+    fallen = water.live("position")[:, 2] < 6.0
+    drift = water.live("position")[fallen, 1]
+    # The wind is +y: the front of the drift distribution is far ahead of the sheet's middle.
+    assert np.percentile(drift, 98) > 3 * max(np.median(drift), 0.05)

@@ -1,0 +1,227 @@
+"""State bookkeeping: determinism, the mass ledger, emission, removal, capacity, searches."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import SCENES, quiet, run, scene
+
+import sim
+from pipeline import scenes
+from sim import geometry, neighbors
+
+JET = {"kind": "nozzle", "position": [0, 0, 1], "direction": [0.3, 0, 1], "speed": 5.0, "rate": 2000, "spread_deg": 8}
+POOL = {"kind": "plane", "material": "pool"}
+ROCK = {"kind": "sphere", "center": [0.6, 0, 1.0], "radius": 0.25, "material": "rock"}
+BUSY = {
+    "duration": 2.0,
+    "max_particles": 8000,
+    "emitters": [JET, {**JET, "position": [0.8, 0, 1], "direction": [-0.3, 0, 1]}],
+    "materials": {"pool": {"absorb": True}, "rock": {"split_speed": 2.0, "roughness": 0.3}},
+    "solids": [POOL, ROCK],
+    "collision": {"bounce_speed": 1.5},
+    "mist": {"impact_speed": 1.0, "speed_threshold": 4.0, "lifetime": 0.5},
+    "winds": [{"kind": "gust", "speed": 2.0}],
+    "bounds": {"min": [-3, -3, -1], "max": [3, 3, 4]},
+}
+
+
+def test_same_seed_gives_bit_identical_state_and_counts():
+    spec = scene(**BUSY)
+    _, first, first_events = run(spec, 200, seed=5)
+    _, second, second_events = run(spec, 200, seed=5)
+    for name in sim.Particles.FIELDS:
+        assert np.array_equal(first.water.live(name), second.water.live(name)), name
+        assert np.array_equal(first.mist.live(name), second.mist.live(name)), name
+    for a, b in zip(first_events, second_events):
+        assert len(a.impacts) == len(b.impacts) and len(a.pairs) == len(b.pairs) and len(a.mist) == len(b.mist)
+        assert np.array_equal(a.impacts.position, b.impacts.position)
+    _, other, _ = run(spec, 200, seed=6)
+    assert not np.array_equal(other.water.live("position"), first.water.live("position"))
+
+
+def test_mass_is_conserved_exactly_through_every_mechanism():
+    # water + mist + removed = emitted, to float rounding, with coalescence, splits, mist,
+    # absorption and bounds removal all happening.
+    spec = scene(**BUSY)
+    _, state, events = run(spec, 400, seed=2)
+    kinds = {
+        "coalesce": sum(int(np.sum(e.pairs.outcome == sim.PairOutcome.COALESCE)) for e in events),
+        "split": sum(len(e.splits) for e in events),
+        "mist": sum(len(e.mist) for e in events),
+        "absorbed": sum(int(e.removed_count[sim.Removal.ABSORBED]) for e in events),
+        "expired": sum(int(e.removed_count[sim.Removal.EXPIRED]) for e in events),
+    }
+    assert all(count > 0 for count in kinds.values()), kinds
+    ledger = state.mass_ledger()
+    assert ledger["water"] + ledger["mist"] + ledger["removed"] == pytest.approx(ledger["emitted"], rel=1e-12)
+    removed_in_events = sum(e.removed_mass.sum() for e in events)
+    assert removed_in_events == pytest.approx(ledger["removed"], rel=1e-12)
+
+
+def test_every_mist_cause_is_counted():
+    spec = scene(**{**BUSY, "mist": {**BUSY["mist"], "deceleration_threshold": 5.0}})
+    _, _, events = run(spec, 400, seed=2)
+    causes = np.bincount(np.concatenate([e.mist.cause for e in events]), minlength=4)
+    assert np.all(causes > 0), dict(zip([c.name for c in sim.MistCause], causes))
+
+
+def test_emission_is_per_unit_time_whatever_the_step():
+    for dt in (0.004, 0.003, 0.0071):
+        spec = quiet(dt=dt, duration=1.0, max_particles=5000, emitters=[{**JET, "rate": 1000, "stop": 0.5}])
+        _, _, events = run(spec, round(1.0 / dt))
+        assert sum(e.emitted_count for e in events) == pytest.approx(500, abs=1)
+
+
+def test_emitters_respect_their_time_window():
+    spec = quiet(max_particles=5000, emitters=[{**JET, "rate": 1000, "start": 0.2, "stop": 0.4}])
+    _, _, events = run(spec, 150)
+    emitted = np.array([e.emitted_count for e in events])
+    times = np.array([e.time for e in events])
+    assert emitted[times <= 0.2].sum() == 0 and emitted[times > 0.404].sum() == 0
+    assert emitted.sum() == pytest.approx(200, abs=1)
+
+
+def test_lip_and_area_emitters_launch_where_and_how_they_should():
+    lip = {"kind": "lip", "points": [[0, 0, 5], [1, 0, 5]], "speed": 2.0, "jitter": 0.0, "thickness": 0.0, "rate": 2500}
+    area = {"kind": "area", "center": [5, 5, 3], "size": [2, 1], "velocity": [0, 0, -3], "jitter": 0.0, "rate": 2500}
+    spec = quiet(max_particles=100, emitters=[lip, area], physics={"gravity": [0, 0, 0], "drag": False})
+    _, state, _ = run(spec, 1)
+    water = state.water
+    from_lip = water.live("position")[:, 2] > 4
+    assert np.allclose(water.live("velocity")[from_lip], [0, -2, 0])  # right of walking +x is -y
+    assert np.all((water.live("position")[from_lip, 0] >= 0) & (water.live("position")[from_lip, 0] <= 1))
+    rain = water.live("position")[~from_lip]
+    assert np.all(np.abs(rain[:, 0] - 5) <= 1) and np.all(np.abs(rain[:, 1] - 5) <= 0.5)
+
+
+def test_nozzle_cone_and_drop_sizes():
+    spec = quiet(
+        max_particles=20000,
+        emitters=[
+            {**JET, "direction": [0, 0, 1], "spread_deg": 10, "rate": 2e6, "drops": {"radius": 1e-3, "spread": 0.3}}
+        ],
+    )
+    _, state, _ = run(spec, 1)
+    velocity = state.water.live("velocity")
+    angle = np.degrees(np.arccos(velocity[:, 2] / np.linalg.norm(velocity, axis=1)))
+    assert angle.max() <= 10.5 and np.median(angle) > 5  # uniform on the cap: median ~7 deg
+    radius = state.water.live("radius")
+    assert np.median(radius) == pytest.approx(1e-3, rel=0.05)
+    assert radius.min() >= 0.25e-3 and radius.max() <= 4e-3
+
+
+def test_removal_by_bounds_and_absorption_is_counted():
+    spec = quiet(
+        max_particles=100,
+        materials={"pool": {"absorb": True}},
+        solids=[POOL],
+        bounds={"min": [-1, -1, -1], "max": [1, 1, 2]},
+        physics={"drag": False},
+    )
+    model, state = sim.build(spec, rng=np.random.default_rng(0))
+    state = sim.spawn_water(model, state, [[0, 0, 0.01], [0, 0, 1.0]], [[0, 0, -5.0], [20.0, 0, 0]], 1e-3)
+    _, state, events = run(spec, 20, state, model)
+    assert state.water.count == 0
+    assert sum(int(e.removed_count[sim.Removal.ABSORBED]) for e in events) == 1
+    assert sum(int(e.removed_count[sim.Removal.BOUNDS]) for e in events) == 1
+    assert sum(int(np.sum(e.impacts.outcome == sim.ImpactOutcome.ABSORB)) for e in events) == 1
+
+
+def test_full_capacity_is_an_overflow_event_not_a_crash():
+    spec = quiet(max_particles=50, duration=1.0, emitters=[{**JET, "rate": 2000}])
+    _, state, events = run(spec, 50)
+    assert state.water.count == 50
+    assert sum(int(e.overflow[sim.Overflow.EMISSION]) for e in events) > 0
+
+
+def test_sliding_water_is_not_an_impact():
+    spec = quiet(solids=[{"kind": "plane", "normal": [0, -0.2, 1]}], physics={"drag": False})
+    model, state = sim.build(spec, rng=np.random.default_rng(0))
+    state = sim.spawn_water(model, state, [[0, 0, 0.0011]], [[0, 0, 0]], 1e-3)
+    _, state, events = run(spec, 100, state, model)
+    assert sum(len(e.impacts) for e in events) == 0
+    assert state.water.position[0, 1] < -0.1  # it slid downhill (z = 0.2 y falls towards -y)
+
+
+def test_displacement_is_the_drawn_vector():
+    spec = quiet(physics={"drag": False}, emitters=[JET], max_particles=2000)
+    _, before, _ = run(spec, 10)
+    rng = np.random.default_rng(99)
+    model, _ = sim.build(spec, rng=np.random.default_rng(0))
+    after = sim.step(model, before, spec.dt, rng=rng).state
+    old = dict(zip(before.water.live("id"), before.water.live("position")))
+    for pid, position, displacement in zip(
+        after.water.live("id"), after.water.live("position"), after.water.live("displacement")
+    ):
+        if pid in old:
+            assert np.allclose(position - displacement, old[pid])
+
+
+def test_step_rejects_a_bad_time_step():
+    spec = quiet()
+    model, state = sim.build(spec, rng=np.random.default_rng(0))
+    with pytest.raises(ValueError, match="dt must be > 0"):
+        sim.step(model, state, -0.01, rng=np.random.default_rng(0))
+
+
+def test_step_does_not_modify_its_input():
+    spec = scene(**BUSY)
+    _, state, _ = run(spec, 100)
+    snapshot = state.copy()
+    model, _ = sim.build(spec, rng=np.random.default_rng(0))
+    sim.step(model, state, spec.dt, rng=np.random.default_rng(1))
+    for name in sim.Particles.FIELDS:
+        assert np.array_equal(state.water.live(name), snapshot.water.live(name))
+    assert state.time == snapshot.time and state.water.count == snapshot.water.count
+
+
+# --- searches and geometry ---------------------------------------------------------------------
+
+
+def brute_pairs(points, radius):
+    d = np.linalg.norm(points[:, None] - points[None], axis=2)
+    i, j = np.nonzero(np.triu(d < radius, k=1))
+    return {(a, b) for a, b in zip(i, j)}
+
+
+@pytest.mark.parametrize("parallel_points", [10**9, 100])
+def test_candidate_pairs_match_brute_force(monkeypatch, rng, parallel_points):
+    monkeypatch.setattr(neighbors, "PARALLEL_POINTS", parallel_points)  # 100 forces the two-slab path
+    points = rng.uniform(0, 1, (1500, 3))
+    found = neighbors.candidate_pairs(points, 0.05)
+    assert len(found) == len({tuple(sorted(p)) for p in found})  # no duplicates
+    assert {tuple(sorted(p)) for p in found} == brute_pairs(points, 0.05)
+
+
+def test_wind_cell_counts_and_cell_means(rng):
+    points = np.array([[0.001, 0.01, 0.01], [0.002, 0.02, 0.03], [0.003, 0.04, 0.04], [0.5, 0.0, 0.0]])
+    counts = neighbors.count_in_wind_cells(points, np.array([1.0, 0, 0]), width=0.05, depth=0.02)
+    assert list(counts) == [2, 2, 2, 0]
+    query = np.array([[0.01, 0.01, 0.01], [3.0, 3.0, 3.0]])
+    values = np.array([[1.0, 0, 0], [3.0, 0, 0], [5.0, 0, 0], [100.0, 0, 0]])
+    mean = neighbors.cell_mean(query, points, values, 0.1)
+    assert np.allclose(mean, [[3.0, 0, 0], [0, 0, 0]])
+
+
+def test_morton_order_is_a_permutation_that_groups_neighbours(rng):
+    points = rng.uniform(0, 1, (4096, 3))
+    order = neighbors.morton_order(points)
+    assert sorted(order) == list(range(4096))
+    steps = np.linalg.norm(np.diff(points[order], axis=0), axis=1)
+    assert np.median(steps) < 0.5 * np.median(np.linalg.norm(np.diff(points, axis=0), axis=1))
+
+
+def test_concave_polygon_triangulation_preserves_area():
+    vertices = np.array([[0, 0, 0], [4, 0, 0], [4, 3, 0], [2, 1, 0], [0, 3, 0]], dtype=float)  # a notch
+    triangles = geometry.triangulate_polygon(vertices)
+    corners = vertices[triangles]
+    area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1).sum()
+    assert len(triangles) == 3
+    assert area == pytest.approx(12 - 0.5 * 4 * 2)  # 4x3 box minus the notch triangle
+
+
+def test_horseshoe_river_bed_band_triangulates():
+    run_spec = scenes.load(SCENES / "horseshoe.toml")
+    bed = next(s for s in run_spec.scene.solids if s.name == "river_bed")
+    assert len(geometry.triangulate_polygon(np.array(bed.vertices))) == len(bed.vertices) - 2
