@@ -11,12 +11,18 @@ from __future__ import annotations
 
 import argparse
 import resource
+import tempfile
 import time
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 
 import sim
+from pipeline.scenes import AudioSpec, RecordingSpec, RunSpec
+from pipeline.sinks.base import RunContext, StepFrame
+from pipeline.sinks.mcap import McapSink
+from pipeline.sinks.rerun import RerunSink
 
 SPACING = 0.01  # m between neighbouring drops in the face of the sheet
 
@@ -91,11 +97,69 @@ def bench(particles: int, steps: int) -> dict:
     }
 
 
+def bench_recording(particles: int, steps: int, rounds: int = 5) -> dict:
+    """Wall time of ``steps`` steps without sinks, then with the .rrd + MCAP sinks (including
+    their background work and closing), from the same state; and bytes per particle-step."""
+    rng = np.random.default_rng(1)
+    spec = sheet_scene(particles)
+    model, start = sim.build(spec, rng=rng)
+    start = prefill(model, start, particles, rng)
+    run = RunSpec(spec, RecordingSpec(), AudioSpec(), "bench", "")
+
+    def simulate(sinks) -> tuple[float, int]:
+        step_rng, state, live = np.random.default_rng(2), start, 0
+        begin = time.perf_counter()
+        for index in range(steps):
+            result = sim.step(model, state, spec.dt, rng=step_rng)
+            state = result.state
+            live += state.water.count + state.mist.count
+            frame = StepFrame(index, state.time, state, result.events, sim.step_statistics(state, result.events), True)
+            for sink in sinks:
+                sink.write(frame)
+        for sink in sinks:
+            sink.close("completed")
+        return time.perf_counter() - begin, live
+
+    # Alternate bare and recorded runs and take medians: this shared VM's speed drifts by
+    # +-30% over seconds, which swamps a single before/after comparison.
+    bare_times, recorded_times, ratios = [], [], []
+    for _ in range(rounds):
+        bare, _ = simulate([])
+        with tempfile.TemporaryDirectory() as folder:
+            context = RunContext(run, model, 1, Path(folder), "bench", "bench", {"scene": spec.name})
+            sinks = [RerunSink(), McapSink()]
+            for sink in sinks:
+                sink.open(context)
+            recorded, live = simulate(sinks)
+            sizes = {name: path.stat().st_size for name, path in context.files.items()}
+        bare_times.append(bare)
+        recorded_times.append(recorded)
+        ratios.append(recorded / bare)
+    return {
+        "particles": particles,
+        "step_ms": 1e3 * float(np.median(bare_times)) / steps,
+        "recorded_ms": 1e3 * float(np.median(recorded_times)) / steps,
+        "overhead": float(np.median(ratios)) - 1.0,
+        "bytes": {name: size / live for name, size in sizes.items()},
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000, 1_000_000])
     parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--record", action="store_true", help="also time the .rrd and MCAP sinks")
     args = parser.parse_args()
+    if args.record:
+        print(f"{'particles':>10} {'bare ms':>8} {'recorded ms':>12} {'overhead':>9}  bytes per particle-step")
+        for size in args.sizes:
+            r = bench_recording(size, args.steps)
+            files = ", ".join(f"{name} {value:.1f}" for name, value in r["bytes"].items())
+            print(
+                f"{r['particles']:>10} {r['step_ms']:>8.1f} {r['recorded_ms']:>12.1f}"
+                f" {100 * r['overhead']:>8.0f}%  {files}"
+            )
+        return
     print(f"{'particles':>10} {'M p-steps/s':>12} {'median ms':>10} {'best ms':>8} {'peak B/particle':>16}")
     for size in args.sizes:
         r = bench(size, args.steps)

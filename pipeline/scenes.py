@@ -12,7 +12,7 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from sim.spec import SceneSpec, SpecError, param, parse
 
@@ -28,26 +28,25 @@ class SceneError(ValueError):
 
 @dataclass(frozen=True)
 class RecordingSpec:
-    """What the sinks log: every ``every``-th step; mist puffs drawn ``mist_display_radius`` m
-    wide (the physical puffs are tens of microns)."""
+    """What the sinks log: particles every ``every``-th step (statistics, events and sound
+    every step); mist puffs drawn ``mist_display_radius`` m wide (the physical puffs are tens
+    of microns); MCAP chunks compressed with ``mcap_compression``."""
 
     every: int = param(1, ge=1)
+    mcap_compression: Literal["lz4", "zstd", "none"] = "lz4"
     mist_display_radius: float = param(0.01, gt=0, doc="m")
     arrow_radius: float = param(0.0015, gt=0, doc="m")
-    event_marker_lifetime: float = param(0.1, ge=0, doc="s an impact marker stays visible")
 
 
 @dataclass(frozen=True)
 class AudioSpec:
-    """Impact sound: a noise burst per impact of ``burst_duration`` s, loudness ~ impact
-    energy^``loudness_exponent``, band centred on the Minnaert pitch of the drop."""
+    """Impact sound: a noise burst per impact of ``burst_duration`` s, amplitude ~ impact
+    energy^``loudness_exponent`` x ``gain``, band-passed around the drop's Minnaert pitch."""
 
-    enabled: bool = True
     sample_rate: int = param(48_000, ge=8_000, le=192_000)
     burst_duration: float = param(0.012, gt=0, le=0.5, doc="s")
     loudness_exponent: float = param(0.5, gt=0, le=2)
     gain: float = param(1.0, gt=0)
-    max_bursts_per_step: int = param(400, ge=1)
 
 
 @dataclass(frozen=True)
@@ -147,7 +146,7 @@ def load_text(text: str, source: str = "<scene>", overrides: tuple[str, ...] = (
     except SceneError as error:
         # Blame the --set that introduced the bad field, if one did.
         for path, item in set_paths.items():
-            if error.path == path or error.path.startswith(path + "."):
+            if error.path == path or error.path.startswith(path + ".") or path.startswith(error.path + "."):
                 raise SceneError(f"--set {item}", error.path, error.message) from None
         raise
     steps = scene.duration / scene.dt

@@ -6,6 +6,8 @@ result = step(model, state, spec.dt, rng=rng)   # -> StepResult(state, events)
 """
 
 from sim.events import (
+    COUNT_NAMES,
+    LEVEL_NAMES,
     STAT_NAMES,
     ImpactEvents,
     ImpactOutcome,
@@ -25,6 +27,8 @@ from sim.state import Particles, ParticleState, Removal, State
 from sim.step import StepResult, step
 
 __all__ = [
+    "COUNT_NAMES",
+    "LEVEL_NAMES",
     "STAT_NAMES",
     "ImpactEvents",
     "ImpactOutcome",

@@ -194,6 +194,21 @@ STAT_NAMES = (
 )
 
 
+#: Statistics that describe the state at the end of a step (the rest count events in it).
+LEVEL_NAMES = (
+    "water_count",
+    "mist_count",
+    "water_mass",
+    "mist_mass",
+    "removed_mass",
+    "emitted_mass",
+    "kinetic_energy",
+    "struck_count",
+)
+#: Statistics that count what happened during a step; they add up over a run.
+COUNT_NAMES = tuple(name for name in STAT_NAMES if name not in LEVEL_NAMES)
+
+
 def kinetic_energy(state: State) -> float:
     """J, of water and mist together."""
     total = 0.0

@@ -1,0 +1,211 @@
+"""Many runs at once: a local process pool, or a Dask distributed cluster.
+
+A :class:`Member` names one run (scene file, overrides, seed, folder, sinks); ``run_member``
+executes it anywhere (it only needs the package and a shared file system) and returns one
+summary row. A member that fails or has a bad scene is reported in its row; it never stops the
+others.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import multiprocessing
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+import sim
+from pipeline import runner, scenes
+
+#: Columns of a summary table, in order (swept parameters are inserted after "seed").
+SUMMARY_COLUMNS = (
+    "label",
+    "scene",
+    "seed",
+    "steps",
+    "particles",
+    "impacts",
+    "splits",
+    "bounces",
+    "coalescences",
+    "mist",
+    "removed",
+    "final_water",
+    "wall_time",
+    "status",
+    "error",
+    "out_dir",
+)
+
+
+@dataclass(frozen=True)
+class Member:
+    """One run of a batch or sweep; ``params`` are the swept values that define it."""
+
+    label: str
+    scene: str
+    out_dir: str
+    overrides: tuple[str, ...] = ()
+    seed: int | None = None
+    sinks: tuple[str, ...] = tuple(runner.SINKS)
+    params: dict[str, object] = field(default_factory=dict)
+
+
+def summary_row(member: Member, manifest: dict, stats: dict | None) -> dict:
+    """One row of a summary table from a run's manifest and stats."""
+    row = {"label": member.label, "scene": manifest.get("scene", Path(member.scene).stem), "seed": manifest.get("seed")}
+    row |= dict(member.params)
+    totals = (stats or {}).get("totals", {})
+    row |= {
+        "steps": manifest.get("steps_done", 0),
+        "particles": int((stats or {}).get("peak", {}).get("water_count", 0)),
+        "impacts": totals.get("impacts", 0),
+        "splits": totals.get("splits", 0),
+        "bounces": totals.get("bounces", 0),
+        "coalescences": totals.get("coalescences", 0),
+        "mist": sum(totals.get(f"mist_{c.name.lower()}", 0) for c in sim.MistCause),
+        "removed": sum(totals.get(f"removed_{c.name.lower()}", 0) for c in sim.Removal),
+        "final_water": int((stats or {}).get("final", {}).get("water_count", 0)),
+        "wall_time": round(float(manifest.get("wall_time", 0.0)), 3),
+        "status": manifest.get("status", "failed"),
+        "error": manifest.get("error") or "",
+        "out_dir": member.out_dir,
+    }
+    return row
+
+
+def run_member(member: Member) -> dict:
+    """Run one member and return its summary row (never raises for a bad scene or a failed run)."""
+    try:
+        spec = scenes.load(member.scene, member.overrides)
+    except scenes.SceneError as error:
+        return summary_row(member, {"status": "invalid", "error": str(error)}, None)
+    try:
+        result = runner.run(spec, Path(member.out_dir), seed=member.seed, sinks=member.sinks)
+    except Exception as error:  # reported in the row, the batch goes on
+        return summary_row(member, {"status": "failed", "error": f"{type(error).__name__}: {error}"}, None)
+    return summary_row(member, result.manifest, result.stats)
+
+
+def completed_row(member: Member) -> dict | None:
+    """The summary row of a member already completed in its folder with the same inputs
+    (scene text, overrides, seed), else None: what a resumed sweep skips."""
+    folder = Path(member.out_dir)
+    try:
+        manifest = json.loads((folder / "manifest.json").read_text())
+        stats = json.loads((folder / "stats.json").read_text())
+        spec = scenes.load(member.scene, member.overrides)
+    except (OSError, ValueError):
+        return None
+    seed = spec.scene.seed if member.seed is None else member.seed
+    same = (
+        manifest.get("status") == "completed"
+        and manifest.get("scene_sha256") == spec.source_hash
+        and manifest.get("overrides") == list(member.overrides)
+        and manifest.get("seed") == seed
+        and set(manifest.get("sinks", [])) >= set(member.sinks)
+    )
+    return summary_row(member, manifest, stats) | {"resumed": True} if same else None
+
+
+def execute(
+    members: Sequence[Member],
+    *,
+    jobs: int = 1,
+    scheduler: str | None = None,
+    on_done: Callable[[dict], None] | None = None,
+) -> list[dict]:
+    """Run ``members`` and return their rows in member order.
+
+    ``scheduler``: None for a local process pool of ``jobs`` workers (1: in this process),
+    ``"local"`` for a Dask LocalCluster of ``jobs`` workers, or a Dask scheduler address
+    (``tcp://host:port``).
+    """
+    rows: list[dict | None] = [None] * len(members)
+
+    def finish(index: int, row: dict) -> None:
+        rows[index] = row
+        if on_done is not None:
+            on_done(row)
+
+    if scheduler is not None:
+        _execute_dask(members, jobs, scheduler, finish)
+    elif jobs <= 1 or len(members) <= 1:
+        for index, member in enumerate(members):
+            finish(index, run_member(member))
+    else:
+        context = multiprocessing.get_context("spawn")  # no inherited threads or recording streams
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
+            futures = {pool.submit(run_member, member): index for index, member in enumerate(members)}
+            for future in as_completed(futures):
+                finish(futures[future], _row_or_error(future, members[futures[future]]))
+    return [row for row in rows if row is not None]
+
+
+def _row_or_error(future, member: Member) -> dict:
+    try:
+        return future.result()
+    except Exception as error:  # a worker died: report it in the row
+        return summary_row(member, {"status": "failed", "error": f"{type(error).__name__}: {error}"}, None)
+
+
+class SchedulerError(RuntimeError):
+    """The Dask scheduler cannot be reached or Dask is not installed."""
+
+
+def _execute_dask(members: Sequence[Member], jobs: int, scheduler: str, finish) -> None:
+    try:
+        from distributed import Client, LocalCluster
+        from distributed import as_completed as dask_completed
+    except ImportError:
+        raise SchedulerError("--scheduler needs Dask: pip install 'falls[dask]'") from None
+    cluster = None
+    try:
+        if scheduler == "local":
+            cluster = LocalCluster(
+                n_workers=max(1, jobs), threads_per_worker=1, processes=True, dashboard_address=None, host="127.0.0.1"
+            )
+            client = Client(cluster)
+        else:
+            try:
+                client = Client(scheduler, timeout="5s")
+            except (OSError, TimeoutError) as error:
+                raise SchedulerError(f"cannot reach the Dask scheduler at {scheduler}: {error}") from None
+        with client:
+            futures = client.map(run_member, list(members), pure=False)
+            index = {future.key: k for k, future in enumerate(futures)}
+            for future in dask_completed(futures):
+                finish(index[future.key], _row_or_error(future, members[index[future.key]]))
+    finally:
+        if cluster is not None:
+            cluster.close()
+
+
+def write_summary(rows: list[dict], folder: Path, name: str = "summary") -> tuple[Path, Path]:
+    """``<name>.csv`` and ``<name>.json`` of the rows in ``folder``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    columns = list(dict.fromkeys(key for row in rows for key in _ordered(row)))
+    csv_path, json_path = folder / f"{name}.csv", folder / f"{name}.json"
+    with csv_path.open("w", newline="") as stream:
+        writer = csv.DictWriter(stream, fieldnames=columns, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    json_path.write_text(json.dumps(rows, indent=2, default=_plain))
+    return csv_path, json_path
+
+
+def _ordered(row: dict) -> list[str]:
+    base = [c for c in SUMMARY_COLUMNS if c in row]
+    extra = [c for c in row if c not in SUMMARY_COLUMNS]
+    where = base.index("seed") + 1 if "seed" in base else 0
+    return base[:where] + extra + base[where:]
+
+
+def _plain(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    return str(value)

@@ -1,0 +1,587 @@
+"""``falls``: run scenes, batches and sweeps, check event statistics, view recordings.
+
+Exit codes: 0 success, 1 a run failed or a regression check found a change, 2 bad input
+(scene file, --set path or value, missing file), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import os
+import signal
+import subprocess
+import sys
+import urllib.parse
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+import sim
+from pipeline import batch, regress, runner, scenes, sweep
+
+app = typer.Typer(
+    name="falls",
+    help="Headless simulator of waterfalls and fountains (Howes & Forrest), recorded to Rerun, MCAP and WAV.",
+    no_args_is_help=True,
+    add_completion=False,
+    rich_markup_mode="markdown",
+    pretty_exceptions_enable=False,
+)
+
+
+@app.callback()
+def falls() -> None:
+    """Headless simulator of waterfalls, fountains and falling water (Howes & Forrest).
+
+    Every run writes a Rerun recording, an MCAP file, a WAV of the impact sound and its event
+    statistics. Exit codes: 0 ok, 1 run failed or regression found, 2 bad input, 130 interrupted.
+    """
+
+
+class SinkName(enum.StrEnum):
+    rerun = "rerun"
+    mcap = "mcap"
+    audio = "audio"
+
+
+def fail(message: str, code: int = 2) -> typer.Exit:
+    """Print one line to stderr and return the Exit to raise."""
+    typer.echo(f"falls: {message}", err=True)
+    return typer.Exit(code)
+
+
+def console() -> Console:
+    """Tables go to stdout: the terminal's width, or wide enough not to truncate in logs."""
+    return Console() if sys.stdout.isatty() else Console(width=220)
+
+
+def interactive() -> bool:
+    """Progress bars only for a person at a terminal, never in CI."""
+    return sys.stderr.isatty() and not os.environ.get("CI")
+
+
+def load_scene(path: Path, overrides: list[str] | None) -> scenes.RunSpec:
+    try:
+        return scenes.load(path, tuple(overrides or ()))
+    except scenes.SceneError as error:
+        raise fail(str(error)) from None
+
+
+SetOption = Annotated[
+    list[str] | None,
+    typer.Option("--set", "-s", help="Override a scene field, PATH=VALUE (repeatable), e.g. `winds.0.speed=12`."),
+]
+SeedOption = Annotated[int | None, typer.Option(help="Random seed (default: the scene's `seed`).", min=0)]
+
+
+@app.command("run")
+def run_command(
+    scene: Annotated[Path, typer.Argument(help="Scene file (.toml).")],
+    set_: SetOption = None,
+    seed: SeedOption = None,
+    out: Annotated[Path | None, typer.Option(help="Run folder (default: outputs/<scene>/<time>-seed<seed>).")] = None,
+    sink: Annotated[
+        list[SinkName] | None,
+        typer.Option(help="Recorder to write (repeatable; default all). stats.json is always written."),
+    ] = None,
+    every: Annotated[
+        int | None, typer.Option(min=1, help="Record particles every k-th step (overrides `recording.every`).")
+    ] = None,
+) -> None:
+    """Simulate one scene and record it: `recording.rrd`, `recording.mcap`, `impacts.wav`, `stats.json`.
+
+    Examples:
+
+        falls run scenes/fountain.toml
+
+        falls run scenes/horseshoe.toml --set winds.0.speed=6 --seed 3 --out outputs/windy
+
+        falls run scenes/veil.toml --sink rerun --every 5
+    """
+    overrides = list(set_ or [])
+    if every is not None:
+        overrides.append(f"recording.every={every}")
+    run_spec = load_scene(scene, overrides)
+    seed = run_spec.scene.seed if seed is None else seed
+    out_dir = out if out is not None else runner.default_run_dir(run_spec, seed)
+    chosen = [s.value for s in sink] if sink else list(runner.SINKS)
+    result = runner.run(run_spec, out_dir, seed=seed, sinks=chosen, progress=interactive())
+    totals = result.stats["totals"]
+    typer.echo(
+        f"{result.status}: {run_spec.scene.name} seed {seed}, {result.manifest['steps_done']} steps in "
+        f"{result.manifest['wall_time']:.1f} s; impacts {totals['impacts']}, splits {totals['splits']}, "
+        f"coalescences {totals['coalescences']}, mist {sum(totals[f'mist_{c.name.lower()}'] for c in sim.MistCause)}"
+    )
+    typer.echo(f"  -> {result.out_dir}")
+    if result.status == "interrupted":
+        raise fail("interrupted; partial files kept as *.partial", 130)
+    if result.status == "failed":
+        raise fail(f"run failed: {result.error}", 1)
+
+
+# --- batch and sweep ---------------------------------------------------------------------------
+
+JobsOption = Annotated[int, typer.Option("--jobs", "-j", min=1, help="Parallel worker processes.")]
+STATUS_STYLE = {"completed": "green", "interrupted": "yellow", "failed": "red", "invalid": "red"}
+
+
+def stamped(prefix: str) -> Path:
+    return Path("outputs") / f"{prefix}-{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}"
+
+
+def show_table(rows: list[dict], title: str, columns: list[str]) -> None:
+    table = Table(title=title)
+    for column in columns:
+        justify = "left" if column in ("label", "scene", "status", "error") else "right"
+        table.add_column(column, justify=justify, min_width=len(column))
+    for row in rows:
+        cells = []
+        for column in columns:
+            value = row.get(column, "")
+            text = f"{value:.2f}" if isinstance(value, float) else str(value)
+            if column == "status":
+                text = f"[{STATUS_STYLE.get(value, 'white')}]{text}[/]"
+            cells.append(text)
+        table.add_row(*cells)
+    console().print(table)
+
+
+def run_members(members: list[batch.Member], jobs: int, scheduler: str | None, label: str) -> list[dict]:
+    bar = None
+    if interactive():
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        bar = Progress(
+            TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=Console(stderr=True)
+        )
+        bar.start()
+        task = bar.add_task(label, total=len(members))
+    try:
+        return batch.execute(
+            members, jobs=jobs, scheduler=scheduler, on_done=(lambda _: bar.advance(task)) if bar else None
+        )
+    except batch.SchedulerError as error:
+        raise fail(str(error)) from None
+    finally:
+        if bar is not None:
+            bar.stop()
+
+
+def chosen_sinks(sink: list[SinkName] | None, stats_only: bool) -> tuple[str, ...]:
+    if stats_only:
+        return ()
+    return tuple(s.value for s in sink) if sink else tuple(runner.SINKS)
+
+
+SinkOption = Annotated[list[SinkName] | None, typer.Option(help="Recorder to write (repeatable; default all).")]
+StatsOnlyOption = Annotated[bool, typer.Option("--stats-only", help="Write only stats.json and manifest.json.")]
+
+
+@app.command("batch")
+def batch_command(
+    paths: Annotated[list[Path], typer.Argument(help="Scene files, or folders of them.")],
+    jobs: JobsOption = 2,
+    out: Annotated[Path | None, typer.Option(help="Folder for the runs (default: outputs/batch-<time>).")] = None,
+    set_: SetOption = None,
+    sink: SinkOption = None,
+    stats_only: StatsOnlyOption = False,
+) -> None:
+    """Run every scene given (or every scene in a folder) in parallel, one folder each, and
+    print a summary table (also written as `summary.csv` and `summary.json`).
+
+    Examples:
+
+        falls batch scenes/ -j 2
+
+        falls batch scenes/fountain.toml scenes/veil.toml --stats-only --out outputs/nightly
+    """
+    files = scenes.find_scenes(paths)
+    if not files:
+        raise fail(f"no scene files in {', '.join(map(str, paths))}")
+    for path in files:
+        load_scene(path, set_)  # every scene is valid before anything runs
+    out = out or stamped("batch")
+    sinks = chosen_sinks(sink, stats_only)
+    members = [
+        batch.Member(path.stem, str(path), str(out / path.stem), tuple(set_ or ()), None, sinks) for path in files
+    ]
+    rows = run_members(members, jobs, None, "batch")
+    csv_path, _ = batch.write_summary(rows, out)
+    show_table(rows, f"batch: {len(rows)} scenes", list(batch.SUMMARY_COLUMNS[1:-2]))
+    typer.echo(f"summary: {csv_path}")
+    failed = [row for row in rows if row["status"] != "completed"]
+    for row in failed:
+        typer.echo(f"falls: {row['label']}: {row['status']}: {row['error']}", err=True)
+    if failed:
+        raise typer.Exit(1)
+
+
+@app.command("sweep")
+def sweep_command(
+    scene: Annotated[Path, typer.Argument(help="Scene file (.toml).")],
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", "-s", help="PATH=V1,V2,... to sweep (repeatable; the product of all lists is run)."),
+    ] = None,
+    seeds: Annotated[int, typer.Option(min=1, help="Seeds per combination, spawned from the scene's seed.")] = 1,
+    jobs: JobsOption = 2,
+    out: Annotated[Path | None, typer.Option(help="Sweep folder (default: outputs/<scene>-sweep-<time>).")] = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option(help="Dask scheduler: `local` (a LocalCluster of --jobs workers) or `tcp://HOST:PORT`."),
+    ] = None,
+    sink: SinkOption = None,
+    stats_only: StatsOnlyOption = False,
+) -> None:
+    """Run the Cartesian product of parameter values (times seeds) in parallel, one folder per
+    member; print and save a summary table and a plot of the main statistics against each
+    parameter. Re-running the same command skips members that already completed.
+
+    Examples:
+
+        falls sweep scenes/veil.toml --set winds.0.speed=0,5,10 --set collision.bounce_speed=0.5,1,2 --seeds 3
+
+        falls sweep scenes/fountain.toml --set collision.bounce_speed=0.5,1.5 --stats-only --out outputs/bounce
+
+        falls sweep scenes/fountain.toml --set seed=1,2,3,4 --scheduler tcp://10.0.0.5:8786
+    """
+    if not set_:
+        raise fail("sweep needs at least one --set PATH=V1,V2,...")
+    try:
+        axes = sweep.parse_axes(set_)
+        out = out or stamped(f"{scenes.load(scene).scene.name}-sweep")
+        members = sweep.expand(scene, axes, seeds, out, chosen_sinks(sink, stats_only))
+    except scenes.SceneError as error:
+        raise fail(str(error)) from None
+    done = {member.label: row for member in members if (row := batch.completed_row(member)) is not None}
+    todo = [member for member in members if member.label not in done]
+    if done:
+        typer.echo(f"resuming: {len(done)} of {len(members)} members already completed")
+    fresh = {row["label"]: row for row in run_members(todo, jobs, scheduler, "sweep")}
+    rows = [done.get(member.label) or fresh[member.label] for member in members]
+    csv_path, _ = batch.write_summary(rows, out)
+    png = sweep.plot(rows, axes, out / "sweep.png")
+    columns = [
+        "label",
+        *(path for path, _ in axes),
+        "seed",
+        "impacts",
+        "splits",
+        "coalescences",
+        "mist",
+        "final_water",
+        "wall_time",
+        "status",
+    ]
+    show_table(rows, f"sweep of {scene.name}: {len(rows)} members", columns)
+    typer.echo(f"summary: {csv_path}\nplot: {png}")
+    failed = [row for row in rows if row["status"] != "completed"]
+    for row in failed:
+        typer.echo(f"falls: {row['label']}: {row['status']}: {row['error']}", err=True)
+    if failed:
+        raise typer.Exit(1)
+
+
+# --- regression --------------------------------------------------------------------------------
+
+BaselineOption = Annotated[Path, typer.Option(help="Folder of baseline files (<scene>.json).")]
+
+
+def measure(
+    paths: list[Path], overrides: list[str] | None, seeds_of, jobs: int
+) -> dict[str, tuple[scenes.RunSpec | None, dict]]:
+    """scene name -> (run spec or None, {seed: measurements}), running scene files (stats only)
+    and reading run folders (their stats.json)."""
+    results: dict[str, tuple[scenes.RunSpec | None, dict]] = {}
+    members, specs = [], {}
+    import tempfile
+
+    scratch = Path(tempfile.mkdtemp(prefix="falls-check-"))
+    for path in paths:
+        if path.is_dir() and (path / "manifest.json").exists():
+            manifest = json.loads((path / "manifest.json").read_text())
+            stats_path = path / "stats.json"
+            if manifest.get("status") != "completed" or not stats_path.exists():
+                raise fail(f"{path}: run is {manifest.get('status')}, not completed")
+            stats = json.loads(stats_path.read_text())
+            results.setdefault(manifest["scene"], (None, {}))[1][int(manifest["seed"])] = regress.measurements(stats)
+            continue
+        for scene_path in scenes.find_scenes([path]):
+            spec = load_scene(scene_path, overrides)
+            specs[spec.scene.name] = spec
+            for seed in seeds_of(spec):
+                label = f"{spec.scene.name}_seed{seed}"
+                members.append(
+                    batch.Member(label, str(scene_path), str(scratch / label), tuple(overrides or ()), seed, ())
+                )
+    for member, row in zip(members, run_members(members, jobs, None, "check")):
+        if row["status"] != "completed":
+            raise fail(f"{member.scene}: run {row['status']}: {row['error']}", 1)
+        stats = json.loads((Path(member.out_dir) / "stats.json").read_text())
+        name = row["scene"]
+        results.setdefault(name, (specs[name], {}))[1][int(member.seed)] = regress.measurements(stats)
+    return results
+
+
+@app.command("baseline")
+def baseline_command(
+    paths: Annotated[list[Path], typer.Argument(help="Scene files or folders of them.")],
+    baseline: BaselineOption = Path("baselines"),
+    seeds: Annotated[int, typer.Option(min=1, help="Seeds to record: the scene's seed plus spawned ones.")] = 3,
+    jobs: JobsOption = 2,
+) -> None:
+    """Run scenes with several seeds and store their event statistics as baselines.
+
+    Examples:
+
+        falls baseline scenes/ --baseline baselines
+
+        falls baseline scenes/veil.toml --seeds 5
+    """
+
+    def seeds_of(spec: scenes.RunSpec) -> list[int]:
+        base = spec.scene.seed
+        return [base, *sweep.member_seeds(base, seeds - 1)] if seeds > 1 else [base]
+
+    for name, (spec, runs) in measure(paths, None, seeds_of, jobs).items():
+        if spec is None:
+            raise fail(f"{name}: baselines are made from scene files, not run folders")
+        document = regress.make_baseline(name, spec.source_hash, runs, spec.scene.step_count * spec.scene.dt)
+        typer.echo(f"wrote {regress.write_baseline(baseline, document)} ({len(runs)} seeds)")
+
+
+@app.command("check")
+def check_command(
+    paths: Annotated[list[Path], typer.Argument(help="Scene files, folders of them, or finished run folders.")],
+    baseline: BaselineOption = Path("baselines"),
+    set_: SetOption = None,
+    jobs: JobsOption = 2,
+    show_all: Annotated[bool, typer.Option("--all", help="List every statistic, not only those that moved.")] = False,
+) -> None:
+    """Compare event statistics with stored baselines; exit 1 if any moved beyond tolerance.
+
+    Scene files are run (statistics only) with the baseline's seeds: on the baseline's
+    platform every count must match exactly; elsewhere the mean over seeds must stay within a
+    tolerance band. A run folder is compared by its own seed.
+
+    Examples:
+
+        falls check scenes/ --baseline baselines
+
+        falls check scenes/fountain.toml --set collision.bounce_speed=3
+
+        falls check outputs/fountain/20261213-101500-seed7
+    """
+    documents = {}
+
+    def seeds_of(spec: scenes.RunSpec) -> list[int]:
+        document = regress.load_baseline(baseline, spec.scene.name)
+        if document is None:
+            raise fail(
+                f"{baseline / (spec.scene.name + '.json')}: no baseline for {spec.scene.name!r}; run falls baseline"
+            )
+        documents[spec.scene.name] = document
+        return document["seeds"]
+
+    measured = measure(paths, set_, seeds_of, jobs)
+    differences = []
+    for name, (_, runs) in measured.items():
+        document = documents.get(name) or regress.load_baseline(baseline, name)
+        if document is None:
+            raise fail(f"{baseline / (name + '.json')}: no baseline for scene {name!r}; run falls baseline")
+        differences.extend(regress.compare(document, runs))
+    failed = [d for d in differences if d.failed]
+    shown = differences if show_all else [d for d in differences if d.failed or d.change]
+    table = Table(title=f"check against {baseline}: {len(failed)} regressions in {len(differences)} comparisons")
+    for column in ("scene", "statistic", "mode", "seed", "baseline", "now", "change", "allowed", "verdict"):
+        table.add_column(
+            column, justify="left" if column in ("scene", "statistic", "mode", "seed", "verdict") else "right"
+        )
+    for d in shown:
+        verdict = "[red]REGRESSION[/]" if d.failed else "[green]ok[/]"
+        change = f"{d.change:+.6g}" + (f" ({100 * d.relative:+.1f}%)" if d.baseline else "")
+        table.add_row(
+            d.scene,
+            d.statistic,
+            d.mode,
+            d.seed,
+            f"{d.baseline:.6g}",
+            f"{d.measured:.6g}",
+            change,
+            f"{d.allowed:.3g}",
+            verdict,
+        )
+    console().print(table)
+    if failed:
+        moved = ", ".join(sorted({f"{d.scene}:{d.statistic}" for d in failed}))
+        raise fail(f"regression: {moved}", 1)
+    typer.echo(f"ok: {len(differences)} statistics of {len(measured)} scenes match the baselines")
+
+
+# --- viewing and listing -----------------------------------------------------------------------
+
+
+def recording_of(target: Path) -> Path:
+    if target.is_dir():
+        for name in ("recording.rrd", "recording.rrd.partial", "recording.mcap", "recording.mcap.partial"):
+            if (target / name).exists():
+                return target / name
+        raise fail(f"{target}: no recording.rrd or recording.mcap in this folder")
+    if not target.exists():
+        raise fail(f"{target}: no such file or folder")
+    if not target.name.endswith((".rrd", ".mcap", ".rrd.partial", ".mcap.partial")):
+        raise fail(f"{target}: expected a .rrd or .mcap file, or a run folder")
+    return target
+
+
+def has_display() -> bool:
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform in ("darwin", "win32")
+
+
+@app.command("view")
+def view_command(
+    target: Annotated[Path, typer.Argument(help="A run folder, a .rrd or a .mcap file.")],
+    web: Annotated[bool, typer.Option(help="Serve the web viewer even if a display is available.")] = False,
+    port: Annotated[int, typer.Option(help="HTTP port of the web viewer.")] = 9090,
+    grpc_port: Annotated[int, typer.Option(help="gRPC port the web viewer reads the recording from.")] = 9876,
+) -> None:
+    """Open a recording in the Rerun viewer; without a display, serve the web viewer on
+    127.0.0.1 and print its address (Ctrl-C stops it).
+
+    Examples:
+
+        falls view outputs/fountain/20261213-101500-seed7
+
+        falls view recording.mcap --web --port 8080
+    """
+    path = recording_of(target)
+    if path.name.endswith(".partial"):  # rerun picks its loader by extension
+        link = path.with_name(
+            f"{path.name.removesuffix('.partial')}.view{Path(path.name.removesuffix('.partial')).suffix}"
+        )
+        link.unlink(missing_ok=True)
+        link.symlink_to(path.name)
+        path = link
+    command = [sys.executable, "-m", "rerun", str(path)]
+    if web or not has_display():
+        command += ["--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(port), "--port", str(grpc_port)]
+        proxy = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
+        typer.echo(f"web viewer: http://127.0.0.1:{port}/?url={proxy}  (Ctrl-C to stop)")
+    # Its own process group: `python -m rerun` starts a child viewer that must stop with us.
+    viewer = subprocess.Popen(command, start_new_session=True)
+
+    def stop(*_) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        code = viewer.wait()
+    except KeyboardInterrupt:
+        os.killpg(viewer.pid, signal.SIGTERM)
+        viewer.wait(timeout=10)
+        return
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if code:
+        raise fail(f"the Rerun viewer exited with code {code}", 1)
+
+
+@app.command("scenes")
+def scenes_command(folder: Annotated[Path, typer.Argument(help="Folder of scene files.")] = Path("scenes")) -> None:
+    """List the scenes in a folder with their descriptions, validating each; exit 2 if any is invalid.
+
+    Examples:
+
+        falls scenes
+
+        falls scenes my_scenes/
+    """
+    if not folder.is_dir():
+        raise fail(f"{folder}: not a folder")
+    table = Table(title=f"scenes in {folder}")
+    for column in ("file", "name", "duration", "steps", "emitters", "solids", "winds", "status", "description"):
+        table.add_column(column)
+    invalid = []
+    for path in scenes.find_scenes([folder]):
+        try:
+            spec = scenes.load(path).scene
+        except scenes.SceneError as error:
+            invalid.append(str(error))
+            table.add_row(path.name, "", "", "", "", "", "", "[red]invalid[/]", error.message)
+            continue
+        table.add_row(
+            path.name,
+            spec.name,
+            f"{spec.duration:g} s",
+            str(spec.step_count),
+            str(len(spec.emitters)),
+            str(len(spec.solids)),
+            str(len(spec.winds)),
+            "[green]ok[/]",
+            spec.description,
+        )
+    console().print(table)
+    for line in invalid:
+        typer.echo(f"falls: {line}", err=True)
+    if invalid:
+        raise typer.Exit(2)
+
+
+@app.command("info")
+def info_command(run: Annotated[Path, typer.Argument(help="A run folder.")]) -> None:
+    """Summarise a run from its manifest and statistics.
+
+    Examples:
+
+        falls info outputs/fountain/20261213-101500-seed7
+    """
+    manifest_path = run / "manifest.json"
+    if not manifest_path.exists():
+        raise fail(f"{run}: not a run folder (no manifest.json)")
+    manifest = json.loads(manifest_path.read_text())
+    typer.echo(
+        f"{manifest['scene']}: {manifest['status']}, seed {manifest['seed']}, "
+        f"{manifest.get('steps_done', 0)}/{manifest['steps']} steps"
+    )
+    typer.echo(f"  scene file {manifest['scene_file']} (sha256 {manifest['scene_sha256'][:12]})")
+    if manifest.get("overrides"):
+        typer.echo(f"  overrides {' '.join(manifest['overrides'])}")
+    if "wall_time" in manifest:
+        typer.echo(
+            f"  wall time {manifest['wall_time']:.1f} s, "
+            f"{manifest['particle_steps_per_second'] / 1e6:.2f} M particle-steps/s"
+        )
+    if manifest.get("error"):
+        typer.echo(f"  error: {manifest['error']}")
+    for file in manifest.get("files", {}).values():
+        size = (run / file).stat().st_size if (run / file).exists() else 0
+        typer.echo(f"  {file}  {size / 1e6:.1f} MB")
+    stats_path = next((run / n for n in ("stats.json", "stats.json.partial") if (run / n).exists()), None)
+    if stats_path is not None:
+        stats = json.loads(stats_path.read_text())
+        table = Table(title="event totals")
+        table.add_column("statistic")
+        table.add_column("total", justify="right")
+        table.add_column("per second", justify="right")
+        for name, total in stats["totals"].items():
+            if total:
+                table.add_row(name, str(total), f"{stats['rates'][name]:.1f}")
+        console().print(table)
+        ledger = stats["mass_ledger"]
+        typer.echo(
+            f"  mass: water {ledger['water']:.6g} + mist {ledger['mist']:.3g} + removed {ledger['removed']:.6g} kg"
+            f" = emitted {ledger['emitted']:.6g} kg (error {ledger['error']:.2g})"
+        )
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

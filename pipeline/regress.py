@@ -1,0 +1,150 @@
+"""Regression of event statistics against stored baselines.
+
+A baseline (``<dir>/<scene>.json``) holds, for a few seeds, the event statistics of the scene
+plus the platform they were measured on. ``check`` compares new measurements:
+
+* same platform and seed: every statistic must match exactly (the simulation is
+  deterministic; masses to 1e-9 relative, which is rounding);
+* otherwise: the mean over the measured seeds must lie within a tolerance band around the
+  baseline mean: max(``sigmas`` x standard error, ``relative`` x |mean|, ``absolute``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy
+
+import sim
+
+#: Event counts compared (their rates are count / simulated time, so they move together).
+COUNTS = sim.COUNT_NAMES
+FINALS = ("water_count", "mist_count")
+LEDGER = ("water", "mist", "removed", "emitted")
+
+
+def platform_fingerprint() -> dict[str, str]:
+    """What must be equal for same-seed runs to be bit-identical."""
+    return {
+        "machine": platform.machine(),
+        "system": platform.system(),
+        "python": ".".join(platform.python_version_tuple()[:2]),
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+    }
+
+
+def measurements(stats: dict) -> dict[str, float]:
+    """The compared statistics of one run, from its ``stats.json`` content."""
+    values: dict[str, float] = {name: stats["totals"][name] for name in COUNTS}
+    values |= {f"rate_{name}": stats["rates"][name] for name in ("impacts", "splits", "coalescences", "bounces")}
+    values |= {f"final_{name}": stats["final"][name] for name in FINALS}
+    values |= {f"mass_{name}": stats["mass_ledger"][name] for name in LEDGER}
+    return values
+
+
+def make_baseline(scene: str, scene_sha256: str, runs: dict[int, dict], duration: float) -> dict:
+    """A baseline document from ``runs`` (seed -> measurements)."""
+    names = list(next(iter(runs.values())))
+    table = np.array([[runs[seed][name] for name in names] for seed in runs], dtype=float)
+    return {
+        "scene": scene,
+        "scene_sha256": scene_sha256,
+        "duration": duration,
+        "platform": platform_fingerprint(),
+        "seeds": [int(seed) for seed in runs],
+        "runs": {str(seed): values for seed, values in runs.items()},
+        "aggregate": {
+            name: {"mean": float(table[:, k].mean()), "std": float(table[:, k].std(ddof=1)) if len(runs) > 1 else 0.0}
+            for k, name in enumerate(names)
+        },
+    }
+
+
+def load_baseline(folder: Path, scene: str) -> dict | None:
+    path = folder / f"{scene}.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def write_baseline(folder: Path, baseline: dict) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{baseline['scene']}.json"
+    path.write_text(json.dumps(baseline, indent=2, sort_keys=False) + "\n")
+    return path
+
+
+@dataclass(frozen=True)
+class Difference:
+    """One compared statistic: ``mode`` exact (same seed and platform) or band (mean over seeds)."""
+
+    scene: str
+    statistic: str
+    mode: str
+    seed: str
+    baseline: float
+    measured: float
+    allowed: float
+    failed: bool
+
+    @property
+    def change(self) -> float:
+        return self.measured - self.baseline
+
+    @property
+    def relative(self) -> float:
+        return self.change / abs(self.baseline) if self.baseline else (math.inf if self.change else 0.0)
+
+
+def compare(
+    baseline: dict,
+    measured: dict[int, dict],
+    *,
+    sigmas: float = 4.0,
+    relative: float = 0.05,
+    absolute: float = 3.0,
+) -> list[Difference]:
+    """Differences of ``measured`` (seed -> measurements) from ``baseline``; exact where the
+    platform and seed match, else the band test on the mean."""
+    scene = baseline["scene"]
+    out: list[Difference] = []
+    same_platform = baseline["platform"] == platform_fingerprint()
+    exact_seeds = [seed for seed in measured if same_platform and str(seed) in baseline["runs"]]
+    for seed in exact_seeds:
+        reference = baseline["runs"][str(seed)]
+        for name, value in measured[seed].items():
+            expected = reference.get(name)
+            if expected is None:
+                continue
+            tolerance = 1e-9 * abs(expected) if name.startswith(("mass_", "rate_")) else 0.0
+            out.append(
+                Difference(
+                    scene, name, "exact", str(seed), expected, value, tolerance, abs(value - expected) > tolerance
+                )
+            )
+    banded = [seed for seed in measured if seed not in exact_seeds]
+    if banded:
+        names = measured[banded[0]].keys()
+        for name in names:
+            if name not in baseline["aggregate"]:
+                continue
+            mean, std = baseline["aggregate"][name]["mean"], baseline["aggregate"][name]["std"]
+            now = float(np.mean([measured[seed][name] for seed in banded]))
+            n_base, n_now = len(baseline["seeds"]), len(banded)
+            error = std * math.sqrt(1 / n_base + 1 / n_now)
+            floor = (
+                0.0
+                if name.startswith("mass_") and abs(mean) < 1e-30
+                else (absolute if not name.startswith(("mass_", "rate_")) else 0.0)
+            )
+            allowed = max(sigmas * error, relative * abs(mean), floor)
+            out.append(
+                Difference(
+                    scene, name, "band", ",".join(map(str, banded)), mean, now, allowed, abs(now - mean) > allowed
+                )
+            )
+    return out

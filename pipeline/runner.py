@@ -1,0 +1,221 @@
+"""The one time loop: build the scene, step it, fan each step out to the sinks.
+
+A run writes one folder::
+
+    recording.rrd  recording.mcap  impacts.wav  stats.json  manifest.json
+
+Files are written as ``<name>.partial`` and renamed only when the run completes; an
+interrupted or failed run keeps the ``.partial`` names (closed properly where possible, so they
+stay readable) and its manifest says ``"status": "interrupted"`` or ``"failed"``. While a run
+is going the manifest says ``"running"``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+import traceback
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+import sim
+from pipeline.scenes import RunSpec
+from pipeline.sinks.audio import AudioSink
+from pipeline.sinks.base import PARTIAL, RunContext, Sink, StepFrame
+from pipeline.sinks.mcap import McapSink
+from pipeline.sinks.rerun import RerunSink
+from pipeline.sinks.stats import StatsSink
+
+#: Selectable recorders, by name; stats.json and manifest.json are always written.
+SINKS = {"rerun": RerunSink, "mcap": McapSink, "audio": AudioSink}
+#: Sinks close in this order: the .rrd embeds the finished WAV.
+CLOSE_ORDER = ("stats", "audio", "mcap", "rerun")
+OUTPUT_FILES = ("recording.rrd", "recording.mcap", "impacts.wav", "stats.json")
+RECORDING_NAMESPACE = uuid.UUID("6f0c1b8e-7d0a-4a53-9a38-8f1f0c2a6d15")
+
+
+@dataclass(frozen=True)
+class RunResult:
+    out_dir: Path
+    status: str  # completed | interrupted | failed
+    manifest: dict
+    stats: dict
+    error: str | None = None
+
+
+def package_versions() -> dict[str, str]:
+    versions = {"python": platform.python_version()}
+    for name in ("falls", "numpy", "scipy", "rerun-sdk", "mcap", "mcap-protobuf-support", "protobuf", "soundfile"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def recording_id(run: RunSpec, seed: int) -> str:
+    """Stable id of a run's recordings: the same scene text, overrides and seed give the same id."""
+    key = f"{run.source_hash}|{seed}|{'|'.join(run.overrides)}"
+    return str(uuid.uuid5(RECORDING_NAMESPACE, key))
+
+
+def default_run_dir(run: RunSpec, seed: int, root: Path = Path("outputs")) -> Path:
+    """``root/<scene>/<UTC time>-seed<seed>``."""
+    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    return root / run.scene.name / f"{stamp}-seed{seed}"
+
+
+def _write_json(path: Path, data: dict) -> None:
+    """Replace ``path`` atomically (a reader never sees half a file)."""
+    scratch = path.with_name(path.name + ".tmp")
+    scratch.write_text(json.dumps(data, indent=2, default=str))
+    os.replace(scratch, path)
+
+
+def _progress(enabled: bool, total: int, label: str):
+    if not enabled:
+        return None
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    bar = Progress(
+        TextColumn(label),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+        transient=True,
+    )
+    bar.start()
+    return bar, bar.add_task(label, total=total)
+
+
+def run(
+    run_spec: RunSpec,
+    out_dir: Path,
+    *,
+    seed: int | None = None,
+    sinks: Sequence[str] = tuple(SINKS),
+    extra_sinks: Sequence[Sink] = (),
+    progress: bool = False,
+) -> RunResult:
+    """Simulate ``run_spec`` to its duration, recording with ``sinks`` into ``out_dir``."""
+    spec = run_spec.scene
+    seed = spec.seed if seed is None else int(seed)
+    unknown = sorted(set(sinks) - set(SINKS))
+    if unknown:
+        raise ValueError(f"unknown sink {unknown[0]!r}; choose from {', '.join(SINKS)}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for name in OUTPUT_FILES:  # an earlier run's outputs must not pass for this run's
+        for stale in (out_dir / name, out_dir / f"{name}{PARTIAL}"):
+            stale.unlink(missing_ok=True)
+    started = datetime.now(UTC)
+    rid = recording_id(run_spec, seed)
+    manifest = {
+        "status": "running",
+        "scene": spec.name,
+        "description": spec.description,
+        "scene_file": run_spec.source,
+        "scene_sha256": run_spec.source_hash,
+        "seed": seed,
+        "overrides": list(run_spec.overrides),
+        "run_id": out_dir.name,
+        "recording_id": rid,
+        "steps": spec.step_count,
+        "dt": spec.dt,
+        "duration": spec.step_count * spec.dt,
+        "sinks": [name for name in SINKS if name in sinks],
+        "recording_every": run_spec.recording.every,
+        "versions": package_versions(),
+        "command": sys.argv,
+        "started": started.isoformat(),
+    }
+    _write_json(out_dir / "manifest.json", manifest)
+
+    rng = np.random.default_rng(seed)
+    model, state = sim.build(spec, rng=rng)
+    metadata_strings = {
+        key: str(manifest[key]) for key in ("scene", "seed", "scene_sha256", "run_id", "recording_id", "steps", "dt")
+    }
+    metadata_strings["overrides"] = " ".join(run_spec.overrides)
+    metadata_strings["falls"] = manifest["versions"]["falls"]
+    context = RunContext(run_spec, model, seed, out_dir, out_dir.name, rid, metadata_strings)
+    stats_sink = StatsSink()
+    chosen: list[Sink] = [stats_sink, *(SINKS[name]() for name in SINKS if name in sinks), *extra_sinks]
+    status, error, steps_done = "completed", None, 0
+    began = time.perf_counter()
+    opened: list[Sink] = []
+    bar = None
+    try:
+        for sink in chosen:
+            sink.open(context)
+            opened.append(sink)
+        bar = _progress(progress, spec.step_count, spec.name)
+        every = run_spec.recording.every
+        for index in range(spec.step_count):
+            result = sim.step(model, state, spec.dt, rng=rng)
+            state = result.state
+            steps_done = index + 1
+            frame = StepFrame(
+                index=index,
+                time=state.time,
+                state=state,
+                events=result.events,
+                stats=sim.step_statistics(state, result.events),
+                recorded=index % every == 0 or index == spec.step_count - 1,
+            )
+            for sink in opened:
+                sink.write(frame)
+            if bar is not None:
+                bar[0].advance(bar[1])
+    except KeyboardInterrupt:
+        status = "interrupted"
+    except Exception as exc:  # recorded in the manifest; the caller reports it
+        status, error = "failed", f"{type(exc).__name__}: {exc}"
+        manifest["traceback"] = traceback.format_exc()
+    finally:
+        if bar is not None:
+            bar[0].stop()
+    wall = time.perf_counter() - began
+    rank = {name: k for k, name in enumerate(CLOSE_ORDER)}
+    for sink in sorted(opened, key=lambda s: rank.get(s.name, len(rank))):
+        try:
+            sink.close(status)
+        except Exception as exc:
+            if status == "completed":
+                status, error = "failed", f"closing {sink.name}: {type(exc).__name__}: {exc}"
+    files = {}
+    for name, path in context.files.items():
+        if not path.exists():
+            continue
+        if status == "completed":
+            final = path.with_name(name)
+            os.replace(path, final)
+            path = final
+        files[name] = path.name
+    summary = stats_sink.summary()
+    manifest.update(
+        status=status,
+        error=error,
+        steps_done=steps_done,
+        simulated_time=steps_done * spec.dt,
+        wall_time=wall,
+        particle_steps_per_second=(sum(summary["series"]["water_count"]) + sum(summary["series"]["mist_count"])) / wall
+        if wall > 0
+        else 0.0,
+        finished=datetime.now(UTC).isoformat(),
+        files=files,
+        totals=summary["totals"],
+    )
+    _write_json(out_dir / "manifest.json", manifest)
+    return RunResult(out_dir, status, manifest, summary, error)

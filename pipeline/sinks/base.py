@@ -1,0 +1,185 @@
+"""The sink protocol: what every recorder gets from the runner, and shared drawing helpers."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+import sim
+from pipeline.scenes import RunSpec
+
+#: Suffix of a file that is still being written (or was left by an interrupted run).
+PARTIAL = ".partial"
+
+#: RGBA (uint8) drawing colour of each :class:`sim.ParticleState`: fresh water blue, then a
+#: distinct colour once struck, split-born or coalesced; mist a pale translucent grey.
+STATE_COLORS = np.array(
+    [
+        [40, 110, 255, 255],  # FRESH: blue
+        [255, 140, 30, 255],  # STRUCK: orange
+        [230, 40, 60, 255],  # SPLIT: red
+        [40, 200, 120, 255],  # COALESCED: green
+        [225, 235, 245, 90],  # MIST
+    ],
+    dtype=np.uint8,
+)
+SOLID_COLOR = np.array([150, 140, 125, 255], dtype=np.uint8)
+POOL_COLOR = np.array([40, 90, 140, 140], dtype=np.uint8)
+
+
+@dataclass
+class RunContext:
+    """What a sink needs to open: the run, the compiled model and where to write.
+
+    ``files`` maps a file's final name to its path; sinks add what they write so later sinks
+    (the .rrd embeds the WAV) and the runner (which moves completed files into place) find it.
+    """
+
+    run: RunSpec
+    model: sim.Model
+    seed: int
+    out_dir: Path
+    run_id: str
+    recording_id: str
+    metadata: dict[str, str]
+    files: dict[str, Path] = field(default_factory=dict)
+
+    def partial_path(self, name: str) -> Path:
+        """Where a sink writes ``name`` until the run completes."""
+        path = self.out_dir / f"{name}{PARTIAL}"
+        self.files[name] = path
+        return path
+
+    @property
+    def step_count(self) -> int:
+        return self.run.scene.step_count
+
+    @property
+    def duration(self) -> float:
+        """s simulated: step_count * dt."""
+        return self.step_count * self.run.scene.dt
+
+
+@dataclass(frozen=True)
+class StepFrame:
+    """One step as the sinks see it: ``index`` (0-based), ``time`` s at the step's end, the new
+    ``state``, its ``events``, ``stats`` (:func:`sim.step_statistics`) and whether the particles
+    of this step are to be ``recorded`` (every ``recording.every``-th step)."""
+
+    index: int
+    time: float
+    state: sim.State
+    events: sim.StepEvents
+    stats: dict[str, float]
+    recorded: bool
+
+
+class Sink(Protocol):
+    """A recorder. ``open`` once, ``write`` every step, ``close`` once with the run's status
+    (``completed``, ``interrupted`` or ``failed``). A sink never changes the simulation."""
+
+    name: str
+
+    def open(self, context: RunContext) -> None: ...
+
+    def write(self, frame: StepFrame) -> None: ...
+
+    def close(self, status: str) -> None: ...
+
+
+class NullSink:
+    """Records nothing (for timing the simulation alone)."""
+
+    name = "null"
+
+    def open(self, context: RunContext) -> None:
+        pass
+
+    def write(self, frame: StepFrame) -> None:
+        pass
+
+    def close(self, status: str) -> None:
+        pass
+
+
+def time_ns(seconds: float | np.ndarray) -> np.ndarray | int:
+    """Simulation time in integer nanoseconds (rounded), the unit of every recorded timeline."""
+    if np.ndim(seconds):
+        return np.rint(np.asarray(seconds) * 1e9).astype(np.int64)
+    return round(float(seconds) * 1e9)
+
+
+def plane_quad(
+    point: np.ndarray, normal: np.ndarray, low: np.ndarray, high: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """A square patch of an infinite plane, sized to the scene bounds, for drawing.
+
+    Returns vertices (4, 3) and triangles (2, 3).
+    """
+    helper = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(normal, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    finite_low = np.where(np.isfinite(low), low, -10.0)
+    finite_high = np.where(np.isfinite(high), high, 10.0)
+    center = np.clip(point, finite_low, finite_high)
+    center = center - ((center - point) @ normal) * normal
+    half = 0.5 * float(np.max(finite_high - finite_low))
+    corners = np.array([center + half * (su * u + sv * v) for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+    return corners, np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def solid_drawables(model: sim.Model) -> list[dict]:
+    """Each solid as something drawable: {"name", "kind", "absorb", and either "vertices" (V, 3)
+    + "triangles" (T, 3) or "center" (3,) + "radius"}."""
+    solids = model.solids
+    drawables = []
+    meshes = {index: (vertices, triangles) for index, vertices, triangles in solids.meshes}
+    spheres = {int(s): (c, r) for s, c, r in zip(solids.sphere_solid, solids.sphere_center, solids.sphere_radius)}
+    planes = {int(s): (p, n) for s, p, n in zip(solids.plane_solid, solids.plane_point, solids.plane_normal)}
+    for index, (name, kind) in enumerate(zip(solids.names, solids.kinds)):
+        item = {"name": name, "kind": kind, "absorb": bool(solids.materials.absorb[index])}
+        if index in spheres:
+            item["center"], item["radius"] = spheres[index][0], float(spheres[index][1])
+        elif index in planes:
+            item["vertices"], item["triangles"] = plane_quad(*planes[index], model.bounds_min, model.bounds_max)
+        else:
+            item["vertices"], item["triangles"] = meshes[index]
+        drawables.append(item)
+    return drawables
+
+
+def notable_events(frame: StepFrame, seen: set[str], solid_names: tuple[str, ...]) -> list[tuple[str, str]]:
+    """(level, text) lines worth a log entry: firsts, capacity overflow, and bursts.
+
+    ``seen`` remembers which firsts were already reported (updated in place).
+    """
+    events, lines = frame.events, []
+
+    def first(key: str, text: str) -> None:
+        if key not in seen:
+            seen.add(key)
+            lines.append(("INFO", text))
+
+    for solid in np.unique(events.impacts.solid):
+        first(f"impact:{solid}", f"first impact on {solid_names[solid]}")
+    if len(events.splits):
+        first("split", f"first split ({len(events.splits)} this step)")
+    coalesced = int(np.count_nonzero(events.pairs.outcome == sim.PairOutcome.COALESCE))
+    if coalesced:
+        first("coalesce", f"first coalescence ({coalesced} this step)")
+    if np.count_nonzero(events.pairs.outcome == sim.PairOutcome.BOUNCE):
+        first("bounce", "first bounce between drops")
+    if len(events.mist):
+        first("mist", f"first mist ({len(events.mist)} puffs)")
+    for cause in sim.Overflow:
+        if events.overflow[cause]:
+            lines.append(
+                ("WARN", f"capacity full: {int(events.overflow[cause])} {cause.name.lower()} creations dropped")
+            )
+    if len(events.splits) >= 200:
+        lines.append(("INFO", f"burst: {len(events.splits)} splits in one step"))
+    return lines

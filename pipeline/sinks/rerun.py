@@ -1,0 +1,209 @@
+"""Rerun sink: the run as a ``recording.rrd`` (rerun-sdk 0.41).
+
+Entities:
+    world                      Z-up view coordinates (static)
+    world/solids/<name>        meshes, ellipsoids, plane patches (static)
+    world/water                Arrows3D per recorded step: origin = position at the step's start,
+                               vector = displacement in the step, colour by particle state
+    world/mist                 translucent Points3D
+    world/events/{impacts,splits,coalescences}   Points3D of this step's event sites
+    metrics/counts/<stat>, metrics/physics/<stat>   scalar series (send_columns)
+    events                     TextLog of notable events
+    audio/impacts              the WAV (AssetAudio), when the audio sink ran
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+import sim
+from pipeline.sinks.base import (
+    POOL_COLOR,
+    SOLID_COLOR,
+    STATE_COLORS,
+    RunContext,
+    StepFrame,
+    notable_events,
+    solid_drawables,
+    time_ns,
+)
+
+COUNT_SERIES = (
+    "water_count",
+    "mist_count",
+    "impacts",
+    "bounces",
+    "coalescences",
+    "splits",
+    *(f"mist_{c.name.lower()}" for c in sim.MistCause),
+)
+PHYSICS_SERIES = ("water_mass", "mist_mass", "removed_mass", "kinetic_energy")
+EVENT_COLORS = {"impacts": [255, 210, 60, 255], "splits": [255, 60, 60, 255], "coalescences": [60, 255, 140, 255]}
+#: Scalar and text columns are sent in batches of this many steps (keeps partial files useful).
+COLUMN_BATCH = 200
+
+
+class RerunSink:
+    name = "rerun"
+    file_name = "recording.rrd"
+
+    def open(self, context: RunContext) -> None:
+        self.context = context
+        spec = context.run.recording
+        self.arrow_radius = spec.arrow_radius
+        self.mist_radius = spec.mist_display_radius
+        self.mist_base = context.model.mist.radius
+        self.rec = rr.RecordingStream("falls", recording_id=context.recording_id)
+        self.rec.set_log_time_enabled(False)  # only simulation timelines: reproducible files
+        self.rec.save(context.partial_path(self.file_name), default_blueprint=self._blueprint())
+        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self._log_solids()
+        for name in COUNT_SERIES:
+            self.rec.log(f"metrics/counts/{name}", rr.SeriesLines(names=name), static=True)
+        for name in PHYSICS_SERIES:
+            self.rec.log(f"metrics/physics/{name}", rr.SeriesLines(names=name), static=True)
+        self.series: dict[str, list[float]] = {name: [] for name in COUNT_SERIES + PHYSICS_SERIES}
+        self.series_steps: list[int] = []
+        self.series_times: list[float] = []
+        self.log_lines: list[tuple[int, float, str, str]] = []
+        self.seen: set[str] = set()
+
+    def _blueprint(self) -> rrb.Blueprint:
+        low, high = self.context.model.bounds_min, self.context.model.bounds_max
+        low, high = np.where(np.isfinite(low), low, -5.0), np.where(np.isfinite(high), high, 5.0)
+        center = 0.5 * (low + high)
+        extent = float(np.max(high - low))
+        eye = center + np.array([0.9, -1.3, 0.5]) * extent
+        view = rrb.Spatial3DView(
+            origin="world",
+            name="Water",
+            eye_controls=rrb.EyeControls3D(
+                kind=rrb.Eye3DKind.Orbital, position=eye, look_target=center, eye_up=(0, 0, 1)
+            ),
+        )
+        side = rrb.Vertical(
+            rrb.TimeSeriesView(origin="metrics/counts", name="Counts"),
+            rrb.TimeSeriesView(origin="metrics/physics", name="Mass and energy"),
+            rrb.TextLogView(origin="events", name="Events"),
+            rrb.AudioView(origin="audio", name="Impact sound"),
+            row_shares=[3, 2, 2, 1],
+        )
+        return rrb.Blueprint(rrb.Horizontal(view, side, column_shares=[2, 1]), collapse_panels=True)
+
+    def _log_solids(self) -> None:
+        for item in solid_drawables(self.context.model):
+            path = f"world/solids/{item['name']}"
+            color = POOL_COLOR if item["absorb"] else SOLID_COLOR
+            if "radius" in item:
+                self.rec.log(
+                    path,
+                    rr.Ellipsoids3D(
+                        centers=[item["center"]],
+                        half_sizes=[[item["radius"]] * 3],
+                        colors=[color],
+                        fill_mode=rr.components.FillMode.Solid,
+                    ),
+                    static=True,
+                )
+            else:
+                self.rec.log(
+                    path,
+                    rr.Mesh3D(
+                        vertex_positions=np.asarray(item["vertices"], dtype=np.float32),
+                        triangle_indices=np.asarray(item["triangles"], dtype=np.uint32),
+                        albedo_factor=color,
+                    ),
+                    static=True,
+                )
+
+    def write(self, frame: StepFrame) -> None:
+        self.series_steps.append(frame.index)
+        self.series_times.append(frame.time)
+        for name in self.series:
+            self.series[name].append(float(frame.stats[name]))
+        for level, text in notable_events(frame, self.seen, self.context.model.solids.names):
+            self.log_lines.append((frame.index, frame.time, level, text))
+        if frame.recorded:
+            self._log_particles(frame)
+        if len(self.series_steps) >= COLUMN_BATCH:
+            self._send_columns()
+
+    def _log_particles(self, frame: StepFrame) -> None:
+        rec = self.rec
+        rec.set_time("step", sequence=frame.index)
+        rec.set_time("sim_time", duration=np.timedelta64(time_ns(frame.time), "ns"))
+        water = frame.state.water
+        # Fresh float32 arrays each step: rerun wraps contiguous float32 input without copying.
+        displacement = water.live("displacement").astype(np.float32)
+        origin = np.empty_like(displacement)
+        np.subtract(water.live("position"), water.live("displacement"), out=origin, casting="same_kind")
+        rec.log(
+            "world/water",
+            rr.Arrows3D(
+                vectors=displacement, origins=origin, colors=STATE_COLORS[water.live("state")], radii=self.arrow_radius
+            ),
+        )
+        mist = frame.state.mist
+        swell = mist.live("radius") / self.mist_base
+        rec.log(
+            "world/mist",
+            rr.Points3D(
+                mist.live("position").astype(np.float32),
+                radii=(self.mist_radius * swell).astype(np.float32),
+                colors=STATE_COLORS[sim.ParticleState.MIST],
+            ),
+        )
+        events = frame.events
+        coalesced = events.pairs.outcome == sim.PairOutcome.COALESCE
+        sites = {
+            "impacts": events.impacts.position,
+            "splits": events.splits.position,
+            "coalescences": events.pairs.position[coalesced],
+        }
+        for name, positions in sites.items():
+            rec.log(
+                f"world/events/{name}",
+                rr.Points3D(positions.astype(np.float32), radii=3 * self.arrow_radius, colors=EVENT_COLORS[name]),
+            )
+
+    def _send_columns(self) -> None:
+        if not self.series_steps:
+            return
+        steps = np.asarray(self.series_steps, dtype=np.int64)
+        times = time_ns(np.asarray(self.series_times)).astype("timedelta64[ns]")
+        indexes = [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("sim_time", duration=times)]
+        for name, values in self.series.items():
+            group = "counts" if name in COUNT_SERIES else "physics"
+            self.rec.send_columns(
+                f"metrics/{group}/{name}", indexes=indexes, columns=rr.Scalars.columns(scalars=np.asarray(values))
+            )
+            values.clear()
+        self.series_steps.clear()
+        self.series_times.clear()
+        if self.log_lines:
+            log_steps = np.array([line[0] for line in self.log_lines], dtype=np.int64)
+            log_times = time_ns(np.array([line[1] for line in self.log_lines])).astype("timedelta64[ns]")
+            self.rec.send_columns(
+                "events",
+                indexes=[rr.TimeColumn("step", sequence=log_steps), rr.TimeColumn("sim_time", duration=log_times)],
+                columns=rr.TextLog.columns(
+                    text=[line[3] for line in self.log_lines], level=[line[2] for line in self.log_lines]
+                ),
+            )
+            self.log_lines.clear()
+
+    def close(self, status: str) -> None:
+        try:
+            self._send_columns()
+            wav = self.context.files.get("impacts.wav")
+            if wav is not None and wav.exists():
+                self.rec.set_time("step", sequence=0)
+                self.rec.set_time("sim_time", duration=np.timedelta64(0, "ns"))
+                self.rec.log("audio/impacts", rr.AssetAudio(contents=wav.read_bytes(), media_type="audio/wav"))
+            if status != "completed":
+                self.rec.log("events", rr.TextLog(f"run {status}", level=rr.TextLogLevel.WARN))
+        finally:
+            self.rec.flush()
+            self.rec.disconnect()  # writes the footer

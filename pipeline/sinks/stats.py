@@ -1,0 +1,58 @@
+"""Stats sink: ``stats.json``, the event statistics that regression checks compare.
+
+{"steps", "dt", "duration", "totals": {count stat: sum over steps},
+ "rates": {count stat: per simulated second}, "final": {level stat: at the end},
+ "peak": {level stat: maximum}, "mass_ledger": {...}, "series": {"time": [...], stat: [...]}}
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+import sim
+from pipeline.sinks.base import RunContext, StepFrame
+
+
+class StatsSink:
+    name = "stats"
+    file_name = "stats.json"
+
+    def open(self, context: RunContext) -> None:
+        self.context = context
+        self.path = context.partial_path(self.file_name)
+        self.rows: list[list[float]] = []
+        self.times: list[float] = []
+        self.ledger: dict[str, float] = {}
+
+    def write(self, frame: StepFrame) -> None:
+        self.times.append(frame.time)
+        self.rows.append([frame.stats[name] for name in sim.STAT_NAMES])
+        self.ledger = frame.state.mass_ledger()
+
+    def summary(self) -> dict:
+        """The statistics so far (what ``stats.json`` holds)."""
+        table = np.array(self.rows, dtype=float).reshape(-1, len(sim.STAT_NAMES))
+        column = {name: table[:, k] for k, name in enumerate(sim.STAT_NAMES)}
+        steps = len(self.rows)
+        duration = steps * self.context.run.scene.dt
+        totals = {name: int(column[name].sum()) for name in sim.COUNT_NAMES}
+        ledger = dict(self.ledger) or {"water": 0.0, "mist": 0.0, "removed": 0.0, "emitted": 0.0}
+        ledger["error"] = ledger["water"] + ledger["mist"] + ledger["removed"] - ledger["emitted"]
+        return {
+            "scene": self.context.run.scene.name,
+            "seed": self.context.seed,
+            "steps": steps,
+            "dt": self.context.run.scene.dt,
+            "duration": duration,
+            "totals": totals,
+            "rates": {name: (totals[name] / duration if duration else 0.0) for name in sim.COUNT_NAMES},
+            "final": {name: (float(column[name][-1]) if steps else 0.0) for name in sim.LEVEL_NAMES},
+            "peak": {name: (float(column[name].max()) if steps else 0.0) for name in sim.LEVEL_NAMES},
+            "mass_ledger": ledger,
+            "series": {"time": self.times} | {name: column[name].tolist() for name in sim.STAT_NAMES},
+        }
+
+    def close(self, status: str) -> None:
+        self.path.write_text(json.dumps(self.summary() | {"status": status}))

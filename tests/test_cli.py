@@ -1,0 +1,368 @@
+"""The ``falls`` command line, through typer's CliRunner (and a real subprocess for ``view``)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+
+import pytest
+from conftest import ROOT, SCENES
+from typer.testing import CliRunner
+
+from pipeline import readers
+from pipeline.cli import app
+
+runner = CliRunner()
+TINY = ("--set", "duration=0.2")
+COMMANDS = ("run", "batch", "sweep", "baseline", "check", "view", "scenes", "info")
+
+
+def falls(*args: str):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def one_line_error(result, code: int = 2) -> str:
+    assert result.exit_code == code, result.output
+    assert "Traceback" not in result.output
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, result.stderr
+    return lines[0]
+
+
+@pytest.fixture
+def tiny_scenes(tmp_path):
+    """A folder with two short copies of bundled scenes."""
+    folder = tmp_path / "tiny"
+    folder.mkdir()
+    for name in ("fountain", "obstacle"):
+        text = (SCENES / f"{name}.toml").read_text().replace("duration = 3.0", "duration = 0.2")
+        (folder / f"{name}.toml").write_text(text.replace("duration = 2.5", "duration = 0.2"))
+    return folder
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_every_command_has_help_with_examples(command):
+    result = falls(command, "--help")
+    assert result.exit_code == 0
+    assert "Examples" in result.output
+
+
+# --- run ---------------------------------------------------------------------------------------
+
+
+def test_run_writes_a_complete_run_folder(tmp_path):
+    out = tmp_path / "run"
+    result = falls(
+        "run", SCENES / "obstacle.toml", *TINY, "--seed", 4, "--out", out, "--set", "collision.restitution=0.3"
+    )
+    assert result.exit_code == 0, result.output
+    assert result.output.startswith("completed: obstacle seed 4")
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["seed"] == 4 and manifest["overrides"] == ["duration=0.2", "collision.restitution=0.3"]
+    assert {p.name for p in out.iterdir()} == {
+        "recording.rrd",
+        "recording.mcap",
+        "impacts.wav",
+        "stats.json",
+        "manifest.json",
+    }
+    assert readers.verify_rrd(out / "recording.rrd")[0]
+
+
+def test_run_default_folder_and_chosen_sinks(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    result = falls("run", SCENES / "fountain.toml", *TINY, "--sink", "audio", "--every", 3)
+    assert result.exit_code == 0, result.output
+    (folder,) = (tmp_path / "outputs" / "fountain").iterdir()
+    assert folder.name.endswith("-seed7")
+    assert {p.name for p in folder.iterdir()} == {"impacts.wav", "stats.json", "manifest.json"}
+    assert json.loads((folder / "manifest.json").read_text())["recording_every"] == 3
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (("run", "scenes/missing.toml"), "scenes/missing.toml: no such file"),
+        (
+            ("run", SCENES / "fountain.toml", "--set", "colision.bounce_speed=1"),
+            "--set colision.bounce_speed=1: colision: unknown key",
+        ),
+        (("run", SCENES / "fountain.toml", "--set", "collision.bounce_speed=fast"), "expected a number, got 'fast'"),
+        (("run", SCENES / "fountain.toml", "--set", "dt=-0.01"), "dt: must be > 0"),
+        (("run", SCENES / "fountain.toml", "--set", "emitters.7.rate=1"), "no item '7'"),
+        (("run", SCENES / "fountain.toml", "--set", "duration"), "expected PATH=VALUE"),
+    ],
+)
+def test_run_user_errors_are_one_line_and_exit_2(args, message):
+    line = one_line_error(falls(*args))
+    assert message in line
+
+
+def test_bad_scene_file_names_file_and_field(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(
+        'name = "x"\nduration = 1.0\ndt = 0.01\nmax_particles = 100\n[[solids]]\nkind = "sphere"\ncenter = [0, 0, 0]\nradius = -1\n'
+    )
+    line = one_line_error(falls("run", bad, "--out", tmp_path / "o"))
+    assert line == f"falls: {bad}: solids.0.radius: must be > 0, got -1.0"
+    assert not (tmp_path / "o").exists()  # nothing half-written
+
+
+def test_option_validation_errors_exit_2():
+    result = falls("run", SCENES / "fountain.toml", "--seed", "-3")
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    result = falls("run", SCENES / "fountain.toml", "--sink", "video")
+    assert result.exit_code == 2 and "video" in result.output
+
+
+# --- batch -------------------------------------------------------------------------------------
+
+
+def test_batch_runs_a_folder_in_parallel_with_a_summary(tiny_scenes, tmp_path):
+    out = tmp_path / "batch"
+    result = falls("batch", tiny_scenes, "-j", 2, "--out", out, "--sink", "rerun")
+    assert result.exit_code == 0, result.output
+    assert "fountain" in result.output and "obstacle" in result.output and "completed" in result.output
+    rows = list(csv.DictReader((out / "summary.csv").open()))
+    assert sorted(r["scene"] for r in rows) == ["fountain", "obstacle"]
+    for column in ("steps", "particles", "impacts", "splits", "coalescences", "mist", "wall_time", "status"):
+        assert column in rows[0]
+    assert all(r["status"] == "completed" and r["steps"] == "50" for r in rows)
+    assert json.loads((out / "summary.json").read_text())[0]["status"] == "completed"
+    assert (out / "fountain" / "recording.rrd").exists() and (out / "obstacle" / "manifest.json").exists()
+
+
+def test_batch_rejects_an_invalid_scene_before_running(tiny_scenes, tmp_path):
+    (tiny_scenes / "zz_bad.toml").write_text('name = "bad"\nduration = 1.0\n')
+    line = one_line_error(falls("batch", tiny_scenes, "--out", tmp_path / "b"))
+    assert "zz_bad.toml: dt: missing" in line
+    assert not (tmp_path / "b").exists()
+    assert "no such file" in one_line_error(falls("batch", tmp_path / "missing_folder"))
+    (tmp_path / "empty").mkdir()
+    assert "no scene files" in one_line_error(falls("batch", tmp_path / "empty"))
+
+
+# --- sweep -------------------------------------------------------------------------------------
+
+SWEEP = ("--set", "collision.bounce_speed=0.5,3", "--set", "duration=0.12,0.2", "--stats-only")
+
+
+def sweep_rows(folder):
+    return json.loads((folder / "summary.json").read_text())
+
+
+def comparable(rows):
+    return [{k: v for k, v in row.items() if k not in ("wall_time", "out_dir", "resumed")} for row in rows]
+
+
+def test_sweep_runs_the_product_with_summary_plot_and_resume(tmp_path):
+    out = tmp_path / "sweep"
+    result = falls("sweep", SCENES / "fountain.toml", *SWEEP, "-j", 2, "--out", out)
+    assert result.exit_code == 0, result.output
+    members = sorted(p.name for p in out.iterdir() if p.is_dir())
+    assert len(members) == 4
+    assert (out / "sweep.png").stat().st_size > 10_000 and (out / "summary.csv").exists()
+    rows = sweep_rows(out)
+    assert sorted((r["collision.bounce_speed"], r["duration"]) for r in rows) == [
+        (0.5, 0.12),
+        (0.5, 0.2),
+        (3, 0.12),
+        (3, 0.2),
+    ]
+    assert all(r["status"] == "completed" for r in rows)
+    stamps = {m: (out / m / "manifest.json").stat().st_mtime_ns for m in members}
+    again = falls("sweep", SCENES / "fountain.toml", *SWEEP, "-j", 2, "--out", out)
+    assert again.exit_code == 0 and "resuming: 4 of 4" in again.output
+    assert stamps == {m: (out / m / "manifest.json").stat().st_mtime_ns for m in members}
+    assert comparable(sweep_rows(out)) == comparable(rows)
+
+
+def test_sweep_seeds_are_spawned_and_recorded(tmp_path):
+    out = tmp_path / "seeds"
+    result = falls(
+        "sweep", SCENES / "fountain.toml", "--set", "duration=0.08", "--seeds", 3, "--stats-only", "--out", out, "-j", 1
+    )
+    assert result.exit_code == 0, result.output
+    seeds = [r["seed"] for r in sweep_rows(out)]
+    assert len(set(seeds)) == 3 and 7 not in seeds
+
+
+def test_a_failing_member_is_reported_and_the_others_finish(tmp_path):
+    out = tmp_path / "partly"
+    out.mkdir()
+    (out / "collision.bounce_speed=3_duration=0.2_seed7").write_text("a file where the member's folder should go")
+    result = falls(
+        "sweep", SCENES / "fountain.toml", "--set", "collision.bounce_speed=0.5,3", *TINY, "--stats-only", "--out", out
+    )
+    assert result.exit_code == 1
+    rows = {r["collision.bounce_speed"]: r for r in sweep_rows(out)}
+    assert rows[0.5]["status"] == "completed"
+    assert rows[3]["status"] == "failed" and "FileExistsError" in rows[3]["error"]
+    assert "collision.bounce_speed=3_duration=0.2_seed7: failed" in result.stderr
+
+
+def test_sweep_input_errors():
+    assert "at least one --set" in one_line_error(falls("sweep", SCENES / "fountain.toml"))
+    line = one_line_error(falls("sweep", SCENES / "fountain.toml", "--set", "collision.bounce_speed=1,fast"))
+    assert "expected a number, got 'fast'" in line
+    line = one_line_error(
+        falls("sweep", SCENES / "fountain.toml", "--set", "duration=0.1", "--scheduler", "tcp://127.0.0.1:1")
+    )
+    assert "cannot reach the Dask scheduler" in line
+
+
+def test_sweep_on_a_dask_cluster_matches_the_process_pool(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    pool = tmp_path / "pool"
+    assert falls("sweep", SCENES / "fountain.toml", *SWEEP, "-j", 2, "--out", pool).exit_code == 0
+    local = tmp_path / "local"
+    result = falls("sweep", SCENES / "fountain.toml", *SWEEP, "-j", 2, "--out", local, "--scheduler", "local")
+    assert result.exit_code == 0, result.output
+    relabel = lambda rows: [dict(r, label=r["label"]) for r in comparable(rows)]  # noqa: E731
+    assert relabel(sweep_rows(local)) == relabel(sweep_rows(pool))
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=None
+    ) as cluster:
+        remote = tmp_path / "remote"
+        result = falls(
+            "sweep", SCENES / "fountain.toml", *SWEEP, "--out", remote, "--scheduler", cluster.scheduler_address
+        )
+        assert result.exit_code == 0, result.output
+    assert relabel(sweep_rows(remote)) == relabel(sweep_rows(pool))
+
+
+# --- baselines and checks ----------------------------------------------------------------------
+
+
+def test_check_passes_on_the_stored_baselines_and_fails_when_physics_changes():
+    result = falls("check", SCENES / "obstacle.toml", "--baseline", ROOT / "baselines")
+    assert result.exit_code == 0, result.output
+    assert result.output.strip().endswith("match the baselines")
+    changed = falls(
+        "check", SCENES / "obstacle.toml", "--baseline", ROOT / "baselines", "--set", "collision.bounce_speed=3"
+    )
+    line = one_line_error(changed, code=1)
+    assert line.startswith("falls: regression:") and "obstacle:coalescences" in line
+    assert "REGRESSION" in changed.stdout
+
+
+def test_baseline_then_check_a_run_folder_exactly_and_elsewhere_by_band(tmp_path):
+    folder = tmp_path / "baselines"
+    scene = SCENES / "obstacle.toml"
+    short = tmp_path / "obstacle.toml"
+    short.write_text(scene.read_text().replace("duration = 2.5", "duration = 0.3"))
+    result = falls("baseline", short, "--baseline", folder, "--seeds", 2)
+    assert result.exit_code == 0, result.output
+    document = json.loads((folder / "obstacle.json").read_text())
+    assert document["seeds"][0] == 3 and len(document["seeds"]) == 2
+    # An existing run with a baseline seed compares exactly.
+    run_dir = tmp_path / "run"
+    assert falls("run", short, "--out", run_dir, "--sink", "audio").exit_code == 0
+    exact = falls("check", run_dir, "--baseline", folder, "--all")
+    assert exact.exit_code == 0, exact.output
+    assert "exact" in exact.stdout
+    # Another platform: the same statistics pass the tolerance band...
+    document["platform"]["machine"] = "elsewhere"
+    (folder / "obstacle.json").write_text(json.dumps(document))
+    banded = falls("check", short, "--baseline", folder, "--all")
+    assert banded.exit_code == 0, banded.output
+    assert "band" in banded.stdout and "exact" not in banded.stdout
+    # ...and a real change of the physics does not.
+    moved = falls("check", short, "--baseline", folder, "--set", "collision.bounce_speed=5")
+    assert "coalescences" in one_line_error(moved, code=1)
+
+
+def test_check_errors(tmp_path):
+    line = one_line_error(falls("check", SCENES / "veil.toml", "--baseline", tmp_path))
+    assert "no baseline for 'veil'" in line
+    interrupted = tmp_path / "run"
+    interrupted.mkdir()
+    (interrupted / "manifest.json").write_text(json.dumps({"status": "interrupted", "scene": "veil", "seed": 9}))
+    assert "not completed" in one_line_error(falls("check", interrupted, "--baseline", ROOT / "baselines"))
+
+
+# --- scenes, info, view ------------------------------------------------------------------------
+
+
+def test_scenes_lists_and_validates(tmp_path):
+    result = falls("scenes", SCENES)
+    assert result.exit_code == 0
+    for name in ("fountain", "obstacle", "horseshoe", "cascade", "veil"):
+        assert name in result.output
+    shutil.copy(SCENES / "veil.toml", tmp_path / "veil.toml")
+    (tmp_path / "broken.toml").write_text('name = "b"\nduration = 1\ndt = 0.01\nmax_particles = 10\nwinds = 3\n')
+    result = falls("scenes", tmp_path)
+    line = one_line_error(result)
+    assert "broken.toml: winds: expected a list" in line and "veil" in result.stdout
+
+
+def test_info_summarises_a_run(tmp_path):
+    out = tmp_path / "run"
+    assert falls("run", SCENES / "obstacle.toml", *TINY, "--out", out).exit_code == 0
+    result = falls("info", out)
+    assert result.exit_code == 0
+    assert "obstacle: completed, seed 3, 50/50 steps" in result.output
+    assert "recording.rrd" in result.output and "impacts" in result.output and "mass: water" in result.output
+    assert "not a run folder" in one_line_error(falls("info", tmp_path))
+
+
+def test_view_errors():
+    assert "no such file" in one_line_error(falls("view", "nowhere.rrd"))
+    assert "expected a .rrd or .mcap" in one_line_error(falls("view", SCENES / "fountain.toml"))
+    assert "no recording" in one_line_error(falls("view", SCENES))
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@pytest.mark.parametrize("recording", ["recording.rrd", "recording.mcap"])
+def test_view_serves_the_web_viewer_without_a_display(tmp_path, recording):
+    out = tmp_path / "run"
+    assert falls("run", SCENES / "obstacle.toml", *TINY, "--out", out).exit_code == 0
+    port, grpc = free_port(), free_port()
+    env = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}  # no DISPLAY
+    viewer = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "view",
+            str(out / recording),
+            "--port",
+            str(port),
+            "--grpc-port",
+            str(grpc),
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    try:
+        address = viewer.stdout.readline()
+        assert address.startswith(f"web viewer: http://127.0.0.1:{port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}")
+        deadline = time.time() + 60
+        while True:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=2) as page:
+                    assert page.status == 200 and b"<html" in page.read().lower()
+                    break
+            except OSError:
+                assert time.time() < deadline, "web viewer did not come up"
+                time.sleep(0.5)
+    finally:
+        viewer.terminate()
+        viewer.wait(timeout=30)
+    time.sleep(1)
+    with socket.socket() as probe:  # the viewer process it started is gone too
+        assert probe.connect_ex(("127.0.0.1", port)) != 0

@@ -1,0 +1,335 @@
+"""Every run's .rrd, MCAP, WAV and stats, read back with real readers and Rerun's own CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import rerun as rr
+import soundfile
+from conftest import ROOT, SCENES
+
+import sim
+from pipeline import readers, runner, scenes
+from pipeline.sinks.audio import PEAK, synthesize
+from pipeline.sinks.base import STATE_COLORS
+
+os.environ["RERUN_STRICT"] = "1"  # silently dropped bad data becomes an error (child processes too)
+rr.set_strict_mode(True)
+
+#: Long enough for each scene's water to reach its solids.
+BRIEF = {"fountain": 0.6, "obstacle": 0.5, "horseshoe": 1.4, "cascade": 0.8, "veil": 0.5}
+BUNDLED = sorted(p.stem for p in SCENES.glob("*.toml"))
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """Each bundled scene run briefly with every sink."""
+    runs = {}
+    for name in BUNDLED:
+        spec = scenes.load(SCENES / f"{name}.toml", (f"duration={BRIEF.get(name, 0.5)}",))
+        out = tmp_path_factory.mktemp(name)
+        runs[name] = runner.run(spec, out)
+    return runs
+
+
+@pytest.fixture(params=BUNDLED)
+def result(request, recorded):
+    return recorded[request.param]
+
+
+def test_run_folder_holds_every_file_and_no_partials(result):
+    assert result.status == "completed", result.error
+    names = sorted(p.name for p in result.out_dir.iterdir())
+    assert names == ["impacts.wav", "manifest.json", "recording.mcap", "recording.rrd", "stats.json"]
+    manifest = json.loads((result.out_dir / "manifest.json").read_text())
+    assert manifest["status"] == "completed"
+    assert manifest["scene_sha256"] == scenes.load(SCENES / f"{manifest['scene']}.toml").source_hash
+    assert manifest["versions"]["rerun-sdk"] == "0.41.0"
+    assert manifest["steps_done"] == manifest["steps"] and manifest["wall_time"] > 0
+
+
+def test_rrd_verifies_and_has_one_arrow_row_per_step_with_every_drop(result):
+    path = result.out_dir / "recording.rrd"
+    ok, output = readers.verify_rrd(path)
+    assert ok, output
+    summary = readers.rrd_summary(path)
+    steps = result.manifest["steps"]
+    water = summary["/world/water"]
+    assert water["rows"] == steps
+    assert water["instances"]["Arrows3D:vectors"] == [int(n) for n in result.stats["series"]["water_count"]]
+    mist = summary["/world/mist"]
+    assert mist["instances"]["Points3D:positions"] == [int(n) for n in result.stats["series"]["mist_count"]]
+    assert summary["/metrics/counts/impacts"]["rows"] == steps + 1  # + the static series style
+    assert "AssetAudio:blob" in summary["/audio/impacts"]["components"]
+    solids = {path for path in summary if path.startswith("/world/solids/")}
+    assert len(solids) == len(scenes.load(SCENES / f"{result.manifest['scene']}.toml").scene.solids)
+
+
+def test_rrd_arrows_are_the_drawn_displacements_and_colours_follow_state(recorded):
+    result = recorded["obstacle"]
+    path = result.out_dir / "recording.rrd"
+    steps, vectors = readers.rrd_column(path, "/world/water", "Arrows3D:vectors")
+    _, colors = readers.rrd_column(path, "/world/water", "Arrows3D:colors")
+    assert list(steps) == list(range(result.manifest["steps"]))
+    last = vectors[-1].reshape(-1, 3)
+    assert np.all(np.isfinite(last)) and np.abs(last).max() < 1.0  # metres per 4 ms step
+    palette = {int.from_bytes(bytes(row), "big") for row in STATE_COLORS}  # stored as 0xRRGGBBAA
+    used = set(np.concatenate(colors).tolist())
+    assert used <= palette and len(used) >= 3  # fresh, struck and split at least
+
+
+def test_mcap_checks_clean_and_matches_the_steps(result):
+    path = result.out_dir / "recording.mcap"
+    ok, output = readers.check_mcap(path)
+    assert ok, output
+    topics = readers.mcap_messages(path)
+    steps = result.manifest["steps"]
+    assert len(topics["/water"]) == len(topics["/mist"]) == len(topics["/stats"]) == steps
+    assert len(topics["/solids"]) == 1
+    water_counts = [len(m.data) // m.point_stride for m in topics["/water"]]
+    assert water_counts == [int(n) for n in result.stats["series"]["water_count"]]
+    mist_counts = [len(m.data) // m.point_stride for m in topics["/mist"]]
+    assert mist_counts == [int(n) for n in result.stats["series"]["mist_count"]]
+    impacts = sum(len(m.data) // m.point_stride for m in topics.get("/events/impacts", []))
+    assert impacts == result.stats["totals"]["impacts"]
+    assert [m["impacts"] for m in topics["/stats"]] == result.stats["series"]["impacts"]
+    records = topics.get("/events/records", [])
+    assert sum(r["count"] for r in records if r["kind"] == "split") == result.stats["totals"]["splits"]
+    field_names = [f.name for f in topics["/water"][0].fields]
+    assert field_names[:8] == ["x", "y", "z", "vx", "vy", "vz", "radius", "state"]
+    metadata, attachments = readers.mcap_metadata(path)
+    assert metadata["run"]["scene"] == result.manifest["scene"]
+    assert attachments["scene.toml"].decode() == scenes.load(SCENES / f"{result.manifest['scene']}.toml").source_text
+
+
+def test_mcap_point_positions_match_the_rrd(recorded):
+    result = recorded["fountain"]
+    topics = readers.mcap_messages(result.out_dir / "recording.mcap")
+    from pipeline.sinks.mcap import PARTICLE_DTYPE
+
+    last = np.frombuffer(topics["/water"][-1].data, dtype=PARTICLE_DTYPE)
+    _, origins = readers.rrd_column(result.out_dir / "recording.rrd", "/world/water", "Arrows3D:origins")
+    _, vectors = readers.rrd_column(result.out_dir / "recording.rrd", "/world/water", "Arrows3D:vectors")
+    tips = origins[-1].reshape(-1, 3) + vectors[-1].reshape(-1, 3)
+    assert np.allclose(np.column_stack([last["x"], last["y"], last["z"]]), tips, atol=1e-5)
+
+
+def test_mcap_converts_to_a_verifying_rrd_with_points_and_logs(recorded, tmp_path):
+    result = recorded["obstacle"]
+    converted = tmp_path / "converted.rrd"
+    ok, output = readers.convert_mcap(result.out_dir / "recording.mcap", converted)
+    assert ok, output
+    summary = readers.rrd_summary(converted)
+    assert "Points3D:positions" in summary["/water"]["components"]
+    assert summary["/water"]["instances"]["Points3D:positions"] == [
+        int(n) for n in result.stats["series"]["water_count"]
+    ]
+    assert "TextLog:text" in summary["/events/log"]["components"]
+
+
+def test_wav_has_the_run_length_and_sounds_exactly_when_drops_strike(result):
+    audio, rate = soundfile.read(result.out_dir / "impacts.wav", always_2d=True)
+    info = soundfile.info(result.out_dir / "impacts.wav")
+    assert info.subtype == "FLOAT" and rate == 48_000 and audio.shape[1] == 2
+    assert len(audio) == round(result.manifest["duration"] * rate)
+    assert np.abs(audio).max() <= 1.0
+    impacts = result.stats["totals"]["impacts"]
+    assert (np.abs(audio).max() > 1e-4) == (impacts > 0)
+    if impacts:
+        # Silent before the first impact, sound in the 50 ms after it.
+        first = next(t for t, n in zip(result.stats["series"]["time"], result.stats["series"]["impacts"]) if n) - 0.004
+        start = int(first * rate)
+        assert np.abs(audio[: max(start - 10, 0)]).max(initial=0) < 1e-6
+        assert np.abs(audio[start : start + rate // 20]).max() > 1e-3
+
+
+def test_stats_json_totals_match_the_steps(result):
+    stats = json.loads((result.out_dir / "stats.json").read_text())
+    assert stats["steps"] == result.manifest["steps"]
+    for name in sim.COUNT_NAMES:
+        assert stats["totals"][name] == sum(stats["series"][name])
+    assert abs(stats["mass_ledger"]["error"]) < 1e-12 * max(stats["mass_ledger"]["emitted"], 1e-30)
+
+
+def test_event_counts_do_not_depend_on_the_sinks(tmp_path, recorded):
+    spec = scenes.load(SCENES / "obstacle.toml", (f"duration={BRIEF['obstacle']}",))
+    bare = runner.run(spec, tmp_path / "bare", sinks=())
+    assert sorted(p.name for p in (tmp_path / "bare").iterdir()) == ["manifest.json", "stats.json"]
+    assert bare.stats["totals"] == recorded["obstacle"].stats["totals"]
+    assert bare.stats["series"]["water_count"] == recorded["obstacle"].stats["series"]["water_count"]
+
+
+def test_recording_every_kth_step(tmp_path):
+    spec = scenes.load(SCENES / "fountain.toml", ("duration=0.2", "recording.every=5"))
+    result = runner.run(spec, tmp_path, sinks=("rerun", "mcap"))
+    steps = result.manifest["steps"]
+    expected = len(set(range(0, steps, 5)) | {steps - 1})
+    assert readers.rrd_summary(tmp_path / "recording.rrd")["/world/water"]["rows"] == expected
+    topics = readers.mcap_messages(tmp_path / "recording.mcap")
+    assert len(topics["/water"]) == expected and len(topics["/stats"]) == steps
+
+
+def test_same_inputs_give_the_same_recording_id_and_counts(tmp_path):
+    spec = scenes.load(SCENES / "obstacle.toml", ("duration=0.2",))
+    first = runner.run(spec, tmp_path / "a", sinks=("rerun",))
+    second = runner.run(spec, tmp_path / "b", sinks=("rerun",))
+    assert first.manifest["recording_id"] == second.manifest["recording_id"]
+    assert first.stats["totals"] == second.stats["totals"]
+    other = runner.run(spec, tmp_path / "c", sinks=("rerun",), seed=99)
+    assert other.manifest["recording_id"] != first.manifest["recording_id"]
+
+
+class InterruptAt:
+    """A sink that presses Ctrl-C at a given step."""
+
+    name = "interrupt"
+
+    def __init__(self, step: int, error: type[BaseException] = KeyboardInterrupt):
+        self.step, self.error = step, error
+
+    def open(self, context):
+        pass
+
+    def write(self, frame):
+        if frame.index == self.step:
+            raise self.error("stop here")
+
+    def close(self, status):
+        pass
+
+
+def test_interrupted_run_keeps_readable_partial_files_and_says_so(tmp_path):
+    spec = scenes.load(SCENES / "obstacle.toml")
+    result = runner.run(spec, tmp_path, extra_sinks=[InterruptAt(59)])  # after 60 steps
+    assert result.status == "interrupted"
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest["status"] == "interrupted" and manifest["steps_done"] == 60
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == [
+        "impacts.wav.partial",
+        "manifest.json",
+        "recording.mcap.partial",
+        "recording.rrd.partial",
+        "stats.json.partial",
+    ]
+    assert readers.verify_rrd(tmp_path / "recording.rrd.partial")[0]
+    assert readers.rrd_summary(tmp_path / "recording.rrd.partial")["/world/water"]["rows"] == 60
+    assert readers.check_mcap(tmp_path / "recording.mcap.partial")[0]
+    assert len(readers.mcap_messages(tmp_path / "recording.mcap.partial")["/water"]) == 60
+    audio, rate = soundfile.read(tmp_path / "impacts.wav.partial")
+    assert len(audio) == round(60 * spec.scene.dt * rate)
+
+
+def test_failed_run_is_marked_failed(tmp_path):
+    spec = scenes.load(SCENES / "obstacle.toml", ("duration=0.2",))
+    result = runner.run(spec, tmp_path, extra_sinks=[InterruptAt(10, RuntimeError)])
+    assert result.status == "failed" and "RuntimeError: stop here" in result.error
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest["status"] == "failed" and "traceback" in manifest
+    assert not (tmp_path / "recording.rrd").exists() and (tmp_path / "recording.rrd.partial").exists()
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+def test_ctrl_c_on_the_cli_and_a_hard_kill_leave_readable_partials(tmp_path):
+    env = dict(os.environ, RERUN_STRICT="1")
+    command = [sys.executable, "-m", "pipeline.cli", "run", str(SCENES / "horseshoe.toml")]
+
+    def start(out):
+        return subprocess.Popen([*command, "--out", str(out)], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+
+    def wait_for_steps(out, minimum=20):
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            partial = out / "stats.json.partial"
+            if (out / "recording.mcap.partial").exists() and (out / "recording.rrd.partial").stat().st_size > 2_000_000:
+                return
+            time.sleep(0.2)
+            assert not partial.exists()
+        raise AssertionError("run did not get going")
+
+    interrupted = tmp_path / "interrupted"
+    process = start(interrupted)
+    wait_for_steps(interrupted)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130, stderr
+    assert "interrupted" in stderr and "Traceback" not in stderr
+    manifest = json.loads((interrupted / "manifest.json").read_text())
+    assert manifest["status"] == "interrupted" and manifest["steps_done"] > 0
+    assert readers.verify_rrd(interrupted / "recording.rrd.partial")[0]
+    assert readers.check_mcap(interrupted / "recording.mcap.partial")[0]
+
+    killed = tmp_path / "killed"
+    process = start(killed)
+    wait_for_steps(killed)
+    process.kill()
+    process.communicate(timeout=60)
+    assert json.loads((killed / "manifest.json").read_text())["status"] == "running"  # never looks complete
+    rows = readers.rrd_summary(killed / "recording.rrd.partial")["/world/water"]["rows"]
+    assert rows > 0 and readers.verify_rrd(killed / "recording.rrd.partial", footer=False)[0]
+    water = readers.mcap_messages(killed / "recording.mcap.partial", recover=True)["/water"]
+    assert len(water) > 0
+    assert readers.check_mcap(killed / "recording.mcap.partial", recover=True)[0]
+
+
+# --- audio synthesis ---------------------------------------------------------------------------
+
+
+def _synth(times, energies, radii, pans, duration=1.0, seed=0):
+    return synthesize(
+        np.asarray(times, float),
+        np.asarray(energies, float),
+        np.asarray(radii, float),
+        np.asarray(pans, float),
+        duration=duration,
+        sample_rate=48_000,
+        burst_duration=0.012,
+        loudness_exponent=0.5,
+        gain=1.0,
+        rng=np.random.default_rng(seed),
+    )
+
+
+def test_a_silent_scene_gives_a_silent_valid_file(tmp_path):
+    spec = scenes.load(SCENES / "veil.toml", ("duration=0.1",))  # the water has not landed yet
+    result = runner.run(spec, tmp_path, sinks=("audio",))
+    audio, rate = soundfile.read(tmp_path / "impacts.wav")
+    assert result.stats["totals"]["impacts"] == 0
+    assert audio.shape == (round(0.1 * rate), 2) and not audio.any()
+
+
+def test_bursts_land_at_their_time_pan_by_position_and_grow_with_energy():
+    audio = _synth([0.25, 0.75], [1e-3, 1e-3], [1e-3, 1e-3], [0.0, 1.0])
+    left_burst, right_burst = audio[12_000:13_000], audio[36_000:37_000]
+    assert np.abs(audio[:11_900]).max() < 1e-9  # FFT round-off only
+    assert np.abs(left_burst[:, 0]).max() > 10 * np.abs(left_burst[:, 1]).max()
+    assert np.abs(right_burst[:, 1]).max() > 10 * np.abs(right_burst[:, 0]).max()
+    quiet, loud = (np.abs(_synth([0.5], [e], [1e-3], [0.5], seed=3)).max() for e in (1e-5, 1e-3))
+    assert loud == pytest.approx(10 * quiet, rel=1e-6)  # amplitude ~ energy^0.5
+
+
+def test_bursts_are_band_shaped_by_drop_size():
+    def centroid(radius):
+        mono = _synth([0.1], [1e-3], [radius], [0.5]).sum(axis=1)
+        spectrum = np.abs(np.fft.rfft(mono))
+        freqs = np.fft.rfftfreq(len(mono), 1 / 48_000)
+        return (spectrum * freqs).sum() / spectrum.sum()
+
+    assert centroid(0.5e-3) > 2 * centroid(3e-3)  # small drops ring higher (Minnaert)
+
+
+def test_many_simultaneous_impacts_never_clip_and_synthesis_is_deterministic():
+    rng = np.random.default_rng(0)
+    n = 20_000
+    args = (np.full(n, 0.5) + rng.normal(0, 1e-3, n), np.full(n, 1e-2), rng.uniform(5e-4, 3e-3, n), rng.random(n))
+    audio = _synth(*args)
+    assert np.abs(audio).max() == pytest.approx(PEAK, rel=1e-5)
+    assert np.array_equal(audio, _synth(*args))
+    assert not np.array_equal(audio, _synth(*args, seed=1))
