@@ -30,12 +30,13 @@ class SceneError(ValueError):
 class RecordingSpec:
     """What the sinks log: particles every ``every``-th step (statistics, events and sound
     every step); mist puffs drawn ``mist_display_radius`` m wide (the physical puffs are tens
-    of microns); MCAP chunks compressed with ``mcap_compression``."""
+    of microns); arrows ``arrow_radius`` thick (m, or screen points if negative); MCAP chunks
+    compressed with ``mcap_compression``."""
 
     every: int = param(1, ge=1)
     mcap_compression: Literal["lz4", "zstd", "none"] = "lz4"
-    mist_display_radius: float = param(0.01, gt=0, doc="m")
-    arrow_radius: float = param(0.0015, gt=0, doc="m")
+    mist_display_radius: float = param(0.006, gt=0, doc="m")
+    arrow_radius: float = param(-1.0, doc="m; negative: screen points, visible at any zoom")
 
 
 @dataclass(frozen=True)

@@ -186,47 +186,48 @@ def compile_solids(spec: SceneSpec) -> Solids:
 # ---------------------------------------------------------------------------------------------
 
 
-@dataclass
+@dataclass(frozen=True)
 class Hits:
-    """Earliest contact along each path: ``fraction`` (N,) of the path (inf: none), unit
-    ``normal`` (N, 3) facing the particle, ``solid`` (N,) index, ``contact`` (N, 3) centre
-    position at contact (m)."""
+    """The earliest contact of each particle that touches a solid during its move:
+    ``rows`` (K,) ascending particle indices, ``fraction`` (K,) of the path travelled at
+    contact, unit ``normal`` (K, 3) facing the particle, ``solid`` (K,) index, ``contact``
+    (K, 3) centre position at contact (m)."""
 
+    rows: np.ndarray
     fraction: np.ndarray
     normal: np.ndarray
     solid: np.ndarray
     contact: np.ndarray
 
-    @classmethod
-    def none(cls, n: int) -> Hits:
-        return cls(np.full(n, np.inf), np.zeros((n, 3)), np.full(n, -1, dtype=np.int32), np.zeros((n, 3)))
+
+class _Candidates:
+    """Collects candidate contacts from every solid; keeps each particle's earliest."""
+
+    def __init__(self) -> None:
+        self.parts: list[tuple] = []
 
     def offer(self, index: np.ndarray, fraction: np.ndarray, normal: np.ndarray, solid, contact: np.ndarray) -> None:
-        """Keep the candidate contacts (for particles ``index``) that come earlier."""
-        if len(index) == 0:
-            return
-        # Several candidates may name the same particle: keep the earliest of them first.
+        if len(index):
+            self.parts.append(
+                (index, fraction, normal, np.broadcast_to(np.asarray(solid, dtype=np.int32), index.shape), contact)
+            )
+
+    def earliest(self) -> Hits:
+        if not self.parts:
+            empty = np.zeros(0)
+            return Hits(
+                np.zeros(0, dtype=np.intp), empty, np.zeros((0, 3)), np.zeros(0, dtype=np.int32), np.zeros((0, 3))
+            )
+        index, fraction, normal, solid, contact = (np.concatenate(column) for column in zip(*self.parts))
         order = np.lexsort((fraction, index))
-        index, fraction, normal, contact = index[order], fraction[order], normal[order], contact[order]
-        solid = np.broadcast_to(solid, order.shape)[order] if np.ndim(solid) else np.full(len(order), solid)
+        index = index[order]
         first = np.ones(len(index), dtype=bool)
         first[1:] = index[1:] != index[:-1]
-        index, fraction, normal, solid, contact = (
-            index[first],
-            fraction[first],
-            normal[first],
-            solid[first],
-            contact[first],
-        )
-        better = fraction < self.fraction[index]
-        index = index[better]
-        self.fraction[index] = fraction[better]
-        self.normal[index] = normal[better]
-        self.solid[index] = solid[better]
-        self.contact[index] = contact[better]
+        keep = order[first]
+        return Hits(index[first], fraction[keep], normal[keep], solid[keep], contact[keep])
 
 
-def _spheres(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, hits: Hits) -> None:
+def _spheres(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, hits: _Candidates) -> None:
     path_length = np.sqrt(np.einsum("ij,ij->i", path, path))
     for center, sphere_radius, solid in zip(solids.sphere_center, solids.sphere_radius, solids.sphere_solid):
         reach = sphere_radius + radius
@@ -250,7 +251,7 @@ def _spheres(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.nda
         hits.offer(near[hit], fraction, normal, solid, contact)
 
 
-def _planes(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, hits: Hits) -> None:
+def _planes(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, hits: _Candidates) -> None:
     for point, normal, solid in zip(solids.plane_point, solids.plane_normal, solids.plane_solid):
         height = (start - point) @ normal - radius
         rate = path @ normal
@@ -290,7 +291,7 @@ def _triangle_candidates(group: TriangleGroup, start, end, radius, active) -> tu
     return near[pairs["i"]], pairs["j"].astype(np.intp)
 
 
-def _triangles(solids: Solids, start, path, radius, hits: Hits, active) -> None:
+def _triangles(solids: Solids, start, path, radius, hits: _Candidates, active) -> None:
     end = start + path
     for group in solids.triangle_groups:
         p, t = _triangle_candidates(group, start, end, radius, active)
@@ -322,31 +323,30 @@ def first_hits(
     """Earliest contact of each particle moving from ``start`` by ``path`` (N, 3) m with
     ``radius`` (N,) m; only rows where ``active`` (N,) bool are tested."""
     n = len(start)
-    hits = Hits.none(n)
+    found = _Candidates()
     if n == 0 or solids.count == 0:
-        return hits
+        return found.earliest()
     if active is None:
         active = np.ones(n, dtype=bool)
     if len(solids.sphere_solid) or len(solids.plane_solid):
         index = np.flatnonzero(active)
         # Testing everyone and dropping the inactive is cheaper than gathering most rows.
         everyone = len(index) > n // 2
-        sub = hits if everyone else Hits.none(len(index))
-        sub_start, sub_path, sub_radius = (
-            (start, path, radius) if everyone else (start[index], path[index], radius[index])
-        )
+        sub = _Candidates()
+        arrays = (start, path, radius) if everyone else (start[index], path[index], radius[index])
         if len(solids.sphere_solid):
-            _spheres(solids, sub_start, sub_path, sub_radius, sub)
+            _spheres(solids, *arrays, sub)
         if len(solids.plane_solid):
-            _planes(solids, sub_start, sub_path, sub_radius, sub)
-        if everyone:
-            hits.fraction[~active] = np.inf
-        else:
-            found = np.isfinite(sub.fraction)
-            hits.offer(index[found], sub.fraction[found], sub.normal[found], sub.solid[found], sub.contact[found])
+            _planes(solids, *arrays, sub)
+        for rows, fraction, normal, solid, contact in sub.parts:
+            if everyone:
+                keep = active[rows]
+                found.offer(rows[keep], fraction[keep], normal[keep], solid[keep], contact[keep])
+            else:
+                found.offer(index[rows], fraction, normal, solid, contact)
     if solids.triangle_groups:
-        _triangles(solids, start, path, radius, hits, active)
-    return hits
+        _triangles(solids, start, path, radius, found, active)
+    return found.earliest()
 
 
 # ---------------------------------------------------------------------------------------------

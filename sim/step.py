@@ -223,11 +223,10 @@ def _resolve_solids(model: Model, state: State, scratch: _Scratch, t0: float, dt
     for contact_index in range(MAX_SOLID_CONTACTS):
         count = water.count
         hits = first_hits(solids, segment_start[:count], path[:count], water.radius[:count], active[:count])
-        rows = np.flatnonzero(np.isfinite(hits.fraction))
+        rows = hits.rows
         if len(rows) == 0:
             break
-        fraction, solid = hits.fraction[rows], hits.solid[rows]
-        normal, contact = hits.normal[rows], hits.contact[rows]
+        fraction, solid, normal, contact = hits.fraction, hits.solid, hits.normal, hits.contact
         incoming = water.velocity[rows]
         speed = vec.norm(incoming)
         elapsed = (1.0 - remaining[rows]) + fraction * remaining[rows]
@@ -371,11 +370,11 @@ def _hold_mist(model: Model, puffs: Particles) -> None:
     end = puffs.position[:n]
     start = end - puffs.displacement[:n]
     hits = first_hits(model.solids, start, end - start, puffs.radius[:n])
-    rows = np.flatnonzero(np.isfinite(hits.fraction))
+    rows = hits.rows
     if len(rows) == 0:
         return
-    normal = hits.normal[rows]
-    resting = hits.contact[rows] + CONTACT_GAP * normal
+    normal = hits.normal
+    resting = hits.contact + CONTACT_GAP * normal
     velocity = puffs.velocity[rows]
     puffs.velocity[rows] = velocity - np.minimum(vec.dot(velocity, normal), 0.0)[:, None] * normal
     puffs.position[rows] = resting

@@ -186,6 +186,7 @@ def test_swept_test_finds_the_earliest_of_several_solids():
     )
     compiled = solids.compile_solids(spec)
     hits = solids.first_hits(compiled, np.array([[0.1, 0.1, 2.0]]), np.array([[0.0, 0.0, -4.0]]), np.array([0.01]))
+    assert list(hits.rows) == [0]
     assert compiled.names[hits.solid[0]] == "shelf"
     assert hits.fraction[0] == pytest.approx((1.0 - 0.01) / 4.0)
     assert np.allclose(hits.normal[0], [0, 0, 1])

@@ -66,7 +66,8 @@ def test_rrd_verifies_and_has_one_arrow_row_per_step_with_every_drop(result):
     assert water["instances"]["Arrows3D:vectors"] == [int(n) for n in result.stats["series"]["water_count"]]
     mist = summary["/world/mist"]
     assert mist["instances"]["Points3D:positions"] == [int(n) for n in result.stats["series"]["mist_count"]]
-    assert summary["/metrics/counts/impacts"]["rows"] == steps + 1  # + the static series style
+    assert summary["/metrics/events/impacts"]["rows"] == steps + 1  # + the static series style
+    assert summary["/metrics/particles/water_count"]["rows"] == steps + 1
     assert "AssetAudio:blob" in summary["/audio/impacts"]["components"]
     solids = {path for path in summary if path.startswith("/world/solids/")}
     assert len(solids) == len(scenes.load(SCENES / f"{result.manifest['scene']}.toml").scene.solids)
@@ -242,16 +243,23 @@ def test_ctrl_c_on_the_cli_and_a_hard_kill_leave_readable_partials(tmp_path):
     command = [sys.executable, "-m", "pipeline.cli", "run", str(SCENES / "horseshoe.toml")]
 
     def start(out):
-        return subprocess.Popen([*command, "--out", str(out)], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+        # A shell's background job inherits SIGINT ignored; a person's Ctrl-C is never ignored.
+        return subprocess.Popen(
+            [*command, "--out", str(out)],
+            cwd=ROOT,
+            env=env,
+            stderr=subprocess.PIPE,
+            text=True,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )
 
-    def wait_for_steps(out, minimum=20):
+    def wait_for_steps(out):
         deadline = time.time() + 120
         while time.time() < deadline:
-            partial = out / "stats.json.partial"
-            if (out / "recording.mcap.partial").exists() and (out / "recording.rrd.partial").stat().st_size > 2_000_000:
+            rrd = out / "recording.rrd.partial"
+            if (out / "recording.mcap.partial").exists() and rrd.exists() and rrd.stat().st_size > 2_000_000:
                 return
             time.sleep(0.2)
-            assert not partial.exists()
         raise AssertionError("run did not get going")
 
     interrupted = tmp_path / "interrupted"

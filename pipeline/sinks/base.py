@@ -27,7 +27,7 @@ STATE_COLORS = np.array(
     dtype=np.uint8,
 )
 SOLID_COLOR = np.array([150, 140, 125, 255], dtype=np.uint8)
-POOL_COLOR = np.array([40, 90, 140, 140], dtype=np.uint8)
+POOL_COLOR = np.array([60, 120, 190, 150], dtype=np.uint8)
 
 
 @dataclass
@@ -112,10 +112,43 @@ def time_ns(seconds: float | np.ndarray) -> np.ndarray | int:
     return round(float(seconds) * 1e9)
 
 
+def focus_box(model: sim.Model) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) corners (m) of where the action is: emitters, finite solids and the planes
+    below them, padded and clipped to the scene bounds (the bounds if there is nothing)."""
+    points = []
+    for emitter in model.emitters:
+        for name in ("position", "center", "segment_start"):
+            if hasattr(emitter, name):
+                points.append(np.atleast_2d(getattr(emitter, name)))
+        if hasattr(emitter, "segment_vector"):
+            points.append(emitter.segment_start + emitter.segment_vector)
+        if hasattr(emitter, "basis"):  # a jet: its drag-free arc for up to 1.5 s (fountains rise)
+            t = np.linspace(0.0, 1.5, 16)[:, None]
+            velocity = emitter.speed * emitter.basis[0]
+            arc = emitter.position + velocity * t + 0.5 * model.gravity * t**2
+            points.append(arc[arc[:, 2] >= emitter.position[2] - 0.5])
+    solids = model.solids
+    for center, radius in zip(solids.sphere_center, solids.sphere_radius):
+        points.append(np.array([center - radius, center + radius]))
+    for _, vertices, _ in solids.meshes:
+        points.append(vertices)
+    bounds_low = np.where(np.isfinite(model.bounds_min), model.bounds_min, -10.0)
+    bounds_high = np.where(np.isfinite(model.bounds_max), model.bounds_max, 10.0)
+    if not points:
+        return bounds_low, bounds_high
+    cloud = np.concatenate(points)
+    low, high = cloud.min(axis=0), cloud.max(axis=0)
+    pad = 0.15 * max(float(np.max(high - low)), 0.5)
+    low, high = low - pad, high + pad
+    for point in solids.plane_point:  # the floor the water falls to
+        low, high = np.minimum(low, point), np.maximum(high, point)
+    return np.maximum(low, bounds_low), np.minimum(high, bounds_high)
+
+
 def plane_quad(
     point: np.ndarray, normal: np.ndarray, low: np.ndarray, high: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """A square patch of an infinite plane, sized to the scene bounds, for drawing.
+    """A square patch of an infinite plane covering the box [low, high], for drawing.
 
     Returns vertices (4, 3) and triangles (2, 3).
     """
@@ -123,11 +156,9 @@ def plane_quad(
     u = np.cross(normal, helper)
     u /= np.linalg.norm(u)
     v = np.cross(normal, u)
-    finite_low = np.where(np.isfinite(low), low, -10.0)
-    finite_high = np.where(np.isfinite(high), high, 10.0)
-    center = np.clip(point, finite_low, finite_high)
+    center = np.clip(point, low, high)
     center = center - ((center - point) @ normal) * normal
-    half = 0.5 * float(np.max(finite_high - finite_low))
+    half = 0.5 * float(np.max(high - low))
     corners = np.array([center + half * (su * u + sv * v) for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
     return corners, np.array([[0, 1, 2], [0, 2, 3]])
 
@@ -145,7 +176,7 @@ def solid_drawables(model: sim.Model) -> list[dict]:
         if index in spheres:
             item["center"], item["radius"] = spheres[index][0], float(spheres[index][1])
         elif index in planes:
-            item["vertices"], item["triangles"] = plane_quad(*planes[index], model.bounds_min, model.bounds_max)
+            item["vertices"], item["triangles"] = plane_quad(*planes[index], *focus_box(model))
         else:
             item["vertices"], item["triangles"] = meshes[index]
         drawables.append(item)
@@ -174,7 +205,7 @@ def notable_events(frame: StepFrame, seen: set[str], solid_names: tuple[str, ...
     if np.count_nonzero(events.pairs.outcome == sim.PairOutcome.BOUNCE):
         first("bounce", "first bounce between drops")
     if len(events.mist):
-        first("mist", f"first mist ({len(events.mist)} puffs)")
+        first("mist", f"first mist: {len(events.mist)} puff(s)")
     for cause in sim.Overflow:
         if events.overflow[cause]:
             lines.append(

@@ -5,9 +5,10 @@ Entities:
     world/solids/<name>        meshes, ellipsoids, plane patches (static)
     world/water                Arrows3D per recorded step: origin = position at the step's start,
                                vector = displacement in the step, colour by particle state
-    world/mist                 translucent Points3D
+    world/mist                 flat-shaded Points3D, sized by the puffs' swelling
     world/events/{impacts,splits,coalescences}   Points3D of this step's event sites
-    metrics/counts/<stat>, metrics/physics/<stat>   scalar series (send_columns)
+    metrics/<group>/<stat>     scalar series (send_columns); groups particles, events, mist, mass,
+                               energy
     events                     TextLog of notable events
     audio/impacts              the WAV (AssetAudio), when the audio sink ran
 """
@@ -25,22 +26,31 @@ from pipeline.sinks.base import (
     STATE_COLORS,
     RunContext,
     StepFrame,
+    focus_box,
     notable_events,
     solid_drawables,
     time_ns,
 )
 
-COUNT_SERIES = (
-    "water_count",
-    "mist_count",
-    "impacts",
-    "bounces",
-    "coalescences",
-    "splits",
-    *(f"mist_{c.name.lower()}" for c in sim.MistCause),
-)
-PHYSICS_SERIES = ("water_mass", "mist_mass", "removed_mass", "kinetic_energy")
+#: Scalar series by panel.
+SERIES = {
+    "particles": ("water_count", "mist_count", "struck_count"),
+    "events": ("impacts", "splits", "bounces", "coalescences", "removed_absorbed"),
+    "mist": tuple(f"mist_{c.name.lower()}" for c in sim.MistCause),
+    "mass": ("water_mass", "removed_mass", "emitted_mass", "mist_mass"),
+    "energy": ("kinetic_energy",),
+}
+#: Distinct line colours within a panel (matplotlib's tab10).
+SERIES_COLORS = np.array(
+    [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75], [227, 119, 194],
+     [127, 127, 127], [188, 189, 34], [23, 190, 207]],
+    dtype=np.uint8,
+)  # fmt: skip
 EVENT_COLORS = {"impacts": [255, 210, 60, 255], "splits": [255, 60, 60, 255], "coalescences": [60, 255, 140, 255]}
+#: Mist is drawn opaque and flat: the viewer does not blend translucent points.
+MIST_COLOR = np.array([205, 222, 238], dtype=np.uint8)
+#: Event markers, in UI points (negative radii are screen-space in Rerun).
+MARKER_RADIUS = -3.0
 #: Scalar and text columns are sent in batches of this many steps (keeps partial files useful).
 COLUMN_BATCH = 200
 
@@ -60,22 +70,22 @@ class RerunSink:
         self.rec.save(context.partial_path(self.file_name), default_blueprint=self._blueprint())
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self._log_solids()
-        for name in COUNT_SERIES:
-            self.rec.log(f"metrics/counts/{name}", rr.SeriesLines(names=name), static=True)
-        for name in PHYSICS_SERIES:
-            self.rec.log(f"metrics/physics/{name}", rr.SeriesLines(names=name), static=True)
-        self.series: dict[str, list[float]] = {name: [] for name in COUNT_SERIES + PHYSICS_SERIES}
+        self.group = {name: group for group, names in SERIES.items() for name in names}
+        for group, names in SERIES.items():
+            for k, name in enumerate(names):
+                style = rr.SeriesLines(names=name, colors=SERIES_COLORS[k % len(SERIES_COLORS)])
+                self.rec.log(f"metrics/{group}/{name}", style, static=True)
+        self.series: dict[str, list[float]] = {name: [] for name in self.group}
         self.series_steps: list[int] = []
         self.series_times: list[float] = []
         self.log_lines: list[tuple[int, float, str, str]] = []
         self.seen: set[str] = set()
 
     def _blueprint(self) -> rrb.Blueprint:
-        low, high = self.context.model.bounds_min, self.context.model.bounds_max
-        low, high = np.where(np.isfinite(low), low, -5.0), np.where(np.isfinite(high), high, 5.0)
+        low, high = focus_box(self.context.model)
         center = 0.5 * (low + high)
-        extent = float(np.max(high - low))
-        eye = center + np.array([0.9, -1.3, 0.5]) * extent
+        size = float(np.linalg.norm(high - low))
+        eye = center + np.array([0.55, -0.75, 0.35]) * size
         view = rrb.Spatial3DView(
             origin="world",
             name="Water",
@@ -84,13 +94,23 @@ class RerunSink:
             ),
         )
         side = rrb.Vertical(
-            rrb.TimeSeriesView(origin="metrics/counts", name="Counts"),
-            rrb.TimeSeriesView(origin="metrics/physics", name="Mass and energy"),
-            rrb.TextLogView(origin="events", name="Events"),
+            rrb.TimeSeriesView(origin="metrics/particles", name="Particles"),
+            rrb.Horizontal(
+                rrb.TimeSeriesView(origin="metrics/events", name="Events per step"),
+                rrb.TimeSeriesView(origin="metrics/mist", name="Mist shed per step, by cause"),
+            ),
+            rrb.Horizontal(
+                rrb.TimeSeriesView(origin="metrics/mass", name="Mass (kg)"),
+                rrb.TimeSeriesView(origin="metrics/energy", name="Kinetic energy (J)"),
+            ),
+            rrb.TextLogView(origin="events", name="Event log"),
             rrb.AudioView(origin="audio", name="Impact sound"),
-            row_shares=[3, 2, 2, 1],
+            row_shares=[2, 3, 2, 2, 1],
         )
-        return rrb.Blueprint(rrb.Horizontal(view, side, column_shares=[2, 1]), collapse_panels=True)
+        # Audio plays only on a duration timeline: make simulated time the active one.
+        return rrb.Blueprint(
+            rrb.Horizontal(view, side, column_shares=[3, 2]), rrb.TimePanel(timeline="sim_time"), collapse_panels=True
+        )
 
     def _log_solids(self) -> None:
         for item in solid_drawables(self.context.model):
@@ -152,7 +172,8 @@ class RerunSink:
             rr.Points3D(
                 mist.live("position").astype(np.float32),
                 radii=(self.mist_radius * swell).astype(np.float32),
-                colors=STATE_COLORS[sim.ParticleState.MIST],
+                colors=MIST_COLOR,
+                point_shading="flat",
             ),
         )
         events = frame.events
@@ -165,7 +186,7 @@ class RerunSink:
         for name, positions in sites.items():
             rec.log(
                 f"world/events/{name}",
-                rr.Points3D(positions.astype(np.float32), radii=3 * self.arrow_radius, colors=EVENT_COLORS[name]),
+                rr.Points3D(positions.astype(np.float32), radii=MARKER_RADIUS, colors=EVENT_COLORS[name]),
             )
 
     def _send_columns(self) -> None:
@@ -175,9 +196,10 @@ class RerunSink:
         times = time_ns(np.asarray(self.series_times)).astype("timedelta64[ns]")
         indexes = [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("sim_time", duration=times)]
         for name, values in self.series.items():
-            group = "counts" if name in COUNT_SERIES else "physics"
             self.rec.send_columns(
-                f"metrics/{group}/{name}", indexes=indexes, columns=rr.Scalars.columns(scalars=np.asarray(values))
+                f"metrics/{self.group[name]}/{name}",
+                indexes=indexes,
+                columns=rr.Scalars.columns(scalars=np.asarray(values)),
             )
             values.clear()
         self.series_steps.clear()
