@@ -110,7 +110,10 @@ def run_command(
     seed = run_spec.scene.seed if seed is None else seed
     out_dir = out if out is not None else runner.default_run_dir(run_spec, seed)
     chosen = [s.value for s in sink] if sink else list(runner.SINKS)
-    result = runner.run(run_spec, out_dir, seed=seed, sinks=chosen, progress=interactive())
+    try:
+        result = runner.run(run_spec, out_dir, seed=seed, sinks=chosen, progress=interactive())
+    except OSError as error:  # the output folder cannot be made or written
+        raise fail(f"{out_dir}: cannot write the run there: {error.strerror or error}") from None
     totals = result.stats["totals"]
     typer.echo(
         f"{result.status}: {run_spec.scene.name} seed {seed}, {result.manifest['steps_done']} steps in "
@@ -172,6 +175,15 @@ def run_members(members: list[batch.Member], jobs: int, scheduler: str | None, l
             bar.stop()
 
 
+def report_failures(rows: list[dict]) -> None:
+    """A line on stderr per member that did not complete, and exit 1 if there was one."""
+    failed = [row for row in rows if row["status"] != "completed"]
+    for row in failed:
+        typer.echo(f"falls: {row['label']}: {row['status']}: {row['error']}", err=True)
+    if failed:
+        raise typer.Exit(1)
+
+
 def chosen_sinks(sink: list[SinkName] | None, stats_only: bool) -> tuple[str, ...]:
     if stats_only:
         return ()
@@ -214,11 +226,7 @@ def batch_command(
     csv_path, _ = batch.write_summary(rows, out)
     show_table(rows, f"batch: {len(rows)} scenes", list(batch.SUMMARY_COLUMNS[1:-2]))
     typer.echo(f"summary: {csv_path}")
-    failed = [row for row in rows if row["status"] != "completed"]
-    for row in failed:
-        typer.echo(f"falls: {row['label']}: {row['status']}: {row['error']}", err=True)
-    if failed:
-        raise typer.Exit(1)
+    report_failures(rows)
 
 
 @app.command("sweep")
@@ -280,11 +288,7 @@ def sweep_command(
     ]
     show_table(rows, f"sweep of {scene.name}: {len(rows)} members", columns)
     typer.echo(f"summary: {csv_path}\nplot: {png}")
-    failed = [row for row in rows if row["status"] != "completed"]
-    for row in failed:
-        typer.echo(f"falls: {row['label']}: {row['status']}: {row['error']}", err=True)
-    if failed:
-        raise typer.Exit(1)
+    report_failures(rows)
 
 
 # --- regression --------------------------------------------------------------------------------

@@ -143,7 +143,12 @@ def run(
     _write_json(out_dir / "manifest.json", manifest)
 
     rng = np.random.default_rng(seed)
-    model, state = sim.build(spec, rng=rng)
+    try:
+        model, state = sim.build(spec, rng=rng)
+    except MemoryError as error:
+        manifest.update(status="failed", error=f"MemoryError: {error}", finished=datetime.now(UTC).isoformat())
+        _write_json(out_dir / "manifest.json", manifest)
+        return RunResult(out_dir, "failed", manifest, {"totals": {}}, manifest["error"])
     metadata_strings = {
         key: str(manifest[key]) for key in ("scene", "seed", "scene_sha256", "run_id", "recording_id", "steps", "dt")
     }

@@ -39,15 +39,23 @@ class Overflow(enum.IntEnum):
     MIST = 2
 
 
-def _concat_fields(cls, parts):
-    parts = [p for p in parts if p is not None]
-    if not parts:
-        return cls.empty()
-    return cls(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(cls)})
+class _EventArrays:
+    """Shared behaviour of the event structures: field-wise concatenation and a length."""
+
+    @classmethod
+    def concat(cls, parts):
+        """One structure holding the events of ``parts``, in order."""
+        parts = [p for p in parts if p is not None]
+        if not parts:
+            return cls.empty()
+        return cls(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(cls)})
+
+    def __len__(self) -> int:
+        return len(getattr(self, dataclasses.fields(self)[0].name))
 
 
 @dataclass(frozen=True)
-class ImpactEvents:
+class ImpactEvents(_EventArrays):
     """Water-solid impacts, (K,) each unless noted.
 
     time s; position (K, 3) m contact point; normal (K, 3) unperturbed surface normal;
@@ -72,16 +80,9 @@ class ImpactEvents:
         i = np.zeros(0, dtype=np.int64)
         return cls(i, z, v, v, z, z, z, z, np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.uint8))
 
-    @classmethod
-    def concat(cls, parts) -> ImpactEvents:
-        return _concat_fields(cls, parts)
-
-    def __len__(self) -> int:
-        return len(self.time)
-
 
 @dataclass(frozen=True)
-class PairEvents:
+class PairEvents(_EventArrays):
     """Water-water contacts, (K,) each: ids, time s, position (K, 3) m (contact midpoint),
     relative_speed m/s, outcome :class:`PairOutcome`."""
 
@@ -97,16 +98,9 @@ class PairEvents:
         i = np.zeros(0, dtype=np.int64)
         return cls(i, i, np.zeros(0), np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.uint8))
 
-    @classmethod
-    def concat(cls, parts) -> PairEvents:
-        return _concat_fields(cls, parts)
-
-    def __len__(self) -> int:
-        return len(self.time)
-
 
 @dataclass(frozen=True)
-class SplitEvents:
+class SplitEvents(_EventArrays):
     """Splits on impact, (K,) each: parent_id, child_id (K, 2), time s, position (K, 3) m,
     speed m/s of the impact, parent mass kg."""
 
@@ -122,16 +116,9 @@ class SplitEvents:
         i = np.zeros(0, dtype=np.int64)
         return cls(i, np.zeros((0, 2), dtype=np.int64), np.zeros(0), np.zeros((0, 3)), np.zeros(0), np.zeros(0))
 
-    @classmethod
-    def concat(cls, parts) -> SplitEvents:
-        return _concat_fields(cls, parts)
-
-    def __len__(self) -> int:
-        return len(self.time)
-
 
 @dataclass(frozen=True)
-class MistEvents:
+class MistEvents(_EventArrays):
     """Mist puffs shed, (K,) each: parent_id, position (K, 3) m, cause :class:`MistCause`."""
 
     parent_id: np.ndarray
@@ -141,9 +128,6 @@ class MistEvents:
     @classmethod
     def empty(cls) -> MistEvents:
         return cls(np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros(0, dtype=np.uint8))
-
-    def __len__(self) -> int:
-        return len(self.cause)
 
 
 @dataclass(frozen=True)

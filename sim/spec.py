@@ -296,7 +296,7 @@ class MistSpec:
 
     enabled: bool = True
     radius: float = param(1.0e-5, gt=0, doc="m (20 um droplets settle at ~1.2 cm/s)")
-    max_particles: int = param(0, ge=0, doc="capacity; 0 means the scene's max_particles")
+    max_particles: int = param(0, ge=0, le=50_000_000, doc="capacity; 0 means the scene's max_particles")
     lifetime: float = param(2.0, gt=0, doc="s")
     lifetime_jitter: float = param(0.3, ge=0, le=1, doc="relative")
     swell: float = param(1.5, ge=0)
@@ -331,7 +331,7 @@ class SceneSpec:
     name: str
     duration: float = param(gt=0, doc="s")
     dt: float = param(gt=0, le=0.1, doc="s")
-    max_particles: int = param(gt=0)
+    max_particles: int = param(gt=0, le=50_000_000, doc="water capacity; ~90 B per slot")
     description: str = ""
     seed: int = param(0, ge=0)
     bounds: BoundsSpec = BoundsSpec()

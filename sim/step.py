@@ -215,7 +215,8 @@ def _resolve_solids(model: Model, state: State, scratch: _Scratch, t0: float, dt
     segment_start[:n] = scratch.start[:n]
     path = np.empty((capacity, 3))
     path[:n] = water.position[:n] - scratch.start[:n]
-    remaining = np.ones(capacity)
+    remaining = np.empty(capacity)  # untouched pages cost nothing: capacities can be huge
+    remaining[:n] = 1.0
     active = np.zeros(capacity, dtype=bool)
     active[:n] = ~scratch.merged[:n]
     materials = solids.materials
@@ -271,7 +272,7 @@ def _resolve_solids(model: Model, state: State, scratch: _Scratch, t0: float, dt
         segment_start[rows] = resting
         path[rows] = outgoing * (left * dt)[:, None]
         remaining[rows] = left
-        active[:] = False
+        active[:count] = False
         active[rows] = ~absorb & (left > 0)
         absorbed_rows = rows[absorb]
         scratch.absorbed[absorbed_rows] = True

@@ -225,3 +225,21 @@ def test_horseshoe_river_bed_band_triangulates():
     run_spec = scenes.load(SCENES / "horseshoe.toml")
     bed = next(s for s in run_spec.scene.solids if s.name == "river_bed")
     assert len(geometry.triangulate_polygon(np.array(bed.vertices))) == len(bed.vertices) - 2
+
+
+def test_a_huge_capacity_costs_nothing_until_used():
+    # Arrays are sized to the capacity but only live rows may be touched each step.
+    import time
+
+    spec = scene(
+        max_particles=20_000_000,
+        mist={"max_particles": 20_000_000},
+        emitters=[JET],
+        solids=[POOL],
+        materials={"pool": {"absorb": True}},
+    )
+    model, state = sim.build(spec, rng=np.random.default_rng(0))
+    begin = time.perf_counter()
+    _, state, _ = run(spec, 25, state, model)
+    assert state.water.count > 0
+    assert time.perf_counter() - begin < 3.0  # 25 steps of ~200 drops; touching 20M rows takes minutes
