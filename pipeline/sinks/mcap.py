@@ -228,12 +228,13 @@ class McapSink:
         stamp = self.last_stamp = time_ns(frame.time)
         messages = []
 
-        def cloud(records: np.ndarray, dtype: np.dtype):
-            return lambda: _cloud(records, dtype, stamp)  # built on the writer thread
+        def cloud(particles: sim.Particles):
+            # Built on the writer thread: a step never modifies the state it returned.
+            return lambda: _cloud(particle_records(particles), PARTICLE_DTYPE, stamp)
 
         if frame.recorded:
-            messages.append(("/water", stamp, cloud(particle_records(frame.state.water), PARTICLE_DTYPE)))
-            messages.append(("/mist", stamp, cloud(particle_records(frame.state.mist), PARTICLE_DTYPE)))
+            messages.append(("/water", stamp, cloud(frame.state.water)))
+            messages.append(("/mist", stamp, cloud(frame.state.mist)))
         impacts = frame.events.impacts
         if len(impacts):
             records = np.empty(len(impacts), dtype=IMPACT_DTYPE)
@@ -241,7 +242,7 @@ class McapSink:
                 records[name] = impacts.position[:, k]
             for name in ("speed", "angle", "mass", "solid", "outcome"):
                 records[name] = getattr(impacts, name)
-            messages.append(("/events/impacts", stamp, cloud(records, IMPACT_DTYPE)))
+            messages.append(("/events/impacts", stamp, _cloud(records, IMPACT_DTYPE, stamp)))
         for level, text in notable_events(frame, self.seen, self.context.model.solids.names):
             entry = Log(level=LOG_LEVELS[level], message=text, name="falls")
             entry.timestamp.FromNanoseconds(stamp)
