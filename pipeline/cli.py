@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import urllib.parse
 from datetime import UTC, datetime
 from pathlib import Path
@@ -299,13 +300,15 @@ BaselineOption = Annotated[Path, typer.Option(help="Folder of baseline files (<s
 def measure(
     paths: list[Path], overrides: list[str] | None, seeds_of, jobs: int
 ) -> dict[str, tuple[scenes.RunSpec | None, dict]]:
-    """scene name -> (run spec or None, {seed: measurements}), running scene files (stats only)
-    and reading run folders (their stats.json)."""
+    """scene name -> (run spec or None, {seed: measurements}), running scene files (stats only,
+    in a temporary folder) and reading run folders (their stats.json)."""
+    with tempfile.TemporaryDirectory(prefix="falls-check-") as folder:
+        return _measure(paths, overrides, seeds_of, jobs, Path(folder))
+
+
+def _measure(paths, overrides, seeds_of, jobs: int, scratch: Path) -> dict[str, tuple[scenes.RunSpec | None, dict]]:
     results: dict[str, tuple[scenes.RunSpec | None, dict]] = {}
     members, specs = [], {}
-    import tempfile
-
-    scratch = Path(tempfile.mkdtemp(prefix="falls-check-"))
     for path in paths:
         if path.is_dir() and (path / "manifest.json").exists():
             manifest = json.loads((path / "manifest.json").read_text())
