@@ -107,13 +107,13 @@ def bench_recording(particles: int, steps: int, rounds: int = 5) -> dict:
     run = RunSpec(spec, RecordingSpec(), AudioSpec(), "bench", "")
 
     def simulate(sinks) -> tuple[float, int]:
-        step_rng, state, live = np.random.default_rng(2), start, 0
+        step_rng, state, live, seen = np.random.default_rng(2), start, 0, set()
         begin = time.perf_counter()
         for index in range(steps):
             result = sim.step(model, state, spec.dt, rng=step_rng)
             state = result.state
             live += state.water.count + state.mist.count
-            frame = StepFrame(index, state.time, state, result.events, sim.step_statistics(state, result.events), True)
+            frame = StepFrame.of(index, result, True, seen, model)
             for sink in sinks:
                 sink.write(frame)
         for sink in sinks:

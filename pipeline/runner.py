@@ -166,19 +166,12 @@ def run(
             sink.open(context)
             opened.append(sink)
         bar = _progress(progress, spec.step_count, spec.name)
-        every = run_spec.recording.every
+        every, seen = run_spec.recording.every, set()
         for index in range(spec.step_count):
             result = sim.step(model, state, spec.dt, rng=rng)
             state = result.state
             steps_done = index + 1
-            frame = StepFrame(
-                index=index,
-                time=state.time,
-                state=state,
-                events=result.events,
-                stats=sim.step_statistics(state, result.events),
-                recorded=index % every == 0 or index == spec.step_count - 1,
-            )
+            frame = StepFrame.of(index, result, index % every == 0 or index == spec.step_count - 1, seen, model)
             for sink in opened:
                 sink.write(frame)
             if bar is not None:

@@ -154,10 +154,8 @@ class StepEvents:
     emitted_count: int
 
 
-#: Names of the per-step statistics, in a fixed order (see :func:`step_statistics`).
-STAT_NAMES = (
-    "water_count",
-    "mist_count",
+#: Statistics that count what happened during a step; they add up over a run.
+COUNT_NAMES = (
     "emitted",
     "impacts",
     "impacts_split",
@@ -169,16 +167,8 @@ STAT_NAMES = (
     *(f"mist_{c.name.lower()}" for c in MistCause),
     *(f"removed_{c.name.lower()}" for c in Removal),
     *(f"overflow_{c.name.lower()}" for c in Overflow),
-    "water_mass",
-    "mist_mass",
-    "removed_mass",
-    "emitted_mass",
-    "kinetic_energy",
-    "struck_count",
 )
-
-
-#: Statistics that describe the state at the end of a step (the rest count events in it).
+#: Statistics that describe the state at the end of a step.
 LEVEL_NAMES = (
     "water_count",
     "mist_count",
@@ -189,8 +179,8 @@ LEVEL_NAMES = (
     "kinetic_energy",
     "struck_count",
 )
-#: Statistics that count what happened during a step; they add up over a run.
-COUNT_NAMES = tuple(name for name in STAT_NAMES if name not in LEVEL_NAMES)
+#: Names of the per-step statistics, in a fixed order (see :func:`step_statistics`).
+STAT_NAMES = COUNT_NAMES + LEVEL_NAMES
 
 
 def kinetic_energy(state: State) -> float:

@@ -66,15 +66,24 @@ class RunContext:
 @dataclass(frozen=True)
 class StepFrame:
     """One step as the sinks see it: ``index`` (0-based), ``time`` s at the step's end, the new
-    ``state``, its ``events``, ``stats`` (:func:`sim.step_statistics`) and whether the particles
-    of this step are to be ``recorded`` (every ``recording.every``-th step)."""
+    ``state``, its ``events``, ``stats`` (:func:`sim.step_statistics`), ``notes`` worth a log
+    line (see :func:`notable_events`) and whether the particles of this step are to be
+    ``recorded`` (every ``recording.every``-th step)."""
 
     index: int
     time: float
     state: sim.State
     events: sim.StepEvents
     stats: dict[str, float]
+    notes: list[tuple[str, str]]
     recorded: bool
+
+    @classmethod
+    def of(cls, index: int, result: sim.StepResult, recorded: bool, seen: set[str], model: sim.Model) -> StepFrame:
+        """The frame of step ``index``; ``seen`` carries the reported firsts across steps."""
+        state, events = result.state, result.events
+        notes = notable_events(events, seen, model.solids.names)
+        return cls(index, state.time, state, events, sim.step_statistics(state, events), notes, recorded)
 
 
 class Sink(Protocol):
@@ -88,21 +97,6 @@ class Sink(Protocol):
     def write(self, frame: StepFrame) -> None: ...
 
     def close(self, status: str) -> None: ...
-
-
-class NullSink:
-    """Records nothing (for timing the simulation alone)."""
-
-    name = "null"
-
-    def open(self, context: RunContext) -> None:
-        pass
-
-    def write(self, frame: StepFrame) -> None:
-        pass
-
-    def close(self, status: str) -> None:
-        pass
 
 
 def time_ns(seconds: float | np.ndarray) -> np.ndarray | int:
@@ -183,12 +177,12 @@ def solid_drawables(model: sim.Model) -> list[dict]:
     return drawables
 
 
-def notable_events(frame: StepFrame, seen: set[str], solid_names: tuple[str, ...]) -> list[tuple[str, str]]:
+def notable_events(events: sim.StepEvents, seen: set[str], solid_names: tuple[str, ...]) -> list[tuple[str, str]]:
     """(level, text) lines worth a log entry: firsts, capacity overflow, and bursts.
 
     ``seen`` remembers which firsts were already reported (updated in place).
     """
-    events, lines = frame.events, []
+    lines = []
 
     def first(key: str, text: str) -> None:
         if key not in seen:

@@ -18,6 +18,7 @@ so recording overlaps the next simulation step; message order is preserved.
 
 from __future__ import annotations
 
+import functools
 import json
 import queue
 import threading
@@ -37,7 +38,6 @@ from pipeline.sinks.base import (
     STATE_COLORS,
     RunContext,
     StepFrame,
-    notable_events,
     solid_drawables,
     time_ns,
 )
@@ -81,6 +81,7 @@ EVENT_SCHEMA = {
 }
 
 
+@functools.cache
 def _fields(dtype: np.dtype) -> list[PackedElementField]:
     return [
         PackedElementField(
@@ -172,7 +173,6 @@ class McapSink:
             data=context.run.source_text.encode(),
         )
         self._add("/solids", 0, self._solids())
-        self.seen: set[str] = set()
         self.last_stamp = 0
         self.pending: queue.Queue = queue.Queue(maxsize=8)
         self.failure: BaseException | None = None
@@ -243,7 +243,7 @@ class McapSink:
             for name in ("speed", "angle", "mass", "solid", "outcome"):
                 records[name] = getattr(impacts, name)
             messages.append(("/events/impacts", stamp, _cloud(records, IMPACT_DTYPE, stamp)))
-        for level, text in notable_events(frame, self.seen, self.context.model.solids.names):
+        for level, text in frame.notes:
             entry = Log(level=LOG_LEVELS[level], message=text, name="falls")
             entry.timestamp.FromNanoseconds(stamp)
             messages.append(("/events/log", stamp, entry.SerializeToString()))

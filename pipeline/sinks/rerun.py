@@ -27,7 +27,6 @@ from pipeline.sinks.base import (
     RunContext,
     StepFrame,
     focus_box,
-    notable_events,
     solid_drawables,
     time_ns,
 )
@@ -79,7 +78,6 @@ class RerunSink:
         self.series_steps: list[int] = []
         self.series_times: list[float] = []
         self.log_lines: list[tuple[int, float, str, str]] = []
-        self.seen: set[str] = set()
 
     def _blueprint(self) -> rrb.Blueprint:
         low, high = focus_box(self.context.model)
@@ -143,7 +141,7 @@ class RerunSink:
         self.series_times.append(frame.time)
         for name in self.series:
             self.series[name].append(float(frame.stats[name]))
-        for level, text in notable_events(frame, self.seen, self.context.model.solids.names):
+        for level, text in frame.notes:
             self.log_lines.append((frame.index, frame.time, level, text))
         if frame.recorded:
             self._log_particles(frame)
