@@ -167,7 +167,7 @@ def _execute_dask(members: Sequence[Member], jobs: int, scheduler: str, finish) 
     try:
         if scheduler == "local":
             cluster = LocalCluster(
-                n_workers=max(1, jobs), threads_per_worker=1, processes=True, dashboard_address=None, host="127.0.0.1"
+                n_workers=max(1, jobs), threads_per_worker=1, processes=True, dashboard_address=":0", host="127.0.0.1"
             )
             client = Client(cluster)
         else:

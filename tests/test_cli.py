@@ -227,7 +227,7 @@ def test_sweep_on_a_dask_cluster_matches_the_process_pool(tmp_path):
     relabel = lambda rows: [dict(r, label=r["label"]) for r in comparable(rows)]  # noqa: E731
     assert relabel(sweep_rows(local)) == relabel(sweep_rows(pool))
     with distributed.LocalCluster(
-        n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=None
+        n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=":0"
     ) as cluster:
         remote = tmp_path / "remote"
         result = falls(
