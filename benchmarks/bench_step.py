@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 import sim
+from pipeline.memory import retain_freed_memory
 from pipeline.scenes import AudioSpec, RecordingSpec, RunSpec
 from pipeline.sinks.base import RunContext, StepFrame
 from pipeline.sinks.mcap import McapSink
@@ -149,7 +150,12 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000, 1_000_000])
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--record", action="store_true", help="also time the .rrd and MCAP sinks")
+    parser.add_argument(
+        "--default-malloc", action="store_true", help="leave glibc's allocator as it is (falls run tunes it)"
+    )
     args = parser.parse_args()
+    if not args.default_malloc:
+        retain_freed_memory()
     if args.record:
         print(f"{'particles':>10} {'bare ms':>8} {'recorded ms':>12} {'overhead':>9}  bytes per particle-step")
         for size in args.sizes:

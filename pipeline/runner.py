@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 import sim
+from pipeline.memory import retain_freed_memory
 from pipeline.scenes import RunSpec
 from pipeline.sinks.audio import AudioSink
 from pipeline.sinks.base import PARTIAL, RunContext, Sink, StepFrame
@@ -109,6 +110,7 @@ def run(
     progress: bool = False,
 ) -> RunResult:
     """Simulate ``run_spec`` to its duration, recording with ``sinks`` into ``out_dir``."""
+    retain_freed_memory()
     spec = run_spec.scene
     seed = spec.seed if seed is None else int(seed)
     unknown = sorted(set(sinks) - set(SINKS))

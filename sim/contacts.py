@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,7 +41,30 @@ def search_radius(radius: np.ndarray, path: np.ndarray) -> float:
     return 2.0 * float(radius.max()) + 0.5 * float(spread)
 
 
+def search_tasks(start: np.ndarray, path: np.ndarray, radius: np.ndarray) -> list[Callable[[], np.ndarray]]:
+    """Independent search tasks (see :func:`sim.neighbors.pair_tasks`) for the pairs whose
+    spheres first touch while approaching during the step; combine their results with
+    :func:`sim.neighbors.merge_pairs`.
+
+    Shapes: start, path (m, the step's displacement) (N, 3); radius (N,) m.
+    """
+
+    def touching(i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        # np.take gathers rows ~3x faster than fancy indexing.
+        p0 = np.take(start, i, axis=0) - np.take(start, j, axis=0)
+        dp = np.take(path, i, axis=0) - np.take(path, j, axis=0)
+        reach = np.take(radius, i) + np.take(radius, j)
+        a = vec.dot(dp, dp)
+        b = vec.dot(p0, dp)
+        closest = np.clip(-b / np.where(a > 0, a, 1.0), 0.0, 1.0)
+        gap = p0 + closest[:, None] * dp
+        return (b < 0) & (vec.dot(gap, gap) < reach * reach)
+
+    return neighbors.pair_tasks(start + 0.5 * path, search_radius(radius, path), keep=touching)
+
+
 def find_contacts(
+    pairs: np.ndarray,
     start: np.ndarray,
     path: np.ndarray,
     velocity: np.ndarray,
@@ -50,23 +74,15 @@ def find_contacts(
     *,
     rng: np.random.Generator,
 ) -> Contacts:
-    """Pairs whose spheres first touch while approaching during the step.
-
-    Shapes: start, path (m, the step's displacement), velocity (m/s) (N, 3); radius (N,) m.
-    """
-    pairs = neighbors.candidate_pairs(start + 0.5 * path, search_radius(radius, path))
-    i, j = np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1])
-    # np.take gathers rows ~3x faster than fancy indexing.
-    p0 = np.take(start, i, axis=0) - np.take(start, j, axis=0)
-    dp = np.take(path, i, axis=0) - np.take(path, j, axis=0)
-    reach = np.take(radius, i) + np.take(radius, j)
-    a = np.einsum("ij,ij->i", dp, dp)
-    b = np.einsum("ij,ij->i", p0, dp)
-    c = np.einsum("ij,ij->i", p0, p0) - reach * reach
-    closest = np.clip(-b / np.where(a > 0, a, 1.0), 0.0, 1.0)
-    gap = p0 + closest[:, None] * dp
-    touch = (b < 0) & (np.einsum("ij,ij->i", gap, gap) < reach * reach)
-    i, j, p0, dp, a, b, c = i[touch], j[touch], p0[touch], dp[touch], a[touch], b[touch], c[touch]
+    """First touch, normal, relative speed and outcome of the touching ``pairs`` (P, 2) found
+    by :func:`search_tasks`. Shapes as there; velocity (N, 3) m/s."""
+    i, j = pairs[:, 0], pairs[:, 1]
+    p0 = start[i] - start[j]
+    dp = path[i] - path[j]
+    reach = radius[i] + radius[j]
+    a = vec.dot(dp, dp)
+    b = vec.dot(p0, dp)
+    c = vec.dot(p0, p0) - reach * reach
     fraction = np.where(c <= 0, 0.0, (-b - np.sqrt(np.maximum(b * b - a * c, 0.0))) / np.where(a > 0, a, 1.0))
     fraction = np.clip(fraction, 0.0, 1.0)
     at = p0 + fraction[:, None] * dp

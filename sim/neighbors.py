@@ -6,15 +6,19 @@ Pairs come from ``scipy.spatial.cKDTree``; density counts and local means use a 
 
 from __future__ import annotations
 
-import threading
+import itertools
+from collections.abc import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from sim import vec
+from sim import parallel, vec
 
-#: Above this many points the pair search splits into two slabs searched on two threads.
+#: Below this many points a pair search is one task (a thread costs ~50 us).
 PARALLEL_POINTS = 40_000
+#: Slabs a large pair search is cut into; with the mist's motion as a fourth task this
+#: balances the two threads best (measured against 2 and 4).
+SLABS = 3
 #: Bits per axis of the Morton code used to sort particles spatially.
 MORTON_BITS = 10
 
@@ -30,34 +34,60 @@ def _pairs(points: np.ndarray, radius: float) -> np.ndarray:
     return build_tree(points).query_pairs(radius, output_type="ndarray")
 
 
-def candidate_pairs(points: np.ndarray, radius: float) -> np.ndarray:
-    """(P, 2) index pairs (i, j) of ``points`` (N, 3) closer than ``radius`` (m).
+def pair_tasks(
+    points: np.ndarray, radius: float, keep: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+) -> list[Callable[[], np.ndarray]]:
+    """Independent searches whose results, passed to :func:`merge_pairs`, are the pairs of
+    ``points`` (N, 3) closer than ``radius`` (m) for which ``keep(i, j)`` (a (P,) bool mask
+    of index arrays i, j) is true if it is given.
 
-    Large sets are cut at the median of their longest axis into two slabs overlapping by
-    ``radius``, searched on two threads (cKDTree releases the GIL); a pair found in both
-    slabs is kept once. The output order is deterministic.
+    Large sets are cut across their longest axis into :data:`SLABS` slabs of equal count,
+    each widened by ``radius`` so that every pair lies wholly inside the slab holding its
+    lower point, which alone reports it; each task builds and searches one slab's tree and
+    filters its pairs with ``keep``.
     """
     if len(points) < 2 or radius <= 0:
-        return np.zeros((0, 2), dtype=np.intp)
+        return []
+
+    def kept(pairs: np.ndarray) -> np.ndarray:
+        if keep is None or len(pairs) == 0:
+            return pairs
+        return pairs[keep(np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1]))]
+
     if len(points) < PARALLEL_POINTS:
-        return _pairs(points, radius)
-    axis = int(np.argmax(vec.column_max(points) - vec.column_min(points)))
+        return [lambda: kept(_pairs(points, radius))]
+    # Axis and cuts from every 16th point: near-quantile cuts are as good, at a sixteenth of the cost.
+    sample = points[::16]
+    axis = int(np.argmax(vec.column_max(sample) - vec.column_min(sample)))
     coordinate = points[:, axis]
-    cut = float(np.median(coordinate))
-    slabs = [np.flatnonzero(coordinate < cut + radius), np.flatnonzero(coordinate >= cut)]
-    found: list[np.ndarray] = [np.zeros((0, 2), dtype=np.intp)] * 2
+    cuts = np.r_[-np.inf, np.quantile(sample[:, axis], np.arange(1, SLABS) / SLABS), np.inf]
 
-    def search(k: int) -> None:
-        found[k] = slabs[k][_pairs(points[slabs[k]], radius)]
+    def slab(low: float, high: float) -> np.ndarray:
+        rows = np.flatnonzero((coordinate >= low) & (coordinate < high + radius))
+        pairs = rows[_pairs(points[rows], radius)]
+        lower = np.minimum(coordinate[pairs[:, 0]], coordinate[pairs[:, 1]])
+        return kept(pairs[lower < high])
 
-    worker = threading.Thread(target=search, args=(1,))
-    worker.start()
-    search(0)
-    worker.join()
-    low, high = found
-    # Pairs wholly inside the overlap belong to the upper slab.
-    low = low[(coordinate[low[:, 0]] < cut) | (coordinate[low[:, 1]] < cut)]
-    return np.concatenate([low, high])
+    return [lambda low=low, high=high: slab(low, high) for low, high in itertools.pairwise(cuts)]
+
+
+def merge_pairs(found: list[np.ndarray]) -> np.ndarray:
+    """(P, 2) pairs from :func:`pair_tasks` results, i < j, sorted by (i, j): the order does
+    not depend on how the search was cut up."""
+    if not found:
+        return np.zeros((0, 2), dtype=np.intp)
+    pairs = np.concatenate(found)
+    if len(pairs) == 0:
+        return pairs
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+
+
+def candidate_pairs(
+    points: np.ndarray, radius: float, keep: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+) -> np.ndarray:
+    """(P, 2) index pairs (i < j, sorted) of ``points`` (N, 3) closer than ``radius`` (m) and,
+    if ``keep`` is given, with ``keep(i, j)`` true; searched on both cores (see :func:`pair_tasks`)."""
+    return merge_pairs(parallel.run_all(pair_tasks(points, radius, keep)))
 
 
 def cell_index(columns: list[np.ndarray]) -> tuple[np.ndarray, int]:
@@ -97,29 +127,51 @@ def count_in_wind_cells(points: np.ndarray, direction: np.ndarray, width: float,
 
 def cell_mean(query: np.ndarray, points: np.ndarray, values: np.ndarray, size: float) -> np.ndarray:
     """Mean of ``values`` (N, 3) over the ``points`` (N, 3) sharing each query point's cell of a
-    grid ``size`` (m) wide; zero where a query's cell holds no point. (Q, 3).
+    grid ``size`` (m) wide (cell boundaries at multiples of ``size``); zero where a query's cell
+    holds no point. (Q, 3).
 
-    Cost O(N log Q): only the cells holding a query are numbered.
+    Points are looked up in a table over the cells of the queries' bounding box (O(N); only
+    the points inside it when they are few); a box of more than a few million cells falls
+    back to a sorted search.
     """
     if len(points) == 0 or len(query) == 0:
         return np.zeros((len(query), values.shape[1]))
-    low = np.minimum(vec.column_min(query), vec.column_min(points))
+    origin = np.floor(vec.column_min(query) / size)
+    shape = (np.floor(vec.column_max(query) / size) - origin + 1).astype(np.int64)
+    low, high = origin * size, (origin + shape) * size
+    near = np.flatnonzero(~vec.outside_box(points, low, high))
+    if len(near) < len(points) // 4:  # else gathering them costs more than it saves
+        points, values = np.take(points, near, axis=0), np.take(values, near, axis=0)
 
-    def keys(p: np.ndarray) -> np.ndarray:
-        cells = [np.floor((p[:, k] - low[k]) / size).astype(np.int64) for k in range(3)]
-        return (cells[0] << 42) | (cells[1] << 21) | cells[2]  # 2^21 cells per axis
+    def cells(p: np.ndarray) -> np.ndarray:
+        """(len(p),) linear cell numbers inside the box; -1 for points on its faces that
+        rounding puts in a cell beyond it."""
+        linear = np.zeros(len(p), dtype=np.int64)
+        inside = np.ones(len(p), dtype=bool)
+        for k in range(3):
+            c = np.floor(p[:, k] / size).astype(np.int64) - int(origin[k])
+            inside &= (c >= 0) & (c < shape[k])
+            linear *= shape[k]
+            linear += c
+        return np.where(inside, linear, -1)
 
-    query_keys = keys(query)
-    cells, query_cell = np.unique(query_keys, return_inverse=True)
-    point_keys = keys(points)
-    slot = np.minimum(np.searchsorted(cells, point_keys), len(cells) - 1)
-    hit = cells[slot] == point_keys
+    query_cells, point_cells = cells(query), cells(points)
+    occupied, query_slot = np.unique(query_cells, return_inverse=True)
+    total = int(shape[0]) * int(shape[1]) * int(shape[2])
+    if total <= max(8 * len(points), 1 << 22):
+        table = np.full(total + 1, -1, dtype=np.int64)  # the last entry serves -1
+        table[occupied] = np.arange(len(occupied))
+        slot = table[point_cells]
+    else:
+        slot = np.minimum(np.searchsorted(occupied, point_cells), len(occupied) - 1)
+        slot[occupied[slot] != point_cells] = -1
+    hit = slot >= 0
     slot = slot[hit]
-    counts = np.bincount(slot, minlength=len(cells))
+    counts = np.bincount(slot, minlength=len(occupied))
     sums = np.stack(
-        [np.bincount(slot, weights=values[hit, k], minlength=len(cells)) for k in range(values.shape[1])], 1
+        [np.bincount(slot, weights=values[hit, k], minlength=len(occupied)) for k in range(values.shape[1])], 1
     )
-    return sums[query_cell.ravel()] / np.maximum(counts[query_cell.ravel()], 1)[:, None]
+    return sums[query_slot.ravel()] / np.maximum(counts[query_slot.ravel()], 1)[:, None]
 
 
 def _spread_bits(values: np.ndarray) -> np.ndarray:

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim import contacts, emit, forces, mist, neighbors, vec
+from sim import contacts, emit, forces, mist, neighbors, parallel, vec
 from sim.events import (
     ImpactEvents,
     ImpactOutcome,
@@ -71,10 +71,12 @@ def step(model: Model, state: State, dt: float, *, rng: np.random.Generator) -> 
     start_speed = vec.norm(water.velocity[:n])
 
     _move_water(model, water, t0, dt)
-    mist.advance(model, out.mist, water, t0, dt, rng=rng)
-    pair_events, merged_count = _resolve_pairs(model, out, scratch, t0, dt, rng=rng)
+    path = water.position[:n] - scratch.start[:n]
+    search = contacts.search_tasks(scratch.start[:n], path, water.radius[:n]) if model.collision.enabled else []
+    # The mist's motion does not depend on the water's contacts: it runs alongside the search.
+    found = parallel.run_all([lambda: _move_mist(model, out.mist, water, t0, dt, rng=rng), *search])[1:]
+    pair_events, merged_count = _resolve_pairs(model, out, scratch, neighbors.merge_pairs(found), path, t0, dt, rng=rng)
     impacts, splits, impact_rows, split_rows = _resolve_solids(model, out, scratch, t0, dt, overflow, rng=rng)
-    _hold_mist(model, out.mist)
     mist_events = _shed_mist(
         model, out, scratch, n, start_speed, impacts, impact_rows, split_rows, dt, overflow, rng=rng
     )
@@ -105,32 +107,37 @@ def _move_water(model: Model, water: Particles, time: float, dt: float) -> None:
     if n == 0:
         return
     position, velocity = water.live("position"), water.live("velocity")
+    radius, mass = water.live("radius"), water.live("mass")
     if model.winds:
         air = forces.air_velocity(model.winds, position, time, shielded=True)
     else:
         air = np.zeros_like(position)
-    if model.physics.drag:
-        rate = forces.drag_rate(water.live("radius"), water.live("mass"), velocity - air, model.physics)
-    else:
-        rate = np.zeros(n)
-    new_position, new_velocity = forces.integrate(position, velocity, air, rate, model.gravity, dt)
-    water.position[:n] = new_position
-    water.velocity[:n] = new_velocity
+
+    def move(rows: slice) -> None:
+        if model.physics.drag:
+            rate = forces.drag_rate(radius[rows], mass[rows], velocity[rows] - air[rows], model.physics)
+        else:
+            rate = np.zeros(len(radius[rows]))
+        position[rows], velocity[rows] = forces.integrate(
+            position[rows], velocity[rows], air[rows], rate, model.gravity, dt
+        )
+
+    vec.blockwise(n, move)
     water.age[:n] += dt
 
 
 def _resolve_pairs(
-    model: Model, state: State, scratch: _Scratch, t0: float, dt: float, *, rng
+    model: Model, state: State, scratch: _Scratch, pairs: np.ndarray, path: np.ndarray, t0: float, dt: float, *, rng
 ) -> tuple[PairEvents, int]:
-    """Water-water contacts along the straight paths start -> position (in place)."""
+    """Water-water contacts of the touching ``pairs`` (P, 2) along the straight paths
+    start -> start + ``path`` (in place)."""
     water = state.water
     n = water.count
-    if not model.collision.enabled or n < 2:
+    if len(pairs) == 0:
         return PairEvents.empty(), 0
     start = scratch.start[:n]
-    path = water.position[:n] - start
     found = contacts.find_contacts(
-        start, path, water.velocity[:n], water.radius[:n], model.collision, model.physics, rng=rng
+        pairs, start, path, water.velocity[:n], water.radius[:n], model.collision, model.physics, rng=rng
     )
     if len(found.i) == 0:
         return PairEvents.empty(), 0
@@ -360,6 +367,13 @@ def _split(model: Model, state: State, scratch: _Scratch, rows, solid, incoming,
         mass=parent_mass,
     )
     return children, events
+
+
+def _move_mist(model: Model, puffs: Particles, water: Particles, t0: float, dt: float, *, rng) -> None:
+    """Winds, entrainment by ``water``, turbulence and drag move the mist; puffs reaching a
+    solid stay at its surface (in place)."""
+    mist.advance(model, puffs, water, t0, dt, rng=rng)
+    _hold_mist(model, puffs)
 
 
 def _hold_mist(model: Model, puffs: Particles) -> None:

@@ -8,7 +8,7 @@ from conftest import SCENES, quiet, run, scene
 
 import sim
 from pipeline import scenes
-from sim import geometry, neighbors
+from sim import geometry, neighbors, parallel, vec
 
 JET = {"kind": "nozzle", "position": [0, 0, 1], "direction": [0.3, 0, 1], "speed": 5.0, "rate": 2000, "spread_deg": 8}
 POOL = {"kind": "plane", "material": "pool"}
@@ -187,11 +187,61 @@ def brute_pairs(points, radius):
 
 @pytest.mark.parametrize("parallel_points", [10**9, 100])
 def test_candidate_pairs_match_brute_force(monkeypatch, rng, parallel_points):
-    monkeypatch.setattr(neighbors, "PARALLEL_POINTS", parallel_points)  # 100 forces the two-slab path
+    monkeypatch.setattr(neighbors, "PARALLEL_POINTS", parallel_points)  # 100 forces the slab path
     points = rng.uniform(0, 1, (1500, 3))
     found = neighbors.candidate_pairs(points, 0.05)
     assert len(found) == len({tuple(sorted(p)) for p in found})  # no duplicates
     assert {tuple(sorted(p)) for p in found} == brute_pairs(points, 0.05)
+
+
+@pytest.mark.parametrize("parallel_points", [10**9, 100])
+def test_candidate_pairs_keep_filters_each_slab(monkeypatch, rng, parallel_points):
+    monkeypatch.setattr(neighbors, "PARALLEL_POINTS", parallel_points)
+    points = rng.uniform(0, 1, (1500, 3))
+    found = neighbors.candidate_pairs(points, 0.05, keep=lambda i, j: (i + j) % 3 == 0)
+    expected = {(a, b) for a, b in brute_pairs(points, 0.05) if (a + b) % 3 == 0}
+    assert len(found) == len(expected)
+    assert {tuple(sorted(p)) for p in found} == expected
+
+
+def test_blocks_cover_every_row_once_and_task_errors_reach_the_caller():
+    touched = np.zeros(101, dtype=int)
+
+    def work(rows):
+        touched[rows] += 1
+
+    vec.blockwise(101, work, rows=10)
+    assert (touched == 1).all()
+
+    def fail():
+        raise MemoryError("helper thread")
+
+    assert parallel.run_all([lambda k=k: k * k for k in range(7)]) == [k * k for k in range(7)]
+    with pytest.raises(MemoryError, match="helper thread"):
+        parallel.run_all([lambda: None, fail, lambda: None])
+
+
+def test_pair_order_does_not_depend_on_how_the_search_is_cut(monkeypatch, rng):
+    points = rng.uniform(0, 1, (3000, 3))
+    whole = neighbors.candidate_pairs(points, 0.04)
+    monkeypatch.setattr(neighbors, "PARALLEL_POINTS", 100)
+    for slabs in (2, 3, 7):
+        monkeypatch.setattr(neighbors, "SLABS", slabs)
+        assert np.array_equal(neighbors.candidate_pairs(points, 0.04), whole)
+    assert (whole[:, 0] < whole[:, 1]).all()
+
+
+def test_cell_means_match_brute_force_over_a_global_grid(rng):
+    points = rng.uniform(-1, 1, (3000, 3))
+    values = rng.normal(0, 1, (3000, 3))
+    query = rng.uniform(-0.2, 0.3, (200, 3))  # a corner of the cloud: most points are skipped
+    size = 0.1
+    mean = neighbors.cell_mean(query, points, values, size)
+    query_cell, point_cell = np.floor(query / size), np.floor(points / size)
+    for q in range(len(query)):
+        same = (point_cell == query_cell[q]).all(axis=1)
+        expected = values[same].mean(axis=0) if same.any() else np.zeros(3)
+        assert np.allclose(mean[q], expected)
 
 
 def test_wind_cell_counts_and_cell_means(rng):
@@ -243,3 +293,15 @@ def test_a_huge_capacity_costs_nothing_until_used():
     _, state, _ = run(spec, 25, state, model)
     assert state.water.count > 0
     assert time.perf_counter() - begin < 3.0  # 25 steps of ~200 drops; touching 20M rows takes minutes
+
+
+def test_cell_means_of_a_huge_box_use_the_sorted_search(rng):
+    points = rng.uniform(0, 1, (500, 3))
+    values = rng.normal(0, 1, (500, 3))
+    query = np.vstack([points[:5], [[5000.0, 5000.0, 5000.0]]])  # a box of ~10^17 cells
+    mean = neighbors.cell_mean(query, points, values, 0.5)
+    cell = np.floor(points / 0.5)
+    for q in range(5):
+        same = (cell == np.floor(query[q] / 0.5)).all(axis=1)
+        assert np.allclose(mean[q], values[same].mean(axis=0))
+    assert np.allclose(mean[5], 0.0)
