@@ -73,8 +73,10 @@ def step(model: Model, state: State, dt: float, *, rng: np.random.Generator) -> 
     _move_water(model, water, t0, dt)
     path = water.position[:n] - scratch.start[:n]
     search = contacts.search_tasks(scratch.start[:n], path, water.radius[:n]) if model.collision.enabled else []
-    # The mist's motion does not depend on the water's contacts: it runs alongside the search.
-    found = parallel.run_all([lambda: _move_mist(model, out.mist, water, t0, dt, rng=rng), *search])[1:]
+    # The mist's motion does not depend on the water's contacts: it runs alongside a search
+    # cut into slabs (a small search is one task, and a thread would cost more than it saves).
+    tasks = [lambda: _move_mist(model, out.mist, water, t0, dt, rng=rng), *search]
+    found = (parallel.run_all(tasks) if len(search) > 1 else [task() for task in tasks])[1:]
     pair_events, merged_count = _resolve_pairs(model, out, scratch, neighbors.merge_pairs(found), path, t0, dt, rng=rng)
     impacts, splits, impact_rows, split_rows = _resolve_solids(model, out, scratch, t0, dt, overflow, rng=rng)
     mist_events = _shed_mist(
