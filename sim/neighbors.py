@@ -139,8 +139,9 @@ def cell_mean(query: np.ndarray, points: np.ndarray, values: np.ndarray, size: f
     origin = np.floor(vec.column_min(query) / size)
     shape = (np.floor(vec.column_max(query) / size) - origin + 1).astype(np.int64)
     low, high = origin * size, (origin + shape) * size
-    near = np.flatnonzero(~vec.outside_box(points, low, high))
-    if len(near) < len(points) // 4:  # else gathering them costs more than it saves
+    inside = ~vec.outside_box(points, low, high)
+    if np.count_nonzero(inside) < len(points) // 4:  # else gathering them costs more than it saves
+        near = np.flatnonzero(inside)
         points, values = np.take(points, near, axis=0), np.take(values, near, axis=0)
 
     def cells(p: np.ndarray) -> np.ndarray:
