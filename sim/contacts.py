@@ -9,7 +9,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from sim import neighbors, vec
+from sim import neighbors, parallel, vec
 from sim.events import PairOutcome
 from sim.spec import CollisionSpec, PhysicsSpec
 
@@ -28,39 +28,82 @@ class Contacts:
     outcome: np.ndarray
 
 
-def search_radius(radius: np.ndarray, path: np.ndarray) -> float:
-    """Localisation radius (m) for a search on path midpoints.
+#: Largest error allowed in a predicted path midpoint, as a share of the drops' median radius;
+#: beyond it the search is run again on the actual paths (drag and wind bend a 4 m/s, 1.5 mm
+#: drop's 4 ms step by ~0.04 mm, 3 % of its radius).
+PREDICTION_MARGIN = 0.25
 
-    Two paths can touch only if their midpoints are closer than r_i + r_j + |d_i - d_j| / 2;
-    |d_i - d_j| is bounded by the diagonal of the bounding box of all step displacements,
-    so only relative motion (not the global top speed) widens the search.
+
+def search_reach(radius: np.ndarray, path: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    """(N,) m: reaches for a search on path midpoints, such that two spheres can touch during
+    the step only if their midpoints are closer than the sum of their reaches.
+
+    Paths i, j from start s to s + d touch only if |m_i - m_j| < r_i + r_j + |d_i - d_j| / 2
+    (midpoints m = s + d / 2), and |d_i - d_j| <= |d_i - c| + |d_j - c| for any common c:
+    reach = r + |d - c| / 2 with c the median displacement, so that only motion relative to
+    the bulk of the water widens the search. If the paths are predictions whose midpoints may
+    be up to ``margin`` m off, each reach grows by 2 ``margin``.
     """
     if len(radius) == 0:
-        return 0.0
-    spread = np.linalg.norm(vec.column_max(path) - vec.column_min(path))
-    return 2.0 * float(radius.max()) + 0.5 * float(spread)
+        return np.zeros(0)
+    common = np.median(path[::16], axis=0)
+    return radius + 0.5 * vec.norm(path - common) + 2.0 * margin
 
 
-def search_tasks(start: np.ndarray, path: np.ndarray, radius: np.ndarray) -> list[Callable[[], np.ndarray]]:
-    """Independent search tasks (see :func:`sim.neighbors.pair_tasks`) for the pairs whose
-    spheres first touch while approaching during the step; combine their results with
-    :func:`sim.neighbors.merge_pairs`.
+@dataclass(frozen=True)
+class PairSearch:
+    """A search for touching pairs started on predicted paths, so that its tree work runs
+    while the water actually moves; :meth:`touching` checks the prediction and finishes it.
 
-    Shapes: start, path (m, the step's displacement) (N, 3); radius (N,) m.
+    Shapes: start, predicted (the predicted step displacement, m) (N, 3); radius (N,) m;
+    margin, m, the largest midpoint error the search allows; tasks for
+    :func:`sim.parallel.run_all`, whose results :meth:`touching` takes.
     """
 
-    def touching(i: np.ndarray, j: np.ndarray) -> np.ndarray:
-        # np.take gathers rows ~3x faster than fancy indexing.
-        p0 = np.take(start, i, axis=0) - np.take(start, j, axis=0)
-        dp = np.take(path, i, axis=0) - np.take(path, j, axis=0)
-        reach = np.take(radius, i) + np.take(radius, j)
-        a = vec.dot(dp, dp)
-        b = vec.dot(p0, dp)
-        closest = np.clip(-b / np.where(a > 0, a, 1.0), 0.0, 1.0)
-        gap = p0 + closest[:, None] * dp
-        return (b < 0) & (vec.dot(gap, gap) < reach * reach)
+    start: np.ndarray
+    predicted: np.ndarray
+    radius: np.ndarray
+    margin: float
+    tasks: list[Callable[[], np.ndarray]]
 
-    return neighbors.pair_tasks(start + 0.5 * path, search_radius(radius, path), keep=touching)
+    @classmethod
+    def predict(
+        cls, start: np.ndarray, velocity: np.ndarray, radius: np.ndarray, gravity: np.ndarray, dt: float
+    ) -> PairSearch:
+        """Search on the drag-free paths v dt + g dt^2 / 2 of drops at ``start`` (N, 3) m
+        moving at ``velocity`` (N, 3) m/s, ``radius`` (N,) m."""
+        predicted = velocity * dt + 0.5 * dt * dt * gravity
+        margin = PREDICTION_MARGIN * float(np.median(radius[::16])) if len(radius) else 0.0
+        tasks = neighbors.pair_tasks(start + 0.5 * predicted, search_reach(radius, predicted, margin))
+        return cls(start, predicted, radius, margin, tasks)
+
+    def touching(self, found: list[np.ndarray], path: np.ndarray) -> np.ndarray:
+        """:func:`touching_pairs` for the actual paths start -> start + ``path`` (N, 3), from
+        the results of :attr:`tasks`; searched again if a midpoint strayed beyond the margin."""
+        if len(path) and float(vec.norm(path - self.predicted).max()) > 2.0 * self.margin:
+            return touching_pairs(self.start, path, self.radius)
+        return _touching(neighbors.merge_pairs(found), self.start, path, self.radius)
+
+
+def touching_pairs(start: np.ndarray, path: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """(P, 2) pairs (i < j, sorted) whose spheres first touch while approaching along the
+    straight paths start -> start + path (both (N, 3) m); radius (N,) m."""
+    found = parallel.run_all(neighbors.pair_tasks(start + 0.5 * path, search_reach(radius, path)))
+    return _touching(neighbors.merge_pairs(found), start, path, radius)
+
+
+def _touching(pairs: np.ndarray, start: np.ndarray, path: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """The ``pairs`` (P, 2) that first touch while approaching (see :func:`touching_pairs`)."""
+    i, j = pairs[:, 0], pairs[:, 1]
+    # np.take gathers rows ~3x faster than fancy indexing.
+    p0 = np.take(start, i, axis=0) - np.take(start, j, axis=0)
+    dp = np.take(path, i, axis=0) - np.take(path, j, axis=0)
+    reach = np.take(radius, i) + np.take(radius, j)
+    a = vec.dot(dp, dp)
+    b = vec.dot(p0, dp)
+    closest = np.clip(-b / np.where(a > 0, a, 1.0), 0.0, 1.0)
+    gap = p0 + closest[:, None] * dp
+    return pairs[(b < 0) & (vec.dot(gap, gap) < reach * reach)]
 
 
 def find_contacts(
@@ -75,7 +118,7 @@ def find_contacts(
     rng: np.random.Generator,
 ) -> Contacts:
     """First touch, normal, relative speed and outcome of the touching ``pairs`` (P, 2) found
-    by :func:`search_tasks`. Shapes as there; velocity (N, 3) m/s."""
+    by :func:`touching_pairs`. Shapes as there; velocity (N, 3) m/s."""
     i, j = pairs[:, 0], pairs[:, 1]
     p0 = start[i] - start[j]
     dp = path[i] - path[j]

@@ -16,9 +16,12 @@ from sim import parallel, vec
 
 #: Below this many points a pair search is one task (a thread costs ~50 us).
 PARALLEL_POINTS = 40_000
-#: Slabs a large pair search is cut into; with the mist's motion as a fourth task this
-#: balances the two threads best (measured against 2 and 4).
+#: Slabs a large pair search is cut into; beside the step's motion this balances the two
+#: threads best (measured against 2 and 4).
 SLABS = 3
+#: Points whose reach lies above this quantile of all reaches search their own neighbourhoods;
+#: the rest share one query radius, twice the quantile.
+SHARED_REACH_QUANTILE = 0.999
 #: Bits per axis of the Morton code used to sort particles spatially.
 MORTON_BITS = 10
 
@@ -28,34 +31,47 @@ def build_tree(points: np.ndarray) -> cKDTree:
     return cKDTree(points, leafsize=16, balanced_tree=False, compact_nodes=False)
 
 
-def _pairs(points: np.ndarray, radius: float) -> np.ndarray:
-    if len(points) < 2:
-        return np.zeros((0, 2), dtype=np.intp)
-    return build_tree(points).query_pairs(radius, output_type="ndarray")
-
-
-def pair_tasks(
-    points: np.ndarray, radius: float, keep: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
-) -> list[Callable[[], np.ndarray]]:
+def pair_tasks(points: np.ndarray, reach: np.ndarray | float) -> list[Callable[[], np.ndarray]]:
     """Independent searches whose results, passed to :func:`merge_pairs`, are the pairs of
-    ``points`` (N, 3) closer than ``radius`` (m) for which ``keep(i, j)`` (a (P,) bool mask
-    of index arrays i, j) is true if it is given.
+    ``points`` (N, 3) no farther apart than the sum of their ``reach`` (N,) or scalar, m.
 
-    Large sets are cut across their longest axis into :data:`SLABS` slabs of equal count,
-    each widened by ``radius`` so that every pair lies wholly inside the slab holding its
-    lower point, which alone reports it; each task builds and searches one slab's tree and
-    filters its pairs with ``keep``.
+    The tree's cost grows with its query radius, and a few long reaches would set it for all:
+    one ``query_pairs`` takes every pair within twice the :data:`SHARED_REACH_QUANTILE` reach,
+    and the points reaching farther query their own balls; exact distances then drop the
+    pairs out of reach. Large sets are cut across their longest axis into :data:`SLABS` slabs
+    of equal count, each widened by twice the longest reach so that every pair lies wholly
+    inside the slab holding its lower point, which alone reports it; each task builds and
+    searches one slab's tree.
     """
-    if len(points) < 2 or radius <= 0:
+    count = len(points)
+    if count < 2:
         return []
+    reach = np.broadcast_to(np.asarray(reach, dtype=float), (count,))
+    longest = float(reach.max())
+    shared = min(float(np.quantile(reach[::16], SHARED_REACH_QUANTILE)), longest)
+    far = reach > shared
 
-    def kept(pairs: np.ndarray) -> np.ndarray:
-        if keep is None or len(pairs) == 0:
-            return pairs
-        return pairs[keep(np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1]))]
+    def search(rows: np.ndarray | None) -> np.ndarray:
+        """Pairs within reach among ``rows`` (all points if None), as indices into ``points``."""
+        local = points if rows is None else np.take(points, rows, axis=0)
+        tree = build_tree(local)
+        pairs = tree.query_pairs(2.0 * shared, output_type="ndarray")
+        seekers = np.flatnonzero(far if rows is None else far[rows])
+        if len(seekers):
+            local_reach = reach if rows is None else reach[rows]
+            balls = tree.query_ball_point(local[seekers], local_reach[seekers] + longest, return_sorted=False)
+            sizes = np.fromiter(map(len, balls), dtype=np.intp, count=len(balls))
+            i = np.repeat(seekers, sizes)
+            j = np.fromiter(itertools.chain.from_iterable(balls), dtype=np.intp, count=int(sizes.sum()))
+            pairs = np.concatenate([pairs, np.column_stack([np.minimum(i, j), np.maximum(i, j)])[i != j]])
+        if rows is not None:
+            pairs = rows[pairs]
+        gap = np.take(points, pairs[:, 0], axis=0) - np.take(points, pairs[:, 1], axis=0)
+        span = np.take(reach, pairs[:, 0]) + np.take(reach, pairs[:, 1])
+        return pairs[vec.dot(gap, gap) <= span * span]
 
-    if len(points) < PARALLEL_POINTS:
-        return [lambda: kept(_pairs(points, radius))]
+    if count < PARALLEL_POINTS:
+        return [lambda: search(None)]
     # Axis and cuts from every 16th point: near-quantile cuts are as good, at a sixteenth of the cost.
     sample = points[::16]
     axis = int(np.argmax(vec.column_max(sample) - vec.column_min(sample)))
@@ -63,31 +79,30 @@ def pair_tasks(
     cuts = np.r_[-np.inf, np.quantile(sample[:, axis], np.arange(1, SLABS) / SLABS), np.inf]
 
     def slab(low: float, high: float) -> np.ndarray:
-        rows = np.flatnonzero((coordinate >= low) & (coordinate < high + radius))
-        pairs = rows[_pairs(points[rows], radius)]
+        pairs = search(np.flatnonzero((coordinate >= low) & (coordinate < high + 2.0 * longest)))
         lower = np.minimum(coordinate[pairs[:, 0]], coordinate[pairs[:, 1]])
-        return kept(pairs[lower < high])
+        return pairs[lower < high]
 
     return [lambda low=low, high=high: slab(low, high) for low, high in itertools.pairwise(cuts)]
 
 
 def merge_pairs(found: list[np.ndarray]) -> np.ndarray:
-    """(P, 2) pairs from :func:`pair_tasks` results, i < j, sorted by (i, j): the order does
-    not depend on how the search was cut up."""
+    """(P, 2) distinct pairs from :func:`pair_tasks` results, i < j, sorted by (i, j): the
+    order does not depend on how the search was cut up."""
     if not found:
         return np.zeros((0, 2), dtype=np.intp)
     pairs = np.concatenate(found)
     if len(pairs) == 0:
         return pairs
-    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    distinct = np.r_[True, (pairs[1:] != pairs[:-1]).any(axis=1)]
+    return pairs[distinct]
 
 
-def candidate_pairs(
-    points: np.ndarray, radius: float, keep: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
-) -> np.ndarray:
-    """(P, 2) index pairs (i < j, sorted) of ``points`` (N, 3) closer than ``radius`` (m) and,
-    if ``keep`` is given, with ``keep(i, j)`` true; searched on both cores (see :func:`pair_tasks`)."""
-    return merge_pairs(parallel.run_all(pair_tasks(points, radius, keep)))
+def candidate_pairs(points: np.ndarray, reach: np.ndarray | float) -> np.ndarray:
+    """(P, 2) index pairs (i < j, sorted) of ``points`` (N, 3) no farther apart than the sum
+    of their ``reach`` (N,) or scalar, m; searched on both cores (see :func:`pair_tasks`)."""
+    return merge_pairs(parallel.run_all(pair_tasks(points, reach)))
 
 
 def cell_index(columns: list[np.ndarray]) -> tuple[np.ndarray, int]:

@@ -70,14 +70,27 @@ def step(model: Model, state: State, dt: float, *, rng: np.random.Generator) -> 
     scratch.start[:n] = water.position[:n]
     start_speed = vec.norm(water.velocity[:n])
 
-    _move_water(model, water, t0, dt)
-    path = water.position[:n] - scratch.start[:n]
-    search = contacts.search_tasks(scratch.start[:n], path, water.radius[:n]) if model.collision.enabled else []
-    # The mist's motion does not depend on the water's contacts: it runs alongside a search
-    # cut into slabs (a small search is one task, and a thread would cost more than it saves).
-    tasks = [lambda: _move_mist(model, out.mist, water, t0, dt, rng=rng), *search]
-    found = (parallel.run_all(tasks) if len(search) > 1 else [task() for task in tasks])[1:]
-    pair_events, merged_count = _resolve_pairs(model, out, scratch, neighbors.merge_pairs(found), path, t0, dt, rng=rng)
+    start = scratch.start[:n]
+
+    def move() -> None:
+        _move_water(model, water, t0, dt)
+        _move_mist(model, out.mist, water, t0, dt, rng=rng)
+
+    if model.collision.enabled and n >= neighbors.PARALLEL_POINTS:
+        # A large pair search runs on predicted paths beside the motion (tree work releases the GIL).
+        search = contacts.PairSearch.predict(start, water.velocity[:n], water.radius[:n], model.gravity, dt)
+        found = parallel.run_all([move, *search.tasks])[1:]
+    else:  # a small one runs after it: a thread would cost more than it saves
+        search = None
+        move()
+    path = water.position[:n] - start
+    if search is not None:
+        pairs = search.touching(found, path)
+    elif model.collision.enabled:
+        pairs = contacts.touching_pairs(start, path, water.radius[:n])
+    else:
+        pairs = np.zeros((0, 2), dtype=np.intp)
+    pair_events, merged_count = _resolve_pairs(model, out, scratch, pairs, path, t0, dt, rng=rng)
     impacts, splits, impact_rows, split_rows = _resolve_solids(model, out, scratch, t0, dt, overflow, rng=rng)
     mist_events = _shed_mist(
         model, out, scratch, n, start_speed, impacts, impact_rows, split_rows, dt, overflow, rng=rng

@@ -8,7 +8,7 @@ from conftest import SCENES, quiet, run, scene
 
 import sim
 from pipeline import scenes
-from sim import geometry, neighbors, parallel, vec
+from sim import contacts, geometry, neighbors, parallel, vec
 
 JET = {"kind": "nozzle", "position": [0, 0, 1], "direction": [0.3, 0, 1], "speed": 5.0, "rate": 2000, "spread_deg": 8}
 POOL = {"kind": "plane", "material": "pool"}
@@ -179,29 +179,55 @@ def test_step_does_not_modify_its_input():
 # --- searches and geometry ---------------------------------------------------------------------
 
 
-def brute_pairs(points, radius):
+def brute_pairs(points, reach):
     d = np.linalg.norm(points[:, None] - points[None], axis=2)
-    i, j = np.nonzero(np.triu(d < radius, k=1))
+    i, j = np.nonzero(np.triu(d <= reach[:, None] + reach[None], k=1))
     return {(a, b) for a, b in zip(i, j)}
 
 
 @pytest.mark.parametrize("parallel_points", [10**9, 100])
-def test_candidate_pairs_match_brute_force(monkeypatch, rng, parallel_points):
+@pytest.mark.parametrize("far_share", [0.0, 0.01, 0.5])
+def test_candidate_pairs_match_brute_force(monkeypatch, rng, parallel_points, far_share):
+    """Pairs within the sum of their reaches, whether a few points reach far (they search
+    their own balls) or many do; one task, or slabs on two threads."""
     monkeypatch.setattr(neighbors, "PARALLEL_POINTS", parallel_points)  # 100 forces the slab path
     points = rng.uniform(0, 1, (1500, 3))
-    found = neighbors.candidate_pairs(points, 0.05)
-    assert len(found) == len({tuple(sorted(p)) for p in found})  # no duplicates
-    assert {tuple(sorted(p)) for p in found} == brute_pairs(points, 0.05)
+    reach = np.full(1500, 0.025)
+    reach[rng.random(1500) < far_share] = rng.uniform(0.03, 0.1)
+    found = neighbors.candidate_pairs(points, reach)
+    assert len(found) == len({tuple(p) for p in found})  # no duplicates
+    assert (found[:, 0] < found[:, 1]).all()
+    assert {tuple(p) for p in found} == brute_pairs(points, reach)
 
 
-@pytest.mark.parametrize("parallel_points", [10**9, 100])
-def test_candidate_pairs_keep_filters_each_slab(monkeypatch, rng, parallel_points):
-    monkeypatch.setattr(neighbors, "PARALLEL_POINTS", parallel_points)
-    points = rng.uniform(0, 1, (1500, 3))
-    found = neighbors.candidate_pairs(points, 0.05, keep=lambda i, j: (i + j) % 3 == 0)
-    expected = {(a, b) for a, b in brute_pairs(points, 0.05) if (a + b) % 3 == 0}
-    assert len(found) == len(expected)
-    assert {tuple(sorted(p)) for p in found} == expected
+def brute_touching(start, path, radius):
+    """Pairs whose spheres first touch while approaching along their paths, by brute force."""
+    i, j = np.triu_indices(len(start), k=1)
+    p0, dp = start[i] - start[j], path[i] - path[j]
+    a, b = (dp * dp).sum(1), (p0 * dp).sum(1)
+    closest = np.clip(-b / np.where(a > 0, a, 1.0), 0.0, 1.0)
+    gap = p0 + closest[:, None] * dp
+    touch = (b < 0) & ((gap * gap).sum(1) < (radius[i] + radius[j]) ** 2)
+    return {(a, b) for a, b in zip(i[touch], j[touch])}
+
+
+@pytest.mark.parametrize("bend", [0.0, 1e-4, 0.05])
+def test_predicted_pair_search_finds_exactly_the_touching_pairs(monkeypatch, rng, bend):
+    """Started on drag-free predicted paths, the search finds the pairs that touch along the
+    actual paths, whether they bent a little (within the margin) or far (searched again)."""
+    monkeypatch.setattr(neighbors, "PARALLEL_POINTS", 100)  # slab tasks, as for large sets
+    start = rng.uniform(0, 0.3, (1200, 3))
+    velocity = rng.normal(0, 2.0, (1200, 3))
+    radius = rng.uniform(0.002, 0.006, 1200)
+    gravity, dt = np.array([0.0, 0.0, -9.81]), 0.004
+    search = contacts.PairSearch.predict(start, velocity, radius, gravity, dt)
+    found = parallel.run_all(search.tasks)
+    path = velocity * dt + 0.5 * dt * dt * gravity + rng.normal(0, bend, (1200, 3))
+    pairs = search.touching(found, path)
+    expected = brute_touching(start, path, radius)
+    assert len(expected) > 20
+    assert {tuple(p) for p in pairs} == expected
+    assert np.array_equal(pairs, contacts.touching_pairs(start, path, radius))
 
 
 def test_blocks_cover_every_row_once_and_task_errors_reach_the_caller():
@@ -223,11 +249,12 @@ def test_blocks_cover_every_row_once_and_task_errors_reach_the_caller():
 
 def test_pair_order_does_not_depend_on_how_the_search_is_cut(monkeypatch, rng):
     points = rng.uniform(0, 1, (3000, 3))
-    whole = neighbors.candidate_pairs(points, 0.04)
+    reach = rng.uniform(0.01, 0.03, 3000)
+    whole = neighbors.candidate_pairs(points, reach)
     monkeypatch.setattr(neighbors, "PARALLEL_POINTS", 100)
     for slabs in (2, 3, 7):
         monkeypatch.setattr(neighbors, "SLABS", slabs)
-        assert np.array_equal(neighbors.candidate_pairs(points, 0.04), whole)
+        assert np.array_equal(neighbors.candidate_pairs(points, reach), whole)
     assert (whole[:, 0] < whole[:, 1]).all()
 
 
