@@ -61,18 +61,18 @@ def expand(
 ) -> list[Member]:
     """Every combination of the axes' values, for each of ``seeds`` seeds.
 
-    With one seed the scene's own seed is used; with more, seeds are spawned from it. Folder
-    names spell the values, so re-running the same sweep finds its finished members.
+    With one seed the member scene's own seed is used (so ``--set seed=1,2,3`` sweeps it);
+    with more, seeds are spawned from it. Folder names spell the values, so re-running the
+    same sweep finds its finished members.
     """
-    base = scenes.load(scene)  # validates the file before any member runs
-    seed_list = [base.scene.seed] if seeds == 1 else member_seeds(base.scene.seed, seeds)
+    scenes.load(scene)  # validates the file before any member runs
     members = []
     paths = [path for path, _ in axes]
     for values in itertools.product(*(values for _, values in axes)):
         overrides = tuple(f"{path}={value}" for path, value in zip(paths, values))
-        scenes.load(scene, overrides)  # a bad value stops the sweep before it starts
+        own_seed = scenes.load(scene, overrides).scene.seed  # a bad value stops the sweep before it starts
         params = {path: scenes.parse_value(value) for path, value in zip(paths, values)}
-        for seed in seed_list:
+        for seed in [own_seed] if seeds == 1 else member_seeds(own_seed, seeds):
             name = "_".join(_slug(o) for o in overrides) or "base"
             label = f"{name}_seed{seed}"
             members.append(Member(label, str(scene), str(out / label), overrides, seed, sinks, params))

@@ -95,9 +95,9 @@ def touching_pairs(start: np.ndarray, path: np.ndarray, radius: np.ndarray) -> n
 def _touching(pairs: np.ndarray, start: np.ndarray, path: np.ndarray, radius: np.ndarray) -> np.ndarray:
     """The ``pairs`` (P, 2) that first touch while approaching (see :func:`touching_pairs`)."""
     i, j = pairs[:, 0], pairs[:, 1]
-    # np.take gathers rows ~3x faster than fancy indexing.
-    p0 = np.take(start, i, axis=0) - np.take(start, j, axis=0)
-    dp = np.take(path, i, axis=0) - np.take(path, j, axis=0)
+    # Fancy indexing: np.take(axis=0) gathers column-major rows several times slower.
+    p0 = start[i] - start[j]
+    dp = path[i] - path[j]
     reach = np.take(radius, i) + np.take(radius, j)
     a = vec.dot(dp, dp)
     b = vec.dot(p0, dp)

@@ -92,9 +92,9 @@ def air_velocity(winds: tuple[Wind, ...], positions: np.ndarray, time: float, *,
         if wind.regional:
             velocity = wind_velocity(wind, positions, time)
             total += velocity * shield_factor(wind, positions)[:, None] if shielded else velocity
-        else:  # uniform: one vector scaled per particle
+        else:  # uniform: one vector scaled per particle ((3, N) transposed: column-major, like total)
             base = wind.direction * (wind.speed * gust_factor(wind, time))
-            total += np.outer(shield_factor(wind, positions), base) if shielded else base
+            total += np.outer(base, shield_factor(wind, positions)).T if shielded else base
     return total
 
 

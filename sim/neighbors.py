@@ -53,7 +53,7 @@ def pair_tasks(points: np.ndarray, reach: np.ndarray | float) -> list[Callable[[
 
     def search(rows: np.ndarray | None) -> np.ndarray:
         """Pairs within reach among ``rows`` (all points if None), as indices into ``points``."""
-        local = points if rows is None else np.take(points, rows, axis=0)
+        local = points if rows is None else points[rows]
         tree = build_tree(local)
         pairs = tree.query_pairs(2.0 * shared, output_type="ndarray")
         seekers = np.flatnonzero(far if rows is None else far[rows])
@@ -66,7 +66,7 @@ def pair_tasks(points: np.ndarray, reach: np.ndarray | float) -> list[Callable[[
             pairs = np.concatenate([pairs, np.column_stack([np.minimum(i, j), np.maximum(i, j)])[i != j]])
         if rows is not None:
             pairs = rows[pairs]
-        gap = np.take(points, pairs[:, 0], axis=0) - np.take(points, pairs[:, 1], axis=0)
+        gap = points[pairs[:, 0]] - points[pairs[:, 1]]
         span = np.take(reach, pairs[:, 0]) + np.take(reach, pairs[:, 1])
         return pairs[vec.dot(gap, gap) <= span * span]
 
@@ -157,7 +157,7 @@ def cell_mean(query: np.ndarray, points: np.ndarray, values: np.ndarray, size: f
     inside = ~vec.outside_box(points, low, high)
     if np.count_nonzero(inside) < len(points) // 4:  # else gathering them costs more than it saves
         near = np.flatnonzero(inside)
-        points, values = np.take(points, near, axis=0), np.take(values, near, axis=0)
+        points, values = points[near], values[near]
 
     def cells(p: np.ndarray) -> np.ndarray:
         """(len(p),) linear cell numbers inside the box; -1 for points on its faces that

@@ -60,11 +60,10 @@ class Particles:
 
     @classmethod
     def empty(cls, capacity: int) -> Particles:
-        vec = lambda: np.zeros((capacity, 3))  # noqa: E731
         return cls(
-            position=vec(),
-            velocity=vec(),
-            displacement=vec(),
+            position=np.zeros((capacity, 3), order="F"),  # the layout of vec.empty_rows
+            velocity=np.zeros((capacity, 3), order="F"),
+            displacement=np.zeros((capacity, 3), order="F"),
             radius=np.zeros(capacity),
             mass=np.zeros(capacity),
             age=np.zeros(capacity),

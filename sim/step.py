@@ -46,7 +46,7 @@ class _Scratch:
     @classmethod
     def for_capacity(cls, capacity: int) -> _Scratch:
         return cls(
-            np.empty((capacity, 3)), np.zeros(capacity, bool), np.zeros(capacity, bool), np.zeros(capacity, bool)
+            vec.empty_rows(capacity), np.zeros(capacity, bool), np.zeros(capacity, bool), np.zeros(capacity, bool)
         )
 
 
@@ -233,9 +233,9 @@ def _resolve_solids(model: Model, state: State, scratch: _Scratch, t0: float, dt
     if solids.count == 0 or n == 0:
         return ImpactEvents.empty(), SplitEvents.empty(), np.zeros(0, np.intp), np.zeros((0, 2), np.intp)
     capacity = water.capacity
-    segment_start = np.empty((capacity, 3))
+    segment_start = vec.empty_rows(capacity)
     segment_start[:n] = scratch.start[:n]
-    path = np.empty((capacity, 3))
+    path = vec.empty_rows(capacity)
     path[:n] = water.position[:n] - scratch.start[:n]
     remaining = np.empty(capacity)  # untouched pages cost nothing: capacities can be huge
     remaining[:n] = 1.0

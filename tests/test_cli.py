@@ -193,6 +193,19 @@ def test_sweep_seeds_are_spawned_and_recorded(tmp_path):
     assert len(set(seeds)) == 3 and 7 not in seeds
 
 
+def test_sweeping_the_seed_runs_each_seed(tmp_path):
+    out = tmp_path / "seed-axis"
+    result = falls(
+        "sweep", SCENES / "fountain.toml", "--set", "seed=1,2", "--set", "duration=0.08", "--stats-only", "--out", out
+    )
+    assert result.exit_code == 0, result.output
+    assert sorted(r["seed"] for r in sweep_rows(out)) == [1, 2]
+    totals = [
+        json.loads((out / f"seed={s}_duration=0.08_seed{s}" / "stats.json").read_text())["totals"] for s in (1, 2)
+    ]
+    assert totals[0] != totals[1]
+
+
 def test_a_failing_member_is_reported_and_the_others_finish(tmp_path):
     out = tmp_path / "partly"
     out.mkdir()

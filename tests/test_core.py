@@ -322,6 +322,15 @@ def test_a_huge_capacity_costs_nothing_until_used():
     assert time.perf_counter() - begin < 3.0  # 25 steps of ~200 drops; touching 20M rows takes minutes
 
 
+def test_particle_vectors_stay_column_major_through_steps():
+    """The step's numpy work is laid out for column-major vectors (see sim.vec)."""
+    spec = scene(emitters=[JET], solids=[POOL], materials={"pool": {"absorb": True}})
+    _, state, _ = run(spec, 5)
+    for particles in (state.water, state.mist):
+        for name in ("position", "velocity", "displacement"):
+            assert getattr(particles, name).flags.f_contiguous, name
+
+
 def test_cell_means_of_a_huge_box_use_the_sorted_search(rng):
     points = rng.uniform(0, 1, (500, 3))
     values = rng.normal(0, 1, (500, 3))

@@ -153,8 +153,9 @@ class RerunSink:
         rec.set_time("step", sequence=frame.index)
         rec.set_time("sim_time", duration=np.timedelta64(time_ns(frame.time), "ns"))
         water = frame.state.water
-        # Fresh float32 arrays each step: rerun wraps contiguous float32 input without copying.
-        displacement = water.live("displacement").astype(np.float32)
+        # Fresh row-major float32 arrays each step (particle vectors are column-major): rerun
+        # wraps C-contiguous float32 input without copying.
+        displacement = water.live("displacement").astype(np.float32, order="C")
         origin = np.empty_like(displacement)
         np.subtract(water.live("position"), water.live("displacement"), out=origin, casting="same_kind")
         rec.log(
@@ -168,7 +169,7 @@ class RerunSink:
         rec.log(
             "world/mist",
             rr.Points3D(
-                mist.live("position").astype(np.float32),
+                mist.live("position").astype(np.float32, order="C"),
                 radii=(self.mist_radius * swell).astype(np.float32),
                 colors=MIST_COLOR,
                 point_shading="flat",
@@ -184,7 +185,7 @@ class RerunSink:
         for name, positions in sites.items():
             rec.log(
                 f"world/events/{name}",
-                rr.Points3D(positions.astype(np.float32), radii=MARKER_RADIUS, colors=EVENT_COLORS[name]),
+                rr.Points3D(positions.astype(np.float32, order="C"), radii=MARKER_RADIUS, colors=EVENT_COLORS[name]),
             )
 
     def _send_columns(self) -> None:
