@@ -27,8 +27,10 @@ MORTON_BITS = 10
 
 
 def build_tree(points: np.ndarray) -> cKDTree:
-    """A KD-tree tuned for a rebuild every step (unbalanced, uncompacted: ~2x faster build)."""
-    return cKDTree(points, leafsize=16, balanced_tree=False, compact_nodes=False)
+    """A KD-tree tuned for a rebuild every step: sliding-midpoint splits build ~2x faster than
+    median splits, and boxes shrunk to their points cut the pair search by a quarter (a 33k
+    slab of the benchmark sheet: build + query_pairs 14.7 -> 12.4 ms)."""
+    return cKDTree(points, leafsize=16, balanced_tree=False, compact_nodes=True)
 
 
 def pair_tasks(points: np.ndarray, reach: np.ndarray | float) -> list[Callable[[], np.ndarray]]:
@@ -174,18 +176,17 @@ def cell_mean(query: np.ndarray, points: np.ndarray, values: np.ndarray, size: f
     query_cells, point_cells = cells(query), cells(points)
     occupied, query_slot = np.unique(query_cells, return_inverse=True)
     total = int(shape[0]) * int(shape[1]) * int(shape[2])
+    spare = len(occupied)  # the slot of points in no query's cell, dropped below
     if total <= max(8 * len(points), 1 << 22):
-        table = np.full(total + 1, -1, dtype=np.int64)  # the last entry serves -1
+        table = np.full(total + 1, spare, dtype=np.int64)  # the last entry serves -1
         table[occupied] = np.arange(len(occupied))
         slot = table[point_cells]
     else:
-        slot = np.minimum(np.searchsorted(occupied, point_cells), len(occupied) - 1)
-        slot[occupied[slot] != point_cells] = -1
-    hit = slot >= 0
-    slot = slot[hit]
-    counts = np.bincount(slot, minlength=len(occupied))
+        slot = np.minimum(np.searchsorted(occupied, point_cells), spare - 1)
+        slot[occupied[slot] != point_cells] = spare
+    counts = np.bincount(slot, minlength=spare + 1)[:spare]
     sums = np.stack(
-        [np.bincount(slot, weights=values[hit, k], minlength=len(occupied)) for k in range(values.shape[1])], 1
+        [np.bincount(slot, weights=values[:, k], minlength=spare + 1)[:spare] for k in range(values.shape[1])], 1
     )
     return sums[query_slot.ravel()] / np.maximum(counts[query_slot.ravel()], 1)[:, None]
 
