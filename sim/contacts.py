@@ -34,9 +34,11 @@ class Contacts:
 PREDICTION_MARGIN = 0.25
 
 
-def search_reach(radius: np.ndarray, path: np.ndarray, margin: float = 0.0) -> np.ndarray:
-    """(N,) m: reaches for a search on path midpoints, such that two spheres can touch during
-    the step only if their midpoints are closer than the sum of their reaches.
+def search_points(
+    start: np.ndarray, path: np.ndarray, radius: np.ndarray, margin: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Path midpoints (N, 3) m and reaches (N,) m for a search on them, such that two spheres
+    can touch during the step only if their midpoints are closer than the sum of their reaches.
 
     Paths i, j from start s to s + d touch only if |m_i - m_j| < r_i + r_j + |d_i - d_j| / 2
     (midpoints m = s + d / 2), and |d_i - d_j| <= |d_i - c| + |d_j - c| for any common c:
@@ -44,10 +46,19 @@ def search_reach(radius: np.ndarray, path: np.ndarray, margin: float = 0.0) -> n
     the bulk of the water widens the search. If the paths are predictions whose midpoints may
     be up to ``margin`` m off, each reach grows by 2 ``margin``.
     """
-    if len(radius) == 0:
-        return np.zeros(0)
+    count = len(radius)
+    midpoint, reach = vec.empty_rows(count), np.empty(count)
+    if count == 0:
+        return midpoint, reach
     common = np.median(path[::16], axis=0)
-    return radius + 0.5 * vec.norm(path - common) + 2.0 * margin
+
+    def block(rows: slice) -> None:
+        step = path[rows]
+        midpoint[rows] = start[rows] + 0.5 * step
+        reach[rows] = radius[rows] + 0.5 * vec.norm(step - common) + 2.0 * margin
+
+    vec.blockwise(count, block)
+    return midpoint, reach
 
 
 @dataclass(frozen=True)
@@ -74,13 +85,13 @@ class PairSearch:
         moving at ``velocity`` (N, 3) m/s, ``radius`` (N,) m."""
         predicted = velocity * dt + 0.5 * dt * dt * gravity
         margin = PREDICTION_MARGIN * float(np.median(radius[::16])) if len(radius) else 0.0
-        tasks = neighbors.pair_tasks(start + 0.5 * predicted, search_reach(radius, predicted, margin))
+        tasks = neighbors.pair_tasks(*search_points(start, predicted, radius, margin))
         return cls(start, predicted, radius, margin, tasks)
 
     def touching(self, found: list[np.ndarray], path: np.ndarray) -> np.ndarray:
         """:func:`touching_pairs` for the actual paths start -> start + ``path`` (N, 3), from
         the results of :attr:`tasks`; searched again if a midpoint strayed beyond the margin."""
-        if len(path) and float(vec.norm(path - self.predicted).max()) > 2.0 * self.margin:
+        if vec.largest_distance(path, self.predicted) > 2.0 * self.margin:
             return touching_pairs(self.start, path, self.radius)
         return _touching(neighbors.merge_pairs(found), self.start, path, self.radius)
 
@@ -88,7 +99,7 @@ class PairSearch:
 def touching_pairs(start: np.ndarray, path: np.ndarray, radius: np.ndarray) -> np.ndarray:
     """(P, 2) pairs (i < j, sorted) whose spheres first touch while approaching along the
     straight paths start -> start + path (both (N, 3) m); radius (N,) m."""
-    found = parallel.run_all(neighbors.pair_tasks(start + 0.5 * path, search_reach(radius, path)))
+    found = parallel.run_all(neighbors.pair_tasks(*search_points(start, path, radius)))
     return _touching(neighbors.merge_pairs(found), start, path, radius)
 
 
