@@ -80,21 +80,18 @@ class Particles:
         """View of the live rows of field ``name``."""
         return getattr(self, name)[: self.count]
 
-    def copy(self) -> Particles:
-        """A new instance; live rows copied, the spare capacity left uninitialised."""
+    def copy(self, order: np.ndarray | None = None, fresh: tuple[str, ...] = ()) -> Particles:
+        """A new instance with the live rows copied (row k from row ``order[k]`` if ``order``
+        (count,) is given) and the spare capacity left uninitialised; so are the live rows of
+        the ``fresh`` fields, which the caller is about to rewrite."""
         out = {}
         for name in self.FIELDS:
             src = getattr(self, name)
             dst = np.empty_like(src)
-            dst[: self.count] = src[: self.count]
+            if name not in fresh:
+                dst[: self.count] = src[: self.count] if order is None else src[order]
             out[name] = dst
         return Particles(**out, count=self.count)
-
-    def reorder(self, order: np.ndarray) -> None:
-        """Permute the live rows: row k becomes old row ``order[k]``."""
-        for name in self.FIELDS:
-            array = getattr(self, name)
-            array[: self.count] = array[order]
 
     def remove(self, mask: np.ndarray) -> None:
         """Drop live rows where ``mask`` (count,) is true, filling holes from the tail (O(k))."""
@@ -134,10 +131,11 @@ class State:
     emitted_mass: float = 0.0
     removed_mass: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(len(Removal)))
 
-    def copy(self) -> State:
+    def copy(self, water: Particles | None = None) -> State:
+        """A deep copy; with ``water`` given, that takes the place of a copy of the water."""
         return dataclasses.replace(
             self,
-            water=self.water.copy(),
+            water=self.water.copy() if water is None else water,
             mist=self.mist.copy(),
             emitter_carry=self.emitter_carry.copy(),
             removed_mass=self.removed_mass.copy(),

@@ -59,26 +59,30 @@ def step(model: Model, state: State, dt: float, *, rng: np.random.Generator) -> 
     """
     if not dt > 0:
         raise ValueError(f"dt must be > 0 s, got {dt}")
-    out = state.copy()
+    # Every few steps the rows are re-sorted spatially on the way. The motion rewrites positions
+    # and velocities from their start values, and displacements are rewritten at the end.
+    if state.step_index % SORT_INTERVAL == 0:
+        water = state.water.copy(neighbors.morton_order(state.water.live("position")), fresh=("displacement",))
+        begin = water  # the start values, in the new row order
+    else:
+        water = state.water.copy(fresh=("position", "velocity", "displacement"))
+        begin = state.water
+    out = state.copy(water=water)
     t0 = out.time
-    water = out.water
-    if out.step_index % SORT_INTERVAL == 0:
-        water.reorder(neighbors.morton_order(water.live("position")))
     overflow = np.zeros(len(Overflow), dtype=np.int64)
     scratch = _Scratch.for_capacity(water.capacity)
     n = water.count
-    scratch.start[:n] = water.position[:n]
-    start_speed = vec.norm(water.velocity[:n])
-
-    start = scratch.start[:n]
+    scratch.start[:n] = begin.position[:n]
+    start_speed = vec.norm(begin.velocity[:n])
+    start, start_velocity = scratch.start[:n], begin.velocity[:n]
 
     def move() -> None:
-        _move_water(model, water, t0, dt)
+        _move_water(model, water, start, start_velocity, t0, dt)
         _move_mist(model, out.mist, water, t0, dt, rng=rng)
 
     if model.collision.enabled and n >= neighbors.PARALLEL_POINTS:
         # A large pair search runs on predicted paths beside the motion (tree work releases the GIL).
-        search = contacts.PairSearch.predict(start, water.velocity[:n], water.radius[:n], model.gravity, dt)
+        search = contacts.PairSearch.predict(start, start_velocity, water.radius[:n], model.gravity, dt)
         found = parallel.run_all([move, *search.tasks])[1:]
     else:  # a small one runs after it: a thread would cost more than it saves
         search = None
@@ -116,25 +120,28 @@ def step(model: Model, state: State, dt: float, *, rng: np.random.Generator) -> 
     return StepResult(out, events)
 
 
-def _move_water(model: Model, water: Particles, time: float, dt: float) -> None:
-    """Gravity, drag and the shielded winds, integrated exactly for frozen drag (in place)."""
+def _move_water(
+    model: Model, water: Particles, start: np.ndarray, start_velocity: np.ndarray, time: float, dt: float
+) -> None:
+    """Gravity, drag and the shielded winds, integrated exactly for frozen drag, from the
+    ``start`` positions (count, 3) m and velocities m/s into the water's (which they may be)."""
     n = water.count
     if n == 0:
         return
     position, velocity = water.live("position"), water.live("velocity")
     radius, mass = water.live("radius"), water.live("mass")
     if model.winds:
-        air = forces.air_velocity(model.winds, position, time, shielded=True)
+        air = forces.air_velocity(model.winds, start, time, shielded=True)
     else:
-        air = np.zeros_like(position)
+        air = np.zeros_like(start)
 
     def move(rows: slice) -> None:
         if model.physics.drag:
-            rate = forces.drag_rate(radius[rows], mass[rows], velocity[rows] - air[rows], model.physics)
+            rate = forces.drag_rate(radius[rows], mass[rows], start_velocity[rows] - air[rows], model.physics)
         else:
             rate = np.zeros(len(radius[rows]))
         position[rows], velocity[rows] = forces.integrate(
-            position[rows], velocity[rows], air[rows], rate, model.gravity, dt
+            start[rows], start_velocity[rows], air[rows], rate, model.gravity, dt
         )
 
     vec.blockwise(n, move)
