@@ -1,10 +1,11 @@
 """Time the full step on a dense falling sheet at 10k, 100k and 1M live particles.
 
-    python benchmarks/bench_step.py [--sizes 10000 100000 1000000] [--steps 10] [--record]
+    python benchmarks/bench_step.py [--sizes 10000 100000 1000000] [--steps 10] [--threads 2] [--record]
 
 Prints particle-steps per second and peak memory per particle. A sheet of 3 mm drops (spacing
 ~1 cm, all physics on: drag, a shielded wind, collisions, a pool, mist) is pre-filled, then
 stepped. With --record the Rerun and MCAP sinks are attached and their cost reported.
+--threads 1 runs the step on one thread.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from pipeline.scenes import AudioSpec, RecordingSpec, RunSpec
 from pipeline.sinks.base import RunContext, StepFrame
 from pipeline.sinks.mcap import McapSink
 from pipeline.sinks.rerun import RerunSink
+from sim import parallel
 
 SPACING = 0.01  # m between neighbouring drops in the face of the sheet
 
@@ -153,7 +155,9 @@ def main() -> None:
     parser.add_argument(
         "--default-malloc", action="store_true", help="leave glibc's allocator as it is (falls run tunes it)"
     )
+    parser.add_argument("--threads", type=int, choices=(1, 2), default=2, help="threads the step runs on")
     args = parser.parse_args()
+    parallel.set_threads(args.threads)
     if not args.default_malloc:
         retain_freed_memory()
     if args.record:

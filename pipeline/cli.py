@@ -24,6 +24,7 @@ from rich.table import Table
 
 import sim
 from pipeline import batch, regress, runner, scenes, sweep
+from sim import parallel
 
 app = typer.Typer(
     name="falls",
@@ -93,6 +94,12 @@ def run_command(
     every: Annotated[
         int | None, typer.Option(min=1, help="Record particles every k-th step (overrides `recording.every`).")
     ] = None,
+    threads: Annotated[
+        int,
+        typer.Option(
+            min=1, max=2, help="Threads for the step; 1 can be faster where the second core is shared or busy."
+        ),
+    ] = 2,
 ) -> None:
     """Simulate one scene and record it: `recording.rrd`, `recording.mcap`, `impacts.wav`, `stats.json`.
 
@@ -111,6 +118,7 @@ def run_command(
     seed = run_spec.scene.seed if seed is None else seed
     out_dir = out if out is not None else runner.default_run_dir(run_spec, seed)
     chosen = [s.value for s in sink] if sink else list(runner.SINKS)
+    parallel.set_threads(threads)
     try:
         result = runner.run(run_spec, out_dir, seed=seed, sinks=chosen, progress=interactive())
     except OSError as error:  # the output folder cannot be made or written

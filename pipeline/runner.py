@@ -35,6 +35,7 @@ from pipeline.sinks.base import PARTIAL, RunContext, Sink, StepFrame
 from pipeline.sinks.mcap import McapSink
 from pipeline.sinks.rerun import RerunSink
 from pipeline.sinks.stats import StatsSink
+from sim import parallel
 
 #: Selectable recorders, by name; stats.json and manifest.json are always written.
 SINKS = {"rerun": RerunSink, "mcap": McapSink, "audio": AudioSink}
@@ -138,6 +139,7 @@ def run(
         "duration": spec.step_count * spec.dt,
         "sinks": [name for name in SINKS if name in sinks],
         "recording_every": run_spec.recording.every,
+        "threads": parallel.threads(),
         "versions": package_versions(),
         "command": sys.argv,
         "started": started.isoformat(),

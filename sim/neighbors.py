@@ -37,13 +37,13 @@ def pair_tasks(points: np.ndarray, reach: np.ndarray | float) -> list[Callable[[
     """Independent searches whose results, passed to :func:`merge_pairs`, are the pairs of
     ``points`` (N, 3) no farther apart than the sum of their ``reach`` (N,) or scalar, m.
 
-    The tree's cost grows with its query radius, and a few long reaches would set it for all:
+    A few long reaches would set the query radius, and so the candidates to check, for all:
     one ``query_pairs`` takes every pair within twice the :data:`SHARED_REACH_QUANTILE` reach,
     and the points reaching farther query their own balls; exact distances then drop the
     pairs out of reach. Large sets are cut across their longest axis into :data:`SLABS` slabs
     of equal count, each widened by twice the longest reach so that every pair lies wholly
     inside the slab holding its lower point, which alone reports it; each task builds and
-    searches one slab's tree.
+    searches one slab's tree. On one thread (:func:`sim.parallel.set_threads`) a set is one task.
     """
     count = len(points)
     if count < 2:
@@ -72,7 +72,7 @@ def pair_tasks(points: np.ndarray, reach: np.ndarray | float) -> list[Callable[[
         span = np.take(reach, pairs[:, 0]) + np.take(reach, pairs[:, 1])
         return pairs[vec.dot(gap, gap) <= span * span]
 
-    if count < PARALLEL_POINTS:
+    if count < PARALLEL_POINTS or parallel.threads() < 2:
         return [lambda: search(None)]
     # Axis and cuts from every 16th point: near-quantile cuts are as good, at a sixteenth of the cost.
     sample = points[::16]

@@ -13,12 +13,31 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable, Sequence
 
+_threads = 2
+
+
+def threads() -> int:
+    """Threads the step's independent work runs on: 2, or 1 after ``set_threads(1)``."""
+    return _threads
+
+
+def set_threads(count: int) -> None:
+    """Run the step's work on ``count`` threads (1 or 2) from now on in this process. One can
+    be faster on a machine whose second core is shared or busy elsewhere (the development VM:
+    a 100k step's median 60 ms on one thread, 66-72 ms on two, in the same hour). Results do
+    not depend on it."""
+    global _threads
+    if count not in (1, 2):
+        raise ValueError(f"threads must be 1 or 2, got {count}")
+    _threads = count
+
 
 def run_all(tasks: Sequence[Callable[[], object]]) -> list:
     """Run independent ``tasks`` on two threads (this one and a helper), each thread taking
     the next task not yet started; their results in task order. If any task raises, the
-    error of the first such task is re-raised once all have finished."""
-    if len(tasks) < 2:
+    error of the first such task is re-raised once all have finished. With one thread (see
+    :func:`set_threads`) the tasks run in order on this one."""
+    if len(tasks) < 2 or _threads < 2:
         return [task() for task in tasks]
     results: list = [None] * len(tasks)
     errors: dict[int, BaseException] = {}

@@ -80,11 +80,11 @@ def step(model: Model, state: State, dt: float, *, rng: np.random.Generator) -> 
         _move_water(model, water, start, start_velocity, t0, dt)
         _move_mist(model, out.mist, water, t0, dt, rng=rng)
 
-    if model.collision.enabled and n >= neighbors.PARALLEL_POINTS:
+    if model.collision.enabled and n >= neighbors.PARALLEL_POINTS and parallel.threads() > 1:
         # A large pair search runs on predicted paths beside the motion (tree work releases the GIL).
         search = contacts.PairSearch.predict(start, start_velocity, water.radius[:n], model.gravity, dt)
         found = parallel.run_all([move, *search.tasks])[1:]
-    else:  # a small one runs after it: a thread would cost more than it saves
+    else:  # a small one (or any, on one thread) runs after it: a thread would cost more than it saves
         search = None
         move()
     path = water.position[:n] - start

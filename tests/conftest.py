@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import sim
+import sim.parallel
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT / "scenes"
@@ -54,3 +55,11 @@ def run(spec: sim.SceneSpec, steps: int, state: sim.State | None = None, model: 
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(autouse=True)
+def two_threads():
+    """Each test starts, and leaves the process, with the step on its default two threads."""
+    sim.parallel.set_threads(2)
+    yield
+    sim.parallel.set_threads(2)

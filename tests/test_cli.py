@@ -59,12 +59,23 @@ def test_every_command_has_help_with_examples(command):
 def test_run_writes_a_complete_run_folder(tmp_path):
     out = tmp_path / "run"
     result = falls(
-        "run", SCENES / "obstacle.toml", *TINY, "--seed", 4, "--out", out, "--set", "collision.restitution=0.3"
+        "run",
+        SCENES / "obstacle.toml",
+        *TINY,
+        "--seed",
+        4,
+        "--out",
+        out,
+        "--set",
+        "collision.restitution=0.3",
+        "--threads",
+        1,
     )
     assert result.exit_code == 0, result.output
     assert result.output.startswith("completed: obstacle seed 4")
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["seed"] == 4 and manifest["overrides"] == ["duration=0.2", "collision.restitution=0.3"]
+    assert manifest["threads"] == 1
     assert {p.name for p in out.iterdir()} == {
         "recording.rrd",
         "recording.mcap",
@@ -82,7 +93,8 @@ def test_run_default_folder_and_chosen_sinks(tmp_path, monkeypatch):
     (folder,) = (tmp_path / "outputs" / "fountain").iterdir()
     assert folder.name.endswith("-seed7")
     assert {p.name for p in folder.iterdir()} == {"impacts.wav", "stats.json", "manifest.json"}
-    assert json.loads((folder / "manifest.json").read_text())["recording_every"] == 3
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["recording_every"] == 3 and manifest["threads"] == 2
 
 
 @pytest.mark.parametrize(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 from conftest import SCENES, quiet, run, scene
@@ -245,6 +247,20 @@ def test_blocks_cover_every_row_once_and_task_errors_reach_the_caller():
     assert parallel.run_all([lambda k=k: k * k for k in range(7)]) == [k * k for k in range(7)]
     with pytest.raises(MemoryError, match="helper thread"):
         parallel.run_all([lambda: None, fail, lambda: None])
+
+
+def test_one_thread_runs_tasks_here_and_gives_the_same_steps(monkeypatch):
+    monkeypatch.setattr(neighbors, "PARALLEL_POINTS", 100)  # the predicted search on slabs
+    spec = scene(emitters=[JET], solids=[POOL], materials={"pool": {"absorb": True}})
+    _, two, _ = run(spec, 40)
+    parallel.set_threads(1)
+    assert parallel.run_all([threading.get_ident, threading.get_ident]) == [threading.get_ident()] * 2
+    _, one, _ = run(spec, 40)
+    assert one.water.count > 100
+    for name in sim.Particles.FIELDS:
+        assert np.array_equal(one.water.live(name), two.water.live(name)), name
+    with pytest.raises(ValueError, match="1 or 2"):
+        parallel.set_threads(3)
 
 
 def test_pair_order_does_not_depend_on_how_the_search_is_cut(monkeypatch, rng):
