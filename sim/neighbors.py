@@ -26,6 +26,11 @@ SHARED_REACH_QUANTILE = 0.999
 MORTON_BITS = 10
 
 
+def in_slabs(count: int) -> bool:
+    """Whether a pair search over ``count`` points is cut into slab tasks for two threads."""
+    return count >= PARALLEL_POINTS and parallel.threads() > 1
+
+
 def build_tree(points: np.ndarray) -> cKDTree:
     """A KD-tree tuned for a rebuild every step: sliding-midpoint splits build ~2x faster than
     median splits, and boxes shrunk to their points cut the pair search by a quarter (a 33k
@@ -72,7 +77,7 @@ def pair_tasks(points: np.ndarray, reach: np.ndarray | float) -> list[Callable[[
         span = np.take(reach, pairs[:, 0]) + np.take(reach, pairs[:, 1])
         return pairs[vec.dot(gap, gap) <= span * span]
 
-    if count < PARALLEL_POINTS or parallel.threads() < 2:
+    if not in_slabs(count):
         return [lambda: search(None)]
     # Axis and cuts from every 16th point: near-quantile cuts are as good, at a sixteenth of the cost.
     sample = points[::16]

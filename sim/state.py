@@ -8,6 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim import vec
+
 
 class ParticleState(enum.IntEnum):
     """What last happened to a particle (it sets the drawing colour)."""
@@ -61,9 +63,9 @@ class Particles:
     @classmethod
     def empty(cls, capacity: int) -> Particles:
         return cls(
-            position=np.zeros((capacity, 3), order="F"),  # the layout of vec.empty_rows
-            velocity=np.zeros((capacity, 3), order="F"),
-            displacement=np.zeros((capacity, 3), order="F"),
+            position=vec.zero_rows(capacity),
+            velocity=vec.zero_rows(capacity),
+            displacement=vec.zero_rows(capacity),
             radius=np.zeros(capacity),
             mass=np.zeros(capacity),
             age=np.zeros(capacity),

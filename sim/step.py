@@ -73,14 +73,14 @@ def step(model: Model, state: State, dt: float, *, rng: np.random.Generator) -> 
     scratch = _Scratch.for_capacity(water.capacity)
     n = water.count
     scratch.start[:n] = begin.position[:n]
-    start_speed = vec.norm(begin.velocity[:n])
     start, start_velocity = scratch.start[:n], begin.velocity[:n]
+    start_speed = vec.norm(start_velocity)
 
     def move() -> None:
         _move_water(model, water, start, start_velocity, t0, dt)
         _move_mist(model, out.mist, water, t0, dt, rng=rng)
 
-    if model.collision.enabled and n >= neighbors.PARALLEL_POINTS and parallel.threads() > 1:
+    if model.collision.enabled and neighbors.in_slabs(n):
         # A large pair search runs on predicted paths beside the motion (tree work releases the GIL).
         search = contacts.PairSearch.predict(start, start_velocity, water.radius[:n], model.gravity, dt)
         found = parallel.run_all([move, *search.tasks])[1:]

@@ -25,6 +25,11 @@ def empty_rows(count: int) -> np.ndarray:
     return np.empty((count, 3), order="F")
 
 
+def zero_rows(count: int) -> np.ndarray:
+    """A zeroed (count, 3) array in the particle layout; its pages are touched only when used."""
+    return np.zeros((count, 3), order="F")
+
+
 def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(N,) row-wise dot products of (N, 3) arrays."""
     return np.einsum("ij,ij->i", a, b)
