@@ -25,7 +25,6 @@ from pipeline.scenes import AudioSpec, RecordingSpec, RunSpec
 from pipeline.sinks.base import RunContext, StepFrame
 from pipeline.sinks.mcap import McapSink
 from pipeline.sinks.rerun import RerunSink
-from sim import parallel
 
 SPACING = 0.01  # m between neighbouring drops in the face of the sheet
 
@@ -70,24 +69,24 @@ def state_bytes(state: sim.State) -> int:
     return sum(getattr(group, name).nbytes for group in (state.water, state.mist) for name in sim.Particles.FIELDS)
 
 
-def bench(particles: int, steps: int) -> dict:
+def bench(particles: int, steps: int, threads: int) -> dict:
     rng = np.random.default_rng(1)
     spec = sheet_scene(particles)
     model, state = sim.build(spec, rng=rng)
     state = prefill(model, state, particles, rng)
-    state = sim.step(model, state, spec.dt, rng=rng).state  # warm-up
+    state = sim.step(model, state, spec.dt, rng=rng, threads=threads).state  # warm-up
     live, times = [], []
     for _ in range(steps):
         live.append(state.water.count + state.mist.count)
         begin = time.perf_counter()
-        state = sim.step(model, state, spec.dt, rng=rng).state
+        state = sim.step(model, state, spec.dt, rng=rng, threads=threads).state
         times.append(time.perf_counter() - begin)
     # The median step: this shared 2-core VM shows +-30% run-to-run noise in the mean.
     step_time = float(np.median(times))
     # Peak memory of one more step (tracemalloc slows numpy down, so it is not timed).
     tracemalloc.start()
     held = tracemalloc.get_traced_memory()[0]
-    state = sim.step(model, state, spec.dt, rng=rng).state
+    state = sim.step(model, state, spec.dt, rng=rng, threads=threads).state
     peak = tracemalloc.get_traced_memory()[1] - held
     tracemalloc.stop()
     return {
@@ -100,7 +99,7 @@ def bench(particles: int, steps: int) -> dict:
     }
 
 
-def bench_recording(particles: int, steps: int, rounds: int = 5) -> dict:
+def bench_recording(particles: int, steps: int, threads: int, rounds: int = 5) -> dict:
     """Wall time of ``steps`` steps without sinks, then with the .rrd + MCAP sinks (including
     their background work and closing), from the same state; and bytes per particle-step."""
     rng = np.random.default_rng(1)
@@ -113,7 +112,7 @@ def bench_recording(particles: int, steps: int, rounds: int = 5) -> dict:
         step_rng, state, live, seen = np.random.default_rng(2), start, 0, set()
         begin = time.perf_counter()
         for index in range(steps):
-            result = sim.step(model, state, spec.dt, rng=step_rng)
+            result = sim.step(model, state, spec.dt, rng=step_rng, threads=threads)
             state = result.state
             live += state.water.count + state.mist.count
             frame = StepFrame.of(index, result, True, seen, model)
@@ -155,15 +154,14 @@ def main() -> None:
     parser.add_argument(
         "--default-malloc", action="store_true", help="leave glibc's allocator as it is (falls run tunes it)"
     )
-    parser.add_argument("--threads", type=int, choices=(1, 2), default=2, help="threads the step runs on")
+    parser.add_argument("--threads", type=int, default=2, help="threads the step runs on")
     args = parser.parse_args()
-    parallel.set_threads(args.threads)
     if not args.default_malloc:
         retain_freed_memory()
     if args.record:
         print(f"{'particles':>10} {'bare ms':>8} {'recorded ms':>12} {'overhead':>9}  bytes per particle-step")
         for size in args.sizes:
-            r = bench_recording(size, args.steps)
+            r = bench_recording(size, args.steps, args.threads)
             files = ", ".join(f"{name} {value:.1f}" for name, value in r["bytes"].items())
             print(
                 f"{r['particles']:>10} {r['step_ms']:>8.1f} {r['recorded_ms']:>12.1f}"
@@ -172,7 +170,7 @@ def main() -> None:
         return
     print(f"{'particles':>10} {'M p-steps/s':>12} {'median ms':>10} {'best ms':>8} {'peak B/particle':>16}")
     for size in args.sizes:
-        r = bench(size, args.steps)
+        r = bench(size, args.steps, args.threads)
         print(
             f"{r['particles']:>10} {r['rate'] / 1e6:>12.2f} {r['step_ms']:>10.1f} {r['best_ms']:>8.1f}"
             f" {r['bytes_per_particle']:>16.0f}"

@@ -24,7 +24,6 @@ from rich.table import Table
 
 import sim
 from pipeline import batch, regress, runner, scenes, sweep
-from sim import parallel
 
 app = typer.Typer(
     name="falls",
@@ -97,7 +96,9 @@ def run_command(
     threads: Annotated[
         int,
         typer.Option(
-            min=1, max=2, help="Threads for the step; 1 can be faster where the second core is shared or busy."
+            min=1,
+            max=256,
+            help="Threads for the step (results are identical for any count); 1 can be faster where cores are shared.",
         ),
     ] = 2,
 ) -> None:
@@ -118,9 +119,8 @@ def run_command(
     seed = run_spec.scene.seed if seed is None else seed
     out_dir = out if out is not None else runner.default_run_dir(run_spec, seed)
     chosen = [s.value for s in sink] if sink else list(runner.SINKS)
-    parallel.set_threads(threads)
     try:
-        result = runner.run(run_spec, out_dir, seed=seed, sinks=chosen, progress=interactive())
+        result = runner.run(run_spec, out_dir, seed=seed, sinks=chosen, progress=interactive(), threads=threads)
     except OSError as error:  # the output folder cannot be made or written
         raise fail(f"{out_dir}: cannot write the run there: {error.strerror or error}") from None
     totals = result.stats["totals"]

@@ -35,7 +35,6 @@ from pipeline.sinks.base import PARTIAL, RunContext, Sink, StepFrame
 from pipeline.sinks.mcap import McapSink
 from pipeline.sinks.rerun import RerunSink
 from pipeline.sinks.stats import StatsSink
-from sim import parallel
 
 #: Selectable recorders, by name; stats.json and manifest.json are always written.
 SINKS = {"rerun": RerunSink, "mcap": McapSink, "audio": AudioSink}
@@ -109,8 +108,10 @@ def run(
     sinks: Sequence[str] = tuple(SINKS),
     extra_sinks: Sequence[Sink] = (),
     progress: bool = False,
+    threads: int = 1,
 ) -> RunResult:
-    """Simulate ``run_spec`` to its duration, recording with ``sinks`` into ``out_dir``."""
+    """Simulate ``run_spec`` to its duration, recording with ``sinks`` into ``out_dir``; the
+    step runs on ``threads`` threads (the results do not depend on it)."""
     retain_freed_memory()
     spec = run_spec.scene
     seed = spec.seed if seed is None else int(seed)
@@ -139,7 +140,7 @@ def run(
         "duration": spec.step_count * spec.dt,
         "sinks": [name for name in SINKS if name in sinks],
         "recording_every": run_spec.recording.every,
-        "threads": parallel.threads(),
+        "threads": threads,
         "versions": package_versions(),
         "command": sys.argv,
         "started": started.isoformat(),
@@ -172,7 +173,7 @@ def run(
         bar = _progress(progress, spec.step_count, spec.name)
         every, seen = run_spec.recording.every, set()
         for index in range(spec.step_count):
-            result = sim.step(model, state, spec.dt, rng=rng)
+            result = sim.step(model, state, spec.dt, rng=rng, threads=threads)
             state = result.state
             steps_done = index + 1
             frame = StepFrame.of(index, result, index % every == 0 or index == spec.step_count - 1, seen, model)

@@ -7,12 +7,13 @@ pipeline owns: ``[recording]`` and ``[audio]``.
 from __future__ import annotations
 
 import copy
+import enum
 import hashlib
 import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from sim.spec import SceneSpec, SpecError, param, parse
 
@@ -26,6 +27,14 @@ class SceneError(ValueError):
         super().__init__(f"{where}: {message}")
 
 
+class Compression(enum.StrEnum):
+    """Chunk compression of the MCAP file."""
+
+    LZ4 = "lz4"
+    ZSTD = "zstd"
+    NONE = "none"
+
+
 @dataclass(frozen=True)
 class RecordingSpec:
     """What the sinks log: particles every ``every``-th step (statistics, events and sound
@@ -34,7 +43,7 @@ class RecordingSpec:
     compressed with ``mcap_compression``."""
 
     every: int = param(1, ge=1)
-    mcap_compression: Literal["lz4", "zstd", "none"] = "lz4"
+    mcap_compression: Compression = Compression.LZ4
     mist_display_radius: float = param(0.006, gt=0, doc="m")
     arrow_radius: float = param(-1.0, doc="m; negative: screen points, visible at any zoom")
 

@@ -2,7 +2,7 @@
 
 spec = SceneSpec.from_dict(mapping)
 model, state = build(spec, rng=np.random.default_rng(seed))
-result = step(model, state, spec.dt, rng=rng)   # -> StepResult(state, events)
+result = step(model, state, spec.dt, rng=rng, threads=2)   # -> StepResult(state, events)
 """
 
 from sim.events import (
@@ -22,16 +22,18 @@ from sim.events import (
     step_statistics,
 )
 from sim.model import Model, build, spawn_water
-from sim.spec import SceneSpec, SpecError
-from sim.state import Particles, ParticleState, Removal, State
+from sim.spec import Criterion, RestitutionLaw, SceneSpec, ShieldLaw, SpecError, WindKind
+from sim.state import Mist, Particles, ParticleState, Removal, State
 from sim.step import StepResult, step
 
 __all__ = [
     "COUNT_NAMES",
     "LEVEL_NAMES",
     "STAT_NAMES",
+    "Criterion",
     "ImpactEvents",
     "ImpactOutcome",
+    "Mist",
     "MistCause",
     "MistEvents",
     "Model",
@@ -41,12 +43,15 @@ __all__ = [
     "ParticleState",
     "Particles",
     "Removal",
+    "RestitutionLaw",
     "SceneSpec",
+    "ShieldLaw",
     "SpecError",
     "SplitEvents",
     "State",
     "StepEvents",
     "StepResult",
+    "WindKind",
     "build",
     "kinetic_energy",
     "spawn_water",

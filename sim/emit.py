@@ -1,13 +1,26 @@
-"""Emitters: nozzles, waterfall lips and rain areas. Emission is per unit time."""
+"""Emitters: nozzles, waterfall lips and rain areas (particle generation after Reeves 1983).
+
+Emission is per unit time: each emitter owes rate x (time active in the step) drops, carrying
+the fraction to the next step. A drop is launched at a uniformly random moment inside the step
+and flies only from there, so that its first flight is moved, searched and swept against the
+solids like every other motion (nothing is placed where it could not have flown).
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from sim.events import Overflow
 from sim.spec import AreaSpec, DropSizeSpec, EmitterSpec, LipSpec, NozzleSpec
+from sim.state import ParticleState
+
+if TYPE_CHECKING:
+    from sim.model import Model
+    from sim.motion import Flight
+    from sim.state import State
 
 
 class Emitter(Protocol):
@@ -169,3 +182,44 @@ def emission_counts(emitters, carry: np.ndarray, t0: float, dt: float) -> tuple[
         counts[k] = int(np.floor(owed))
         new_carry[k] = owed - counts[k]
     return counts, new_carry, windows
+
+
+def launch(model: Model, state: State, flight: Flight, dt: float, overflow: np.ndarray, *, rng) -> int:
+    """Append the drops the emitters owe over the step starting at ``state.time`` (in place).
+
+    Each new drop gets its launch position and velocity as its ``flight`` start and its launch
+    moment as the flight's ``begin`` fraction; the motion then carries it to the end of the
+    step. Drops beyond the water capacity are counted in ``overflow``. Returns the count.
+    """
+    water = state.water
+    t0 = state.time
+    flight.launched = water.count
+    counts, state.emitter_carry, windows = emission_counts(model.emitters, state.emitter_carry, t0, dt)
+    emitted = 0
+    for emitter, count, (begin, end) in zip(model.emitters, counts, windows):
+        room = water.capacity - water.count
+        if count > room:
+            overflow[Overflow.EMISSION] += count - room
+            count = room
+        if count <= 0:
+            continue
+        position, velocity = emitter.sample(count, rng=rng)
+        radius = sample_radius(emitter.drops, count, rng=rng)
+        moment = begin + (end - begin) * rng.random(count)
+        rows = slice(water.count, water.count + count)
+        flight.start[rows] = position
+        flight.velocity[rows] = velocity
+        flight.begin[rows] = np.clip((moment - t0) / dt, 0.0, 1.0)
+        water.position[rows] = position
+        water.velocity[rows] = velocity
+        water.radius[rows] = radius
+        water.mass[rows] = model.water_mass(radius)
+        water.age[rows] = 0.0
+        water.state[rows] = ParticleState.FRESH
+        water.id[rows] = state.take_ids(count)
+        water.parent_id[rows] = -1
+        water.count += count
+        state.emitted_mass += float(water.mass[rows].sum())
+        emitted += count
+    flight.count = water.count
+    return emitted

@@ -102,19 +102,20 @@ class PairEvents(_EventArrays):
 @dataclass(frozen=True)
 class SplitEvents(_EventArrays):
     """Splits on impact, (K,) each: parent_id, child_id (K, 2), time s, position (K, 3) m,
-    speed m/s of the impact, parent mass kg."""
+    normal (K, 3) of the surface struck, speed m/s of the impact, parent mass kg."""
 
     parent_id: np.ndarray
     child_id: np.ndarray
     time: np.ndarray
     position: np.ndarray
+    normal: np.ndarray
     speed: np.ndarray
     mass: np.ndarray
 
     @classmethod
     def empty(cls) -> SplitEvents:
-        i = np.zeros(0, dtype=np.int64)
-        return cls(i, np.zeros((0, 2), dtype=np.int64), np.zeros(0), np.zeros((0, 3)), np.zeros(0), np.zeros(0))
+        i, v = np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+        return cls(i, np.zeros((0, 2), dtype=np.int64), np.zeros(0), v, v, np.zeros(0), np.zeros(0))
 
 
 @dataclass(frozen=True)

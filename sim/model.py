@@ -7,10 +7,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.emit import Emitter, compile_emitter
-from sim.forces import Wind, compile_wind
+from sim.impacts import Materials, compile_materials
 from sim.solids import Solids, compile_solids
 from sim.spec import CollisionSpec, MistSpec, PhysicsSpec, SceneSpec
 from sim.state import ParticleState, State, empty_state
+from sim.wind import Wind, compile_wind
 
 
 @dataclass(frozen=True)
@@ -21,6 +22,7 @@ class Model:
         spec: the scene it was built from.
         gravity: (3,) m/s^2.
         bounds_min, bounds_max: (3,) m, the box outside which particles are removed.
+        solids: their geometry; materials: how each answers an impact (both by solid index).
         mist_mass: kg of one mist puff.
     """
 
@@ -33,6 +35,7 @@ class Model:
     bounds_max: np.ndarray
     emitters: tuple[Emitter, ...]
     solids: Solids
+    materials: Materials
     winds: tuple[Wind, ...]
     mist_mass: float
 
@@ -61,6 +64,7 @@ def build(spec: SceneSpec, *, rng: np.random.Generator) -> tuple[Model, State]:
         bounds_max=np.array(spec.bounds.max, dtype=float),
         emitters=tuple(compile_emitter(e) for e in spec.emitters),
         solids=compile_solids(spec),
+        materials=compile_materials([spec.material(solid.material) for solid in spec.solids]),
         winds=tuple(compile_wind(w, spec.duration, rng=rng) for w in spec.winds),
         mist_mass=float(physics.water_density * (4.0 / 3.0) * np.pi * spec.mist.radius**3),
     )

@@ -1,54 +1,74 @@
-"""Neighbour searches behind small functions, so a faster structure can replace them.
+"""Neighbour searches behind small functions and one class, so a faster structure can replace them.
 
 Pairs come from ``scipy.spatial.cKDTree``; density counts and local means use a uniform grid
-(a bincount over cell indices), which is O(N) and exact for its cells.
+(a bincount over cell indices), which is O(N) and exact for its cells. All the performance
+machinery of the pair search (prediction, slabs, threads, per-point reaches) lives here, in
+:class:`PairSearch`; the physics asks it only for candidate pairs and for the drops near a path.
 """
 
 from __future__ import annotations
 
 import itertools
 from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from sim import parallel, vec
 
+if TYPE_CHECKING:
+    from sim.motion import Flight
+
 #: Below this many points a pair search is one task (a thread costs ~50 us).
 PARALLEL_POINTS = 40_000
-#: Slabs a large pair search is cut into; beside the step's motion this balances the two
-#: threads best (measured against 2 and 4).
+#: Slabs a large pair search is cut into (at least; one more than the threads): beside the
+#: step's motion this balances two threads best (measured against 2 and 4).
 SLABS = 3
 #: Points whose reach lies above this quantile of all reaches search their own neighbourhoods;
 #: the rest share one query radius, twice the quantile.
 SHARED_REACH_QUANTILE = 0.999
 #: Bits per axis of the Morton code used to sort particles spatially.
 MORTON_BITS = 10
+#: Largest error allowed in a predicted path midpoint, as a share of the drops' median radius;
+#: beyond it the search is run again on the actual paths (drag and wind bend a 4 m/s, 1.5 mm
+#: drop's 4 ms step by ~0.04 mm, 3 % of its radius).
+PREDICTION_MARGIN = 0.25
 
 
-def in_slabs(count: int) -> bool:
-    """Whether a pair search over ``count`` points is cut into slab tasks for two threads."""
-    return count >= PARALLEL_POINTS and parallel.threads() > 1
+def in_slabs(count: int, threads: int) -> bool:
+    """Whether a pair search over ``count`` points is cut into slab tasks for ``threads`` threads."""
+    return count >= PARALLEL_POINTS and threads > 1
 
 
 def build_tree(points: np.ndarray) -> cKDTree:
     """A KD-tree tuned for a rebuild every step: sliding-midpoint splits build ~2x faster than
-    median splits, and boxes shrunk to their points cut the pair search by a quarter (a 33k
-    slab of the benchmark sheet: build + query_pairs 14.7 -> 12.4 ms)."""
+    median splits, and boxes shrunk to their points cut the pair search by a quarter."""
     return cKDTree(points, leafsize=16, balanced_tree=False, compact_nodes=True)
 
 
-def pair_tasks(points: np.ndarray, reach: np.ndarray | float) -> list[Callable[[], np.ndarray]]:
+@dataclass(frozen=True)
+class SearchPart:
+    """What one search task found: ``pairs`` (P, 2) of point indices within reach, and the
+    ``tree`` it built over the points ``rows`` (all points if None)."""
+
+    pairs: np.ndarray
+    tree: cKDTree | None
+    rows: np.ndarray | None
+
+
+def pair_tasks(points: np.ndarray, reach: np.ndarray | float, threads: int = 1) -> list[Callable[[], SearchPart]]:
     """Independent searches whose results, passed to :func:`merge_pairs`, are the pairs of
     ``points`` (N, 3) no farther apart than the sum of their ``reach`` (N,) or scalar, m.
 
     A few long reaches would set the query radius, and so the candidates to check, for all:
     one ``query_pairs`` takes every pair within twice the :data:`SHARED_REACH_QUANTILE` reach,
     and the points reaching farther query their own balls; exact distances then drop the
-    pairs out of reach. Large sets are cut across their longest axis into :data:`SLABS` slabs
-    of equal count, each widened by twice the longest reach so that every pair lies wholly
-    inside the slab holding its lower point, which alone reports it; each task builds and
-    searches one slab's tree. On one thread (:func:`sim.parallel.set_threads`) a set is one task.
+    pairs out of reach. Large sets on several threads are cut across their longest axis into
+    slabs of equal count, each widened by twice the longest reach so that every pair lies
+    wholly inside the slab holding its lower point, which alone reports it; each task builds
+    and searches one slab's tree.
     """
     count = len(points)
     if count < 2:
@@ -58,7 +78,7 @@ def pair_tasks(points: np.ndarray, reach: np.ndarray | float) -> list[Callable[[
     shared = min(float(np.quantile(reach[::16], SHARED_REACH_QUANTILE)), longest)
     far = reach > shared
 
-    def search(rows: np.ndarray | None) -> np.ndarray:
+    def search(rows: np.ndarray | None) -> SearchPart:
         """Pairs within reach among ``rows`` (all points if None), as indices into ``points``."""
         local = points if rows is None else points[rows]
         tree = build_tree(local)
@@ -67,49 +87,178 @@ def pair_tasks(points: np.ndarray, reach: np.ndarray | float) -> list[Callable[[
         if len(seekers):
             local_reach = reach if rows is None else reach[rows]
             balls = tree.query_ball_point(local[seekers], local_reach[seekers] + longest, return_sorted=False)
-            sizes = np.fromiter(map(len, balls), dtype=np.intp, count=len(balls))
-            i = np.repeat(seekers, sizes)
-            j = np.fromiter(itertools.chain.from_iterable(balls), dtype=np.intp, count=int(sizes.sum()))
+            i, j = _flatten(seekers, balls)
             pairs = np.concatenate([pairs, np.column_stack([np.minimum(i, j), np.maximum(i, j)])[i != j]])
         if rows is not None:
             pairs = rows[pairs]
         gap = points[pairs[:, 0]] - points[pairs[:, 1]]
         span = np.take(reach, pairs[:, 0]) + np.take(reach, pairs[:, 1])
-        return pairs[vec.dot(gap, gap) <= span * span]
+        return SearchPart(pairs[vec.dot(gap, gap) <= span * span], tree, rows)
 
-    if not in_slabs(count):
+    if not in_slabs(count, threads):
         return [lambda: search(None)]
     # Axis and cuts from every 16th point: near-quantile cuts are as good, at a sixteenth of the cost.
+    slabs = max(SLABS, threads + 1)
     sample = points[::16]
     axis = int(np.argmax(vec.column_max(sample) - vec.column_min(sample)))
     coordinate = points[:, axis]
-    cuts = np.r_[-np.inf, np.quantile(sample[:, axis], np.arange(1, SLABS) / SLABS), np.inf]
+    cuts = np.r_[-np.inf, np.quantile(sample[:, axis], np.arange(1, slabs) / slabs), np.inf]
 
-    def slab(low: float, high: float) -> np.ndarray:
-        pairs = search(np.flatnonzero((coordinate >= low) & (coordinate < high + 2.0 * longest)))
-        lower = np.minimum(coordinate[pairs[:, 0]], coordinate[pairs[:, 1]])
-        return pairs[lower < high]
+    def slab(low: float, high: float) -> SearchPart:
+        part = search(np.flatnonzero((coordinate >= low) & (coordinate < high + 2.0 * longest)))
+        lower = np.minimum(coordinate[part.pairs[:, 0]], coordinate[part.pairs[:, 1]])
+        return SearchPart(part.pairs[lower < high], part.tree, part.rows)
 
     return [lambda low=low, high=high: slab(low, high) for low, high in itertools.pairwise(cuts)]
 
 
-def merge_pairs(found: list[np.ndarray]) -> np.ndarray:
+def _flatten(queries: np.ndarray, balls) -> tuple[np.ndarray, np.ndarray]:
+    """(query, found) index pairs from ``query_ball_point`` lists, one list per query."""
+    sizes = np.fromiter(map(len, balls), dtype=np.intp, count=len(balls))
+    found = np.fromiter(itertools.chain.from_iterable(balls), dtype=np.intp, count=int(sizes.sum()))
+    return np.repeat(queries, sizes), found
+
+
+def merge_pairs(found: list[SearchPart]) -> np.ndarray:
     """(P, 2) distinct pairs from :func:`pair_tasks` results, i < j, sorted by (i, j): the
     order does not depend on how the search was cut up."""
     if not found:
         return np.zeros((0, 2), dtype=np.intp)
-    pairs = np.concatenate(found)
+    return unique_pairs(np.concatenate([part.pairs for part in found]))
+
+
+def unique_pairs(pairs: np.ndarray) -> np.ndarray:
+    """``pairs`` (P, 2) with i < j, sorted by (i, j), duplicates removed."""
     if len(pairs) == 0:
-        return pairs
+        return pairs.reshape(0, 2).astype(np.intp)
+    pairs = np.sort(pairs, axis=1)
     pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
     distinct = np.r_[True, (pairs[1:] != pairs[:-1]).any(axis=1)]
     return pairs[distinct]
 
 
-def candidate_pairs(points: np.ndarray, reach: np.ndarray | float) -> np.ndarray:
+def candidate_pairs(points: np.ndarray, reach: np.ndarray | float, threads: int = 1) -> np.ndarray:
     """(P, 2) index pairs (i < j, sorted) of ``points`` (N, 3) no farther apart than the sum
-    of their ``reach`` (N,) or scalar, m; searched on both cores (see :func:`pair_tasks`)."""
-    return merge_pairs(parallel.run_all(pair_tasks(points, reach)))
+    of their ``reach`` (N,) or scalar, m (see :func:`pair_tasks`)."""
+    return merge_pairs(parallel.run_all(pair_tasks(points, reach, threads), threads))
+
+
+def search_points(
+    origin: np.ndarray, rate: np.ndarray, radius: np.ndarray, margin: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Midpoints (N, 3) m, reaches (N,) m and the common displacement c (3,) m for a search
+    of the straight paths x(t) = origin + t rate, t in [0, 1], such that two spheres of
+    ``radius`` can touch on them only if their midpoints are closer than the sum of reaches.
+
+    Paths i, j touch only if |m_i - m_j| < r_i + r_j + |d_i - d_j| / 2 (midpoints
+    m = origin + rate / 2), and |d_i - d_j| <= |d_i - c| + |d_j - c| for any common c:
+    reach = r + |d - c| / 2 with c the median displacement, so that only motion relative to
+    the bulk of the water widens the search. If the paths are predictions whose midpoints may
+    be up to ``margin`` m off, each reach grows by 2 ``margin``.
+    """
+    count = len(radius)
+    midpoint, reach = vec.empty_rows(count), np.empty(count)
+    if count == 0:
+        return midpoint, reach, np.zeros(3)
+    common = np.median(rate[::16], axis=0)
+
+    def block(rows: slice) -> None:
+        step = rate[rows]
+        midpoint[rows] = origin[rows] + 0.5 * step
+        reach[rows] = radius[rows] + 0.5 * vec.norm(step - common) + 2.0 * margin
+
+    vec.blockwise(count, block)
+    return midpoint, reach, common
+
+
+class PairSearch:
+    """The step's search for pairs of water drops that can touch, on straight paths
+    x(t) = origin + t rate over the step's fraction t in [0, 1].
+
+    A large search on several threads starts on *predicted* (drag-free) paths so that its tree
+    work runs while the water actually moves (:meth:`beside`); :meth:`candidates` then checks
+    the prediction against the actual paths (searching again if a midpoint strayed beyond the
+    margin) and returns the candidate pairs. The trees stay, so that later contact rounds can
+    ask which drops lie near a path that changed (:meth:`near`). Results do not depend on the
+    thread count or on whether the prediction was used.
+    """
+
+    def __init__(self, enabled: bool = True, *, threads: int = 1):
+        self.enabled = enabled
+        self.threads = threads
+        self._predicted: np.ndarray | None = None  # (N, 3) predicted rates, if predicting
+        self._found: list[SearchPart] = []
+        self._margin = 0.0
+        self._common = np.zeros(3)
+        self._longest = 0.0
+
+    def beside(self, motion: Callable[[], None], flight: Flight, radius: np.ndarray, gravity: np.ndarray, dt: float):
+        """Run ``motion``; a large search on several threads meanwhile builds and searches its
+        trees on the drag-free paths of the ``flight`` (its drops start at ``flight.start``
+        with ``flight.velocity`` from step fraction ``flight.begin``), of ``radius`` (C,) m:
+        their rates are v dt + g dt^2 (1 - begin) / 2, extended back to t = 0."""
+        count = flight.count
+        if not (self.enabled and in_slabs(count, self.threads)):
+            motion()
+            return
+        start, begin = flight.start[:count], flight.begin[:count]
+        rate = flight.velocity[:count] * dt
+        rate += (0.5 * dt * dt) * gravity
+        origin = start
+        late = np.flatnonzero(begin)  # drops launched during the step: a shorter fall, extended back
+        if len(late):
+            rate[late] -= (0.5 * dt * dt) * begin[late, None] * gravity
+            origin = start.copy()
+            origin[late] -= begin[late, None] * rate[late]
+        radius = radius[:count]
+        self._margin = PREDICTION_MARGIN * float(np.median(radius[::16]))
+        self._predicted = rate
+        points, reach, self._common = search_points(origin, rate, radius, self._margin)
+        self._longest = float(reach.max(initial=0.0))
+        self._found = parallel.run_all([motion, *pair_tasks(points, reach, self.threads)], self.threads)[1:]
+
+    def candidates(self, origin: np.ndarray, rate: np.ndarray, radius: np.ndarray) -> np.ndarray:
+        """(P, 2) pairs (i < j, sorted) of drops whose spheres can touch on the actual paths
+        ``origin`` + t ``rate`` (both (N, 3) m), t in [0, 1]; ``radius`` (N,) m."""
+        if not self.enabled or len(radius) < 2:
+            self._found = []
+            return np.zeros((0, 2), dtype=np.intp)
+        if self._predicted is None or vec.largest_distance(rate, self._predicted) > 2.0 * self._margin:
+            self._margin = 0.0
+            points, reach, self._common = search_points(origin, rate, radius)
+            self._longest = float(reach.max(initial=0.0))
+            self._found = parallel.run_all(pair_tasks(points, reach, self.threads), self.threads)
+        self._predicted = None
+        return merge_pairs(self._found)
+
+    def near(self, points: np.ndarray, reach: np.ndarray) -> np.ndarray:
+        """(Q, 2) (k, row): drops ``row`` of the search whose path can come within ``reach``
+        (K,) m of ``points`` (K, 3) m, where ``points`` are in the search's frame (see
+        :meth:`frame`). A superset: the caller tests the touch exactly."""
+        if not self._found or len(points) == 0:
+            return np.zeros((0, 2), dtype=np.intp)
+        radius = reach + self._longest
+        parts = []
+        for part in self._found:
+            if part.tree is None:
+                continue
+            k, local = _flatten(np.arange(len(points)), part.tree.query_ball_point(points, radius, return_sorted=False))
+            parts.append(np.column_stack([k, local if part.rows is None else part.rows[local]]))
+        found = np.concatenate(parts) if parts else np.zeros((0, 2), dtype=np.intp)
+        if len(found) == 0:
+            return found
+        found = found[np.lexsort((found[:, 1], found[:, 0]))]
+        return found[np.r_[True, (found[1:] != found[:-1]).any(axis=1)]]
+
+    def frame(self, origin: np.ndarray, rate: np.ndarray, begin: np.ndarray, radius: np.ndarray):
+        """Centres (K, 3) m and reaches (K,) m of the path parts origin + t rate, t in
+        [begin, 1], in the search's frame: the tree's points are path midpoints and every
+        drop's path stays within its reach of its midpoint once the common motion is taken
+        out. Two parts can touch only if their centres are closer than the sum of reaches."""
+        middle = 0.5 * (1.0 + begin)
+        centre = origin + middle[:, None] * rate - (0.5 * begin)[:, None] * self._common
+        reach = radius + 0.5 * (1.0 - begin) * vec.norm(rate - self._common)
+        return centre, reach
 
 
 def cell_index(columns: list[np.ndarray]) -> tuple[np.ndarray, int]:

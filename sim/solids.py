@@ -1,4 +1,4 @@
-"""Solids: compiled geometry, swept particle-solid tests and the impact response.
+"""Solids: compiled geometry and the swept particle-solid tests (the response is :mod:`sim.impacts`).
 
 Every test is swept along the particle's path over the step, so nothing tunnels. A particle of
 radius r touches a sphere of radius R when its centre reaches R + r, and a plane or triangle
@@ -16,7 +16,6 @@ from scipy.spatial import cKDTree
 from sim import geometry, neighbors, vec
 from sim.spec import (
     HeightfieldSpec,
-    MaterialSpec,
     MeshSpec,
     PlaneSpec,
     PolygonSpec,
@@ -25,7 +24,6 @@ from sim.spec import (
     SphereSpec,
 )
 
-_RESTITUTION_LAWS = {"smooth": 0, "bai-gosman": 1, "constant": 2}
 #: Distance (m) a particle is left off a surface after contact.
 CONTACT_GAP = 1e-6
 #: Triangle groups up to this size are culled by testing every bounding box; larger ones use a
@@ -54,23 +52,6 @@ class TriangleGroup:
 
 
 @dataclass(frozen=True)
-class Materials:
-    """Per-solid material arrays (S,), see :class:`sim.spec.MaterialSpec`."""
-
-    law: np.ndarray
-    grazing: np.ndarray
-    head_on: np.ndarray
-    value: np.ndarray
-    roughness: np.ndarray
-    friction: np.ndarray
-    split_speed: np.ndarray
-    split_min_radius: np.ndarray
-    split_spread: np.ndarray
-    absorb: np.ndarray
-    slide_speed: np.ndarray
-
-
-@dataclass(frozen=True)
 class Solids:
     """All solids of a scene. ``names``/``kinds`` (S,) label each solid index; spheres and
     planes as arrays; triangles grouped per solid; ``meshes`` holds the drawable triangles."""
@@ -85,7 +66,6 @@ class Solids:
     plane_solid: np.ndarray
     triangle_groups: tuple[TriangleGroup, ...]
     meshes: tuple[tuple[int, np.ndarray, np.ndarray], ...]  # (solid, vertices, triangles)
-    materials: Materials
 
     @property
     def count(self) -> int:
@@ -121,29 +101,11 @@ def _triangle_group(solid: int, vertices: np.ndarray, triangles: np.ndarray) -> 
     )
 
 
-def _materials(specs: list[MaterialSpec]) -> Materials:
-    column = lambda name: np.array([getattr(m, name) for m in specs], dtype=float)  # noqa: E731
-    return Materials(
-        law=np.array([_RESTITUTION_LAWS[m.restitution] for m in specs], dtype=np.int8),
-        grazing=column("restitution_grazing"),
-        head_on=column("restitution_head_on"),
-        value=column("restitution_value"),
-        roughness=column("roughness"),
-        friction=column("friction"),
-        split_speed=column("split_speed"),
-        split_min_radius=column("split_min_radius"),
-        split_spread=column("split_spread"),
-        absorb=np.array([m.absorb for m in specs], dtype=bool),
-        slide_speed=column("slide_speed"),
-    )
-
-
 def compile_solids(spec: SceneSpec) -> Solids:
-    spheres, planes, groups, meshes, names, kinds, materials = [], [], [], [], [], [], []
+    spheres, planes, groups, meshes, names, kinds = [], [], [], [], [], []
     for index, solid in enumerate(spec.solids):
         names.append(solid.name or f"{solid.kind}_{index}")
         kinds.append(solid.kind)
-        materials.append(spec.material(solid.material))
         if isinstance(solid, SphereSpec):
             spheres.append((solid.center, solid.radius, index))
             continue
@@ -177,7 +139,6 @@ def compile_solids(spec: SceneSpec) -> Solids:
         plane_solid=np.array([p[2] for p in planes], dtype=np.int32),
         triangle_groups=tuple(groups),
         meshes=tuple(meshes),
-        materials=_materials(materials),
     )
 
 
@@ -349,47 +310,27 @@ def first_hits(
     return found.earliest()
 
 
-# ---------------------------------------------------------------------------------------------
-# Impact response
-# ---------------------------------------------------------------------------------------------
-
-
-def restitution(angle: np.ndarray, solid: np.ndarray, materials: Materials) -> np.ndarray:
-    """(K,) normal restitution at incidence ``angle`` (K,) rad from the surface."""
-    law = materials.law[solid]
-    grazing, head_on = materials.grazing[solid], materials.head_on[solid]
-    smooth = head_on + (grazing - head_on) * np.cos(angle) ** 2
-    bai_gosman = np.clip(0.993 - 1.76 * angle + 1.56 * angle**2 - 0.49 * angle**3, 0.0, 1.0)
-    return np.select([law == 0, law == 1], [smooth, bai_gosman], materials.value[solid])
-
-
-def perturbed_normals(
-    normal: np.ndarray, roughness: np.ndarray, velocity: np.ndarray, *, rng: np.random.Generator
-) -> np.ndarray:
-    """(K, 3) unit normals tilted at random by ``roughness`` (K,); a tilt that would face away
-    from the incoming velocity or flip the surface keeps the true normal."""
-    noise = rng.standard_normal(normal.shape) * roughness[:, None]
-    tilted = normal + noise
-    tilted = vec.unit(tilted)
-    keep = (np.einsum("ij,ij->i", tilted, normal) < 0.2) | (np.einsum("ij,ij->i", tilted, velocity) >= 0)
-    return np.where(keep[:, None], normal, tilted)
-
-
-def reflect(
-    velocity: np.ndarray, normal: np.ndarray, solid: np.ndarray, materials: Materials, *, rng: np.random.Generator
-):
-    """Rebound velocities (K, 3) about randomly perturbed normals, and the incidence angles (K,).
-
-    v_out = (1 - friction) v_t - e(theta) v_n, split about the perturbed normal; any part still
-    heading into the true surface is removed. |v_out| <= |v| always.
-    """
-    speed = vec.norm(velocity)
-    into = -np.einsum("ij,ij->i", velocity, normal)
-    angle = np.arcsin(np.clip(into / np.maximum(speed, 1e-300), 0.0, 1.0))
-    tilted = perturbed_normals(normal, materials.roughness[solid], velocity, rng=rng)
-    normal_part = np.einsum("ij,ij->i", velocity, tilted)[:, None] * tilted
-    tangential = velocity - normal_part
-    e = restitution(angle, solid, materials)
-    out = (1.0 - materials.friction[solid])[:, None] * tangential - e[:, None] * normal_part
-    inward = np.minimum(np.einsum("ij,ij->i", out, normal), 0.0)
-    return out - inward[:, None] * normal, angle
+def near_surface(solids: Solids, points: np.ndarray, reach: np.ndarray) -> np.ndarray:
+    """(N,) bool: ``points`` (N, 3) m within ``reach`` (N,) m of a solid's surface (for
+    triangles: of a face, measured along its normal inside its outline; for one-sided planes:
+    on or behind it)."""
+    near = np.zeros(len(points), dtype=bool)
+    if len(points) == 0 or solids.count == 0:
+        return near
+    for center, sphere_radius in zip(solids.sphere_center, solids.sphere_radius):
+        gap = points - center
+        near |= vec.norm(gap) < sphere_radius + reach
+    for point, normal in zip(solids.plane_point, solids.plane_normal):
+        near |= (points - point) @ normal < reach
+    everyone = np.ones(len(points), dtype=bool)
+    for group in solids.triangle_groups:
+        p, t = _triangle_candidates(group, points, points, reach, everyone)
+        if len(p) == 0:
+            continue
+        offset = points[p] - group.a[t]
+        height = vec.dot(offset, group.normal[t])
+        q = offset - height[:, None] * group.normal[t]
+        u, v = vec.dot(q, group.dual1[t]), vec.dot(q, group.dual2[t])
+        inside = (u >= 0) & (v >= 0) & (u + v <= 1)
+        near[p[inside & (np.abs(height) < reach[p])]] = True
+    return near

@@ -9,6 +9,7 @@ whose name ends in ``_deg`` are in degrees. Z is up.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 import types
 import typing
@@ -19,6 +20,36 @@ import numpy as np
 
 Vec3 = tuple[float, float, float]
 Vec2 = tuple[float, float]
+
+
+class Criterion(enum.StrEnum):
+    """How a touching pair of drops decides between bouncing and coalescing."""
+
+    SPEED = "speed"  # Howes & Forrest: relative speed above collision.bounce_speed bounces
+    WEBER = "weber"  # Ashgriz & Poo (1990): We = rho_w U^2 D_small / sigma above weber_critical bounces
+    OROURKE = "orourke"  # O'Rourke (1981): coalesce with probability min(1, 2.4 f(gamma) / We), We on r_small
+
+
+class RestitutionLaw(enum.StrEnum):
+    """Normal restitution of a solid as a function of the incidence angle."""
+
+    SMOOTH = "smooth"  # head_on + (grazing - head_on) cos^2(theta)
+    BAI_GOSMAN = "bai-gosman"  # Bai & Gosman (1995): 0.993 - 1.76 theta + 1.56 theta^2 - 0.49 theta^3
+    CONSTANT = "constant"  # restitution_value at every angle
+
+
+class ShieldLaw(enum.StrEnum):
+    """How the water around a drop damps the wind it feels (n other drops in its cell)."""
+
+    RATIONAL = "rational"  # 1 / (1 + n / shield_count)
+    EXPONENTIAL = "exponential"  # exp(-n / shield_count)
+    NONE = "none"  # the full wind
+
+
+class WindKind(enum.StrEnum):
+    UNIFORM = "uniform"  # everywhere
+    REGION = "region"  # inside a box, fading at its faces
+    GUST = "gust"  # everywhere, its speed modulated by seeded smooth noise
 
 
 class SpecError(ValueError):
@@ -51,7 +82,8 @@ def param(default: Any = dataclasses.MISSING, *, ge=None, gt=None, le=None, lt=N
 
 @dataclass(frozen=True)
 class PhysicsSpec:
-    """Constants of the water and the air (defaults: DESIGN.md section 2)."""
+    """Constants of the water and the air: defaults for 20 C and 1013 hPa (Gunn & Kinzer's
+    conditions), Z up."""
 
     gravity: Vec3 = (0.0, 0.0, -9.81)
     air_density: float = param(1.204, gt=0, doc="kg/m^3")
@@ -65,13 +97,19 @@ class PhysicsSpec:
 class CollisionSpec:
     """Particle-particle contact: bounce when fast, coalesce when slow.
 
-    ``criterion``: ``speed`` (the paper: relative speed above ``bounce_speed`` bounces),
-    ``weber`` (We = rho U^2 D / sigma above ``weber_critical`` bounces, D the smaller diameter)
-    or ``orourke`` (coalesce with probability min(1, 2.4 f(gamma) / We)).
+    ``criterion`` (:class:`Criterion`), with U the relative speed and sigma the surface tension:
+
+    * ``speed`` (Howes & Forrest): U above ``bounce_speed`` bounces.
+    * ``weber`` (Ashgriz & Poo 1990): the Weber number on the smaller drop's *diameter*,
+      We = rho_w U^2 D_small / sigma, above ``weber_critical`` bounces (head-on water drops
+      separate above ~19).
+    * ``orourke`` (O'Rourke 1981): coalesce with probability E = min(1, 2.4 f(gamma) / We),
+      f(gamma) = gamma^3 - 2.4 gamma^2 + 2.7 gamma, gamma = r_large / r_small, on the collisional
+      Weber number on the smaller drop's *radius*, We = rho_w U^2 r_small / sigma.
     """
 
     enabled: bool = True
-    criterion: Literal["speed", "weber", "orourke"] = "speed"
+    criterion: Criterion = Criterion.SPEED
     bounce_speed: float = param(1.0, ge=0, doc="m/s")
     weber_critical: float = param(19.0, gt=0)
     restitution: float = param(0.5, ge=0, le=1)
@@ -81,20 +119,27 @@ class CollisionSpec:
 class MaterialSpec:
     """How a solid answers an impact.
 
-    ``restitution``: the normal restitution e(theta), theta the incidence angle from the
-    surface; ``smooth`` is e = head_on + (grazing - head_on) cos^2 theta, ``bai-gosman`` the
-    polynomial 0.993 - 1.76 theta + 1.56 theta^2 - 0.49 theta^3, ``constant`` is ``value``.
-    ``roughness`` is the standard deviation of the random perturbation added to the unit normal.
+    ``restitution`` (:class:`RestitutionLaw`): the normal restitution e(theta), theta the
+    incidence angle from the surface; ``smooth`` is e = restitution_head_on + (restitution_grazing
+    - restitution_head_on) cos^2 theta, ``bai-gosman`` the polynomial 0.993 - 1.76 theta +
+    1.56 theta^2 - 0.49 theta^3, ``constant`` is ``restitution_value``. ``roughness`` is the
+    standard deviation of the random perturbation added to the unit normal.
+
+    ``friction`` is a Coulomb coefficient: the tangential impulse of a contact is at most
+    ``friction`` times its normal impulse. At an impact the normal impulse per unit mass is
+    (1 + e) v_n; a drop sliding down a slope loses tangential speed at friction g cos(slope).
+
     A contact approaching slower than ``slide_speed`` along the normal is sliding (water
-    running over the surface): its normal velocity is removed and it is not an impact.
+    running over the surface): its normal velocity is removed, friction acts, and it is not an
+    impact. Impacts faster than ``split_speed`` split drops larger than ``split_min_radius``.
     """
 
-    restitution: Literal["smooth", "bai-gosman", "constant"] = "smooth"
+    restitution: RestitutionLaw = RestitutionLaw.SMOOTH
     restitution_grazing: float = param(1.0, ge=0, le=1)
     restitution_head_on: float = param(0.05, ge=0, le=1)
     restitution_value: float = param(0.5, ge=0, le=1)
     roughness: float = param(0.1, ge=0, le=2)
-    friction: float = param(0.05, ge=0, le=1, doc="fraction of tangential speed lost")
+    friction: float = param(0.05, ge=0, le=2, doc="Coulomb coefficient: tangential / normal impulse")
     split_speed: float = param(math.inf, gt=0, doc="m/s impact speed above which a drop splits")
     split_min_radius: float = param(2.5e-4, ge=0, doc="m; smaller drops never split")
     split_spread: float = param(0.3, ge=0, le=1, doc="child separation speed / rebound speed")
@@ -252,7 +297,7 @@ SolidSpec = SphereSpec | PlaneSpec | RectangleSpec | PolygonSpec | MeshSpec | He
 class WindSpec:
     """Moving air acting through drag.
 
-    ``kind``: ``uniform`` everywhere; ``region`` inside the box [``region_min``,
+    ``kind`` (:class:`WindKind`): ``uniform`` everywhere; ``region`` inside the box [``region_min``,
     ``region_max``], fading over ``falloff`` metres at its faces; ``gust``: uniform, with speed
     multiplied by 1 + ``gust`` * n(t), n a smooth seeded noise in [-1, 1] changing every
     ``gust_period`` seconds.
@@ -260,12 +305,13 @@ class WindSpec:
     Shielding (the paper's density damping): space is cut into cells aligned with the wind,
     ``shield_depth`` deep along it and ``shield_width`` wide across, i.e. patches of the plane
     normal to the wind. With n the other water drops in a drop's cell, the wind it feels is
-    multiplied by 1/(1 + n/``shield_count``) (``rational``), exp(-n/``shield_count``)
-    (``exponential``) or 1 (``none``): dense water masks the wind, lone drops are blown about.
+    multiplied by (``shield_law``, :class:`ShieldLaw`) 1/(1 + n/``shield_count``) (``rational``),
+    exp(-n/``shield_count``) (``exponential``) or 1 (``none``): dense water masks the wind,
+    lone drops are blown about.
     Mist feels the full wind.
     """
 
-    kind: Literal["uniform", "region", "gust"] = "uniform"
+    kind: WindKind = WindKind.UNIFORM
     direction: Vec3 = (1.0, 0.0, 0.0)
     speed: float = param(5.0, ge=0, doc="m/s")
     region_min: Vec3 = (-math.inf, -math.inf, -math.inf)
@@ -273,7 +319,7 @@ class WindSpec:
     falloff: float = param(0.0, ge=0, doc="m")
     gust: float = param(0.5, ge=0, le=1)
     gust_period: float = param(1.0, gt=0, doc="s")
-    shield_law: Literal["rational", "exponential", "none"] = "rational"
+    shield_law: ShieldLaw = ShieldLaw.RATIONAL
     shield_width: float = param(0.05, gt=0, doc="m, cell size across the wind")
     shield_depth: float = param(0.02, gt=0, doc="m, cell size along the wind")
     shield_count: float = param(4.0, gt=0)
@@ -281,38 +327,50 @@ class WindSpec:
 
 @dataclass(frozen=True)
 class MistSpec:
-    """Mist: a second, light particle class shed by water.
+    """Mist: a second, light particle class shed by water (the paper's four causes).
 
-    Causes: water faster than ``speed_threshold`` sheds at ``speed_rate`` puffs per second;
-    a solid impact faster than ``impact_speed`` sheds ``impact_count``; a split sheds
-    ``split_count``; a drop decelerating faster than ``deceleration_threshold`` (without
-    touching a solid) sheds ``deceleration_count``. A puff's mass is that of a water droplet of
-    ``radius``, taken from its parent (at most ``max_parent_fraction`` of it per step). Its
-    radius swells as (1 + ``swell`` sin(pi age / lifetime)); it feels the full wind, the air
-    dragged by the water sharing its grid cell ``entrainment_radius`` wide (weight
-    ``entrainment`` times their mean velocity), an upward
-    ``buoyancy`` and random ``turbulence``, and lives ``lifetime`` s (+- ``lifetime_jitter``).
+    Shedding is by rate, so that it does not depend on the time step:
+
+    * speed: water faster than ``speed_threshold`` sheds ``speed_rate`` puffs per second
+      (a Poisson count over the time it spends that fast);
+    * impact: a solid impact faster than ``impact_speed`` sheds ``impact_count`` puffs;
+    * split: a split sheds ``split_count`` puffs;
+    * deceleration: a braking drop sheds ``deceleration_per_speed`` puffs per m/s of speed it
+      loses (Poisson): all the speed it loses in contacts with other drops (braking there is
+      sudden), and the speed drag takes while that braking is harder than
+      ``deceleration_threshold`` (impacts on solids shed impact mist instead).
+
+    A puff's mass is that of a water droplet of ``radius``, taken from its parent (at most
+    ``max_parent_fraction`` of it per step). It leaves with ``inherit`` times its parent's
+    velocity plus ``ejection_speed`` in a random direction. It is born at age 0 and lives
+    ``lifetime`` s (1 +- ``lifetime_jitter``, uniform); its radius swells as
+    (1 + ``swell`` sin(pi age / its lifetime)). It feels the full wind, the air dragged by the
+    water sharing its grid cell ``entrainment_radius`` wide (``entrainment`` times their mean
+    velocity), an upward ``buoyancy``, and turbulent air: an Ornstein-Uhlenbeck velocity of
+    correlation time ``turbulence_time`` whose random walk spreads a puff by ``turbulence``
+    sqrt(t) metres per axis (over times longer than ``turbulence_time``).
     """
 
     enabled: bool = True
     radius: float = param(1.0e-5, gt=0, doc="m (20 um droplets settle at ~1.2 cm/s)")
     max_particles: int = param(0, ge=0, le=50_000_000, doc="capacity; 0 means the scene's max_particles")
     lifetime: float = param(2.0, gt=0, doc="s")
-    lifetime_jitter: float = param(0.3, ge=0, le=1, doc="relative")
+    lifetime_jitter: float = param(0.3, ge=0, lt=1, doc="relative half-width of the uniform lifetime spread")
     swell: float = param(1.5, ge=0)
     buoyancy: float = param(0.5, doc="m/s^2 upward")
-    turbulence: float = param(0.1, ge=0, doc="m per sqrt(s) random walk")
+    turbulence: float = param(0.1, ge=0, doc="m per sqrt(s): the random walk of a puff")
+    turbulence_time: float = param(0.1, gt=0, doc="s, correlation time of the turbulent air")
     entrainment: float = param(0.5, ge=0, le=1)
     entrainment_radius: float = param(0.1, gt=0, doc="m")
     inherit: float = param(0.3, ge=0, le=1, doc="fraction of the parent velocity")
     ejection_speed: float = param(0.5, ge=0, doc="m/s random ejection")
     speed_threshold: float = param(8.0, ge=0, doc="m/s")
-    speed_rate: float = param(2.0, ge=0, doc="puffs per second per drop")
+    speed_rate: float = param(2.0, ge=0, doc="puffs per second per fast drop")
     impact_speed: float = param(2.0, ge=0, doc="m/s")
-    impact_count: int = param(2, ge=0)
-    split_count: int = param(2, ge=0)
+    impact_count: int = param(2, ge=0, doc="puffs per impact")
+    split_count: int = param(2, ge=0, doc="puffs per split")
     deceleration_threshold: float = param(60.0, gt=0, doc="m/s^2")
-    deceleration_count: int = param(1, ge=0)
+    deceleration_per_speed: float = param(1.0, ge=0, doc="puffs per m/s of speed lost while braking")
     max_parent_fraction: float = param(0.2, gt=0, le=0.5)
 
 
@@ -369,6 +427,14 @@ class SceneSpec:
 
 _KINDED = (EmitterSpec, SolidSpec)
 
+#: Keys of earlier versions, and what took their place.
+RENAMED = {
+    (MistSpec, "deceleration_count"): (
+        "was replaced by deceleration_per_speed (puffs per m/s of speed lost while braking): "
+        "braking mist is now a rate, independent of dt"
+    ),
+}
+
 
 def _describe(tp: Any) -> str:
     origin = typing.get_origin(tp)
@@ -384,6 +450,8 @@ def _describe(tp: Any) -> str:
         return f"a list of {len(typing.get_args(tp))} numbers"
     if origin is Literal:
         return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        return "one of " + ", ".join(repr(member.value) for member in tp)
     if dataclasses.is_dataclass(tp):
         return "a table"
     return "a list"
@@ -431,6 +499,10 @@ def parse(tp: Any, value: Any, path: str) -> Any:
         if value not in choices:
             raise SpecError(path, f"expected {_describe(tp)}, got {value!r}")
         return value
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        if not isinstance(value, str) or value not in {member.value for member in tp}:
+            raise SpecError(path, f"expected {_describe(tp)}, got {value!r}")
+        return tp(value)
     if tp is bool:
         if not isinstance(value, bool):
             raise SpecError(path, f"expected true or false, got {value!r}")
@@ -474,6 +546,9 @@ def _parse_dataclass(cls: type, value: Any, path: str) -> Any:
     unknown = sorted(set(value) - set(fields))
     if unknown:
         where = f"{path}.{unknown[0]}" if path else unknown[0]
+        renamed = RENAMED.get((cls, unknown[0]))
+        if renamed:
+            raise SpecError(where, renamed)
         raise SpecError(where, f"unknown key; allowed keys: {', '.join(fields)}")
     kwargs = {}
     for name, f in fields.items():
@@ -604,7 +679,7 @@ def _check_heightfield(spec: HeightfieldSpec, path: str) -> None:
 
 def _check_wind(spec: WindSpec, path: str) -> None:
     _nonzero(spec.direction, _join(path, "direction"))
-    if spec.kind == "region":
+    if spec.kind is WindKind.REGION:
         if any(lo >= hi for lo, hi in zip(spec.region_min, spec.region_max)):
             raise SpecError(_join(path, "region_max"), "must exceed region_min on every axis")
         if all(math.isinf(c) for c in spec.region_min + spec.region_max):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -58,20 +59,30 @@ class Particles:
     parent_id: np.ndarray
     count: int = 0
 
-    FIELDS = ("position", "velocity", "displacement", "radius", "mass", "age", "state", "id", "parent_id")
+    FIELDS: ClassVar[tuple[str, ...]] = (
+        "position",
+        "velocity",
+        "displacement",
+        "radius",
+        "mass",
+        "age",
+        "state",
+        "id",
+        "parent_id",
+    )
+    #: (N, 3) fields, in the column-major particle layout (see :mod:`sim.vec`).
+    VECTORS: ClassVar[tuple[str, ...]] = ("position", "velocity", "displacement")
+    DTYPES: ClassVar[dict[str, type]] = {"state": np.uint8, "id": np.int64, "parent_id": np.int64}
 
     @classmethod
     def empty(cls, capacity: int) -> Particles:
         return cls(
-            position=vec.zero_rows(capacity),
-            velocity=vec.zero_rows(capacity),
-            displacement=vec.zero_rows(capacity),
-            radius=np.zeros(capacity),
-            mass=np.zeros(capacity),
-            age=np.zeros(capacity),
-            state=np.zeros(capacity, dtype=np.uint8),
-            id=np.zeros(capacity, dtype=np.int64),
-            parent_id=np.zeros(capacity, dtype=np.int64),
+            **{
+                name: vec.zero_rows(capacity)
+                if name in cls.VECTORS
+                else np.zeros(capacity, dtype=cls.DTYPES.get(name, np.float64))
+                for name in cls.FIELDS
+            }
         )
 
     @property
@@ -93,7 +104,7 @@ class Particles:
             if name not in fresh:
                 dst[: self.count] = src[: self.count] if order is None else src[order]
             out[name] = dst
-        return Particles(**out, count=self.count)
+        return type(self)(**out, count=self.count)
 
     def remove(self, mask: np.ndarray) -> None:
         """Drop live rows where ``mask`` (count,) is true, filling holes from the tail (O(k))."""
@@ -111,6 +122,22 @@ class Particles:
 
 
 @dataclass
+class Mist(Particles):
+    """Mist puffs: :class:`Particles` with a lifetime each and the turbulent air they ride.
+
+    Attributes:
+        lifetime: (N,) s a puff lives (it expires when its age reaches it).
+        turbulence: (N, 3) m/s, the puff's Ornstein-Uhlenbeck turbulent air velocity.
+    """
+
+    lifetime: np.ndarray = dataclasses.field(kw_only=True)
+    turbulence: np.ndarray = dataclasses.field(kw_only=True)
+
+    FIELDS: ClassVar[tuple[str, ...]] = (*Particles.FIELDS, "lifetime", "turbulence")
+    VECTORS: ClassVar[tuple[str, ...]] = (*Particles.VECTORS, "turbulence")
+
+
+@dataclass
 class State:
     """Everything that moves.
 
@@ -125,7 +152,7 @@ class State:
     """
 
     water: Particles
-    mist: Particles
+    mist: Mist
     time: float = 0.0
     step_index: int = 0
     next_id: int = 0
@@ -162,6 +189,6 @@ class State:
 def empty_state(water_capacity: int, mist_capacity: int, emitter_count: int) -> State:
     return State(
         water=Particles.empty(water_capacity),
-        mist=Particles.empty(mist_capacity),
+        mist=Mist.empty(mist_capacity),
         emitter_carry=np.zeros(emitter_count),
     )

@@ -3,8 +3,8 @@
 Particle vectors are (N, 3) arrays laid out column by column (Fortran order, see
 :func:`empty_rows`): numpy then runs elementwise work along each component's contiguous
 column. In row-major order its inner loop runs over the three components of one row, and
-broadcasting a per-row scalar or a constant vector costs 3-4x more (measured at 100k rows:
-``v * s[:, None]`` 0.84 -> 0.23 ms, ``v - c`` 0.86 -> 0.17 ms; the full step 13-20 % faster).
+broadcasting a per-row scalar or a constant vector costs several times more (figures in the
+README's performance section).
 
 numpy reduces an (N, 3) array along axis 0, or takes row norms with ``linalg.norm``, several
 times slower than column-wise or ``einsum`` forms; these are the hot-path spellings.
@@ -80,7 +80,7 @@ def blockwise(count: int, work: Callable[[slice], None], rows: int = BLOCK_ROWS)
     """Call ``work(block)`` for consecutive row slices covering ``range(count)``.
 
     A chain of numpy operations on a few thousand rows keeps its temporaries in cache instead
-    of streaming each one through memory (the drag integration of 100k column-major drops: 4.6 -> 3.8 ms).
+    of streaming each one through memory.
     """
     for first in range(0, count, rows):
         work(slice(first, min(first + rows, count)))

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 import sim
-import sim.parallel
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT / "scenes"
@@ -38,7 +37,14 @@ def quiet(**fields) -> sim.SceneSpec:
     return scene(**fields)
 
 
-def run(spec: sim.SceneSpec, steps: int, state: sim.State | None = None, model: sim.Model | None = None, seed: int = 0):
+def run(
+    spec: sim.SceneSpec,
+    steps: int,
+    state: sim.State | None = None,
+    model: sim.Model | None = None,
+    seed: int = 0,
+    threads: int = 1,
+):
     """Step ``spec`` and return (model, final state, list of StepEvents)."""
     rng = np.random.default_rng(seed)
     if model is None:
@@ -46,7 +52,7 @@ def run(spec: sim.SceneSpec, steps: int, state: sim.State | None = None, model: 
         state = fresh if state is None else state
     events = []
     for _ in range(steps):
-        result = sim.step(model, state, spec.dt, rng=rng)
+        result = sim.step(model, state, spec.dt, rng=rng, threads=threads)
         state = result.state
         events.append(result.events)
     return model, state, events
@@ -57,9 +63,7 @@ def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
 
 
-@pytest.fixture(autouse=True)
-def two_threads():
-    """Each test starts, and leaves the process, with the step on its default two threads."""
-    sim.parallel.set_threads(2)
-    yield
-    sim.parallel.set_threads(2)
+def spawn(spec: sim.SceneSpec, position, velocity, radius, seed: int = 0) -> tuple[sim.Model, sim.State]:
+    """The model of ``spec`` and a state holding water drops at ``position``, ``velocity``, ``radius``."""
+    model, state = sim.build(spec, rng=np.random.default_rng(seed))
+    return model, sim.spawn_water(model, state, position, velocity, radius)

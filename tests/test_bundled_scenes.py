@@ -9,6 +9,9 @@ from conftest import SCENES
 import sim
 from pipeline import scenes
 
+#: End-to-end: real runs of bundled scenes and the CLI (``pytest -m 'not slow'`` skips them).
+pytestmark = pytest.mark.slow
+
 BUNDLED = sorted(p.stem for p in SCENES.glob("*.toml"))
 
 

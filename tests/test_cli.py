@@ -18,6 +18,9 @@ from typer.testing import CliRunner
 from pipeline import readers
 from pipeline.cli import app
 
+#: End-to-end: real runs of bundled scenes and the CLI (``pytest -m 'not slow'`` skips them).
+pytestmark = pytest.mark.slow
+
 runner = CliRunner()
 TINY = ("--set", "duration=0.2")
 COMMANDS = ("run", "batch", "sweep", "baseline", "check", "view", "scenes", "info")

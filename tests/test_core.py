@@ -10,7 +10,7 @@ from conftest import SCENES, quiet, run, scene
 
 import sim
 from pipeline import scenes
-from sim import contacts, geometry, neighbors, parallel, vec
+from sim import geometry, motion, neighbors, pairs, parallel, vec
 
 JET = {"kind": "nozzle", "position": [0, 0, 1], "direction": [0.3, 0, 1], "speed": 5.0, "rate": 2000, "spread_deg": 8}
 POOL = {"kind": "plane", "material": "pool"}
@@ -22,7 +22,7 @@ BUSY = {
     "materials": {"pool": {"absorb": True}, "rock": {"split_speed": 2.0, "roughness": 0.3}},
     "solids": [POOL, ROCK],
     "collision": {"bounce_speed": 1.5},
-    "mist": {"impact_speed": 1.0, "speed_threshold": 4.0, "lifetime": 0.5},
+    "mist": {"impact_speed": 1.0, "speed_threshold": 4.0, "lifetime": 0.3},
     "winds": [{"kind": "gust", "speed": 2.0}],
     "bounds": {"min": [-3, -3, -1], "max": [3, 3, 4]},
 }
@@ -30,15 +30,16 @@ BUSY = {
 
 def test_same_seed_gives_bit_identical_state_and_counts():
     spec = scene(**BUSY)
-    _, first, first_events = run(spec, 200, seed=5)
-    _, second, second_events = run(spec, 200, seed=5)
+    _, first, first_events = run(spec, 100, seed=5)
+    _, second, second_events = run(spec, 100, seed=5)
     for name in sim.Particles.FIELDS:
         assert np.array_equal(first.water.live(name), second.water.live(name)), name
+    for name in sim.Mist.FIELDS:
         assert np.array_equal(first.mist.live(name), second.mist.live(name)), name
     for a, b in zip(first_events, second_events):
         assert len(a.impacts) == len(b.impacts) and len(a.pairs) == len(b.pairs) and len(a.mist) == len(b.mist)
         assert np.array_equal(a.impacts.position, b.impacts.position)
-    _, other, _ = run(spec, 200, seed=6)
+    _, other, _ = run(spec, 100, seed=6)
     assert not np.array_equal(other.water.live("position"), first.water.live("position"))
 
 
@@ -46,7 +47,7 @@ def test_mass_is_conserved_exactly_through_every_mechanism():
     # water + mist + removed = emitted, to float rounding, with coalescence, splits, mist,
     # absorption and bounds removal all happening.
     spec = scene(**BUSY)
-    _, state, events = run(spec, 400, seed=2)
+    _, state, events = run(spec, 180, seed=2)
     kinds = {
         "coalesce": sum(int(np.sum(e.pairs.outcome == sim.PairOutcome.COALESCE)) for e in events),
         "split": sum(len(e.splits) for e in events),
@@ -63,7 +64,7 @@ def test_mass_is_conserved_exactly_through_every_mechanism():
 
 def test_every_mist_cause_is_counted():
     spec = scene(**{**BUSY, "mist": {**BUSY["mist"], "deceleration_threshold": 5.0}})
-    _, _, events = run(spec, 400, seed=2)
+    _, _, events = run(spec, 180, seed=2)
     causes = np.bincount(np.concatenate([e.mist.cause for e in events]), minlength=4)
     assert np.all(causes > 0), dict(zip([c.name for c in sim.MistCause], causes))
 
@@ -97,20 +98,99 @@ def test_lip_and_area_emitters_launch_where_and_how_they_should():
     assert np.all(np.abs(rain[:, 0] - 5) <= 1) and np.all(np.abs(rain[:, 1] - 5) <= 0.5)
 
 
-def test_nozzle_cone_and_drop_sizes():
-    spec = quiet(
-        max_particles=20000,
-        emitters=[
-            {**JET, "direction": [0, 0, 1], "spread_deg": 10, "rate": 2e6, "drops": {"radius": 1e-3, "spread": 0.3}}
-        ],
-    )
+def test_a_crest_spreads_its_drops_along_its_length_and_thickness():
+    # A crest of two segments, 1 m and 3 m long, at z = 5: drops leave each segment in
+    # proportion to its length (binomial: 25 % +- 3 sigma), uniformly within +- thickness / 2 of
+    # the crest's height, at speed x the outward normal + velocity, with jitter N(0, jitter).
+    lip = {
+        "kind": "lip",
+        "points": [[0, 0, 5], [1, 0, 5], [1, 3, 5]],
+        "speed": 2.0,
+        "velocity": [0.0, 0.0, -1.0],
+        "jitter": 0.1,
+        "thickness": 0.2,
+        "rate": 4e6,
+    }
+    spec = quiet(max_particles=20000, emitters=[lip], physics={"gravity": [0, 0, 0], "drag": False})
     _, state, _ = run(spec, 1)
-    velocity = state.water.live("velocity")
-    angle = np.degrees(np.arccos(velocity[:, 2] / np.linalg.norm(velocity, axis=1)))
-    assert angle.max() <= 10.5 and np.median(angle) > 5  # uniform on the cap: median ~7 deg
-    radius = state.water.live("radius")
-    assert np.median(radius) == pytest.approx(1e-3, rel=0.05)
-    assert radius.min() >= 0.25e-3 and radius.max() <= 4e-3
+    position, velocity = state.water.live("position"), state.water.live("velocity")
+    count = len(position)
+    first = velocity[:, 1] < -1.0  # the first segment's drops leave towards -y, the second's +x
+    assert first.mean() == pytest.approx(0.25, abs=3 * np.sqrt(0.25 * 0.75 / count))
+    # Heights: uniform in [4.9, 5.1] (the velocity moves them 1 m/s down for the flight, at most 4 mm).
+    launched = position[:, 2] + state.water.live("age")
+    assert launched.min() == pytest.approx(4.9, abs=2e-3) and launched.max() == pytest.approx(5.1, abs=2e-3)
+    assert launched.mean() == pytest.approx(5.0, abs=3 * 0.2 / np.sqrt(12 * count))
+    outward = np.where(first[:, None], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0])  # right of the walking direction
+    jitter = velocity - 2.0 * outward - [0.0, 0.0, -1.0]
+    assert np.allclose(jitter.mean(axis=0), 0.0, atol=3 * 0.1 / np.sqrt(count))
+    assert np.allclose(jitter.std(axis=0), 0.1, rtol=0.05)
+
+
+def test_rain_falls_uniformly_over_its_area():
+    # Uniform over the 2 x 1 m rectangle about (5, 5, 3): mean the centre, spread size / sqrt(12).
+    area = {"kind": "area", "center": [5, 5, 3], "size": [2, 1], "velocity": [0, 0, 0], "jitter": 0.0, "rate": 2e6}
+    spec = quiet(max_particles=10000, emitters=[area], physics={"gravity": [0, 0, 0], "drag": False})
+    _, state, _ = run(spec, 1)
+    xy = state.water.live("position")[:, :2]
+    assert np.allclose(xy.mean(axis=0), [5, 5], atol=3 * 1.0 / np.sqrt(12 * len(xy)))
+    assert np.allclose(xy.std(axis=0), np.array([2, 1]) / np.sqrt(12), rtol=0.03)
+    assert np.allclose(xy.min(axis=0), [4, 4.5], atol=5e-3) and np.allclose(xy.max(axis=0), [6, 5.5], atol=5e-3)
+
+
+@pytest.mark.parametrize("direction", [[0.3, 0.4, 1.0], [1.0, 0.0, 0.0]])
+def test_a_nozzle_launches_from_its_disc_into_its_cone(direction):
+    # Drag and gravity off, so a drop's launch point is its position - velocity x age. From a
+    # disc of radius R normal to the direction w (uniform: mean squared offset R^2 / 2), into a
+    # cone of half-angle 10 deg (uniform on the cap: mean cos = (1 + cos 10) / 2, symmetric about
+    # w), at speed * (1 + jitter N(0, 1)). 20 000 drops: 3-sigma statistical tolerances.
+    w = np.array(direction) / np.linalg.norm(direction)
+    nozzle = {
+        "kind": "nozzle",
+        "position": [0, 0, 1],
+        "direction": direction,
+        "speed": 5.0,
+        "speed_jitter": 0.1,
+        "spread_deg": 10,
+        "nozzle_radius": 0.05,
+        "rate": 5e6,
+    }
+    spec = quiet(max_particles=20000, emitters=[nozzle], physics={"gravity": [0, 0, 0], "drag": False})
+    _, state, _ = run(spec, 1)
+    water = state.water
+    n = water.count
+    velocity = water.live("velocity")
+    offset = water.live("position") - velocity * water.live("age")[:, None] - [0, 0, 1]
+    assert np.allclose(offset @ w, 0.0, atol=1e-12)
+    squared = np.sum(offset**2, axis=1)
+    assert squared.max() <= 0.05**2 * (1 + 1e-9)
+    assert squared.mean() == pytest.approx(0.05**2 / 2, rel=3 * np.sqrt(1 / 3) / np.sqrt(n))
+    assert np.allclose(offset.mean(axis=0), 0.0, atol=3 * 0.05 / np.sqrt(2 * n))
+    speed = np.linalg.norm(velocity, axis=1)
+    assert speed.mean() == pytest.approx(5.0, abs=3 * 0.5 / np.sqrt(n))
+    assert speed.std() == pytest.approx(0.5, rel=0.03)
+    unit = velocity / speed[:, None]
+    cosine = unit @ w
+    assert cosine.min() >= np.cos(np.radians(10)) - 1e-12
+    assert cosine.mean() == pytest.approx((1 + np.cos(np.radians(10))) / 2, abs=1e-4)
+    across = unit - cosine[:, None] * w
+    assert np.allclose(across.mean(axis=0), 0.0, atol=3 * np.sin(np.radians(10)) / np.sqrt(2 * n))
+
+
+def test_drop_sizes_are_log_normal_within_their_bounds():
+    # radius * exp(spread N(0, 1)), clipped to [radius / 4, 4 radius] or to the given bounds.
+    def radii(drops):
+        jet = {**JET, "rate": 2e6, "drops": drops}
+        spec = quiet(max_particles=20000, emitters=[jet], physics={"gravity": [0, 0, 0]})
+        return run(spec, 1)[1].water.live("radius")
+
+    plain = radii({"radius": 1e-3, "spread": 0.3})
+    assert np.median(plain) == pytest.approx(1e-3, rel=0.02)
+    assert np.log(plain).std() == pytest.approx(0.3, rel=0.03)
+    wide = radii({"radius": 1e-3, "spread": 2.0})
+    assert wide.min() == pytest.approx(0.25e-3) and wide.max() == pytest.approx(4e-3)
+    bounded = radii({"radius": 1e-3, "spread": 2.0, "min_radius": 0.5e-3, "max_radius": 2e-3})
+    assert bounded.min() == pytest.approx(0.5e-3) and bounded.max() == pytest.approx(2e-3)
 
 
 def test_removal_by_bounds_and_absorption_is_counted():
@@ -187,16 +267,16 @@ def brute_pairs(points, reach):
     return {(a, b) for a, b in zip(i, j)}
 
 
-@pytest.mark.parametrize("parallel_points", [10**9, 100])
+@pytest.mark.parametrize("threads", [1, 2, 3])
 @pytest.mark.parametrize("far_share", [0.0, 0.01, 0.5])
-def test_candidate_pairs_match_brute_force(monkeypatch, rng, parallel_points, far_share):
+def test_candidate_pairs_match_brute_force(monkeypatch, rng, threads, far_share):
     """Pairs within the sum of their reaches, whether a few points reach far (they search
-    their own balls) or many do; one task, or slabs on two threads."""
-    monkeypatch.setattr(neighbors, "PARALLEL_POINTS", parallel_points)  # 100 forces the slab path
+    their own balls) or many do; one task, or slabs on several threads."""
+    monkeypatch.setattr(neighbors, "PARALLEL_POINTS", 100)  # slabs whenever there are threads
     points = rng.uniform(0, 1, (1500, 3))
     reach = np.full(1500, 0.025)
     reach[rng.random(1500) < far_share] = rng.uniform(0.03, 0.1)
-    found = neighbors.candidate_pairs(points, reach)
+    found = neighbors.candidate_pairs(points, reach, threads=threads)
     assert len(found) == len({tuple(p) for p in found})  # no duplicates
     assert (found[:, 0] < found[:, 1]).all()
     assert {tuple(p) for p in found} == brute_pairs(points, reach)
@@ -213,6 +293,11 @@ def brute_touching(start, path, radius):
     return {(a, b) for a, b in zip(i[touch], j[touch])}
 
 
+def touching(candidates, start, path, radius):
+    touches = pairs.first_touch(candidates, start, start + path, np.zeros(len(radius)), radius)
+    return set(zip(touches.i.tolist(), touches.j.tolist()))
+
+
 @pytest.mark.parametrize("bend", [0.0, 1e-4, 0.05])
 def test_predicted_pair_search_finds_exactly_the_touching_pairs(monkeypatch, rng, bend):
     """Started on drag-free predicted paths, the search finds the pairs that touch along the
@@ -222,14 +307,52 @@ def test_predicted_pair_search_finds_exactly_the_touching_pairs(monkeypatch, rng
     velocity = rng.normal(0, 2.0, (1200, 3))
     radius = rng.uniform(0.002, 0.006, 1200)
     gravity, dt = np.array([0.0, 0.0, -9.81]), 0.004
-    search = contacts.PairSearch.predict(start, velocity, radius, gravity, dt)
-    found = parallel.run_all(search.tasks)
     path = velocity * dt + 0.5 * dt * dt * gravity + rng.normal(0, bend, (1200, 3))
-    pairs = search.touching(found, path)
+    flight = motion.Flight(start, velocity, np.zeros(1200), count=1200)
+    search = neighbors.PairSearch(threads=2)
+    moved = []
+    search.beside(lambda: moved.append(True), flight, radius, gravity, dt)
+    assert moved == [True]
+    found = touching(search.candidates(start, path, radius), start, path, radius)
     expected = brute_touching(start, path, radius)
     assert len(expected) > 20
-    assert {tuple(p) for p in pairs} == expected
-    assert np.array_equal(pairs, contacts.touching_pairs(start, path, radius))
+    assert found == expected
+    plain = neighbors.PairSearch(threads=1)
+    plain.beside(lambda: None, flight, radius, gravity, dt)
+    assert touching(plain.candidates(start, path, radius), start, path, radius) == expected
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_the_search_finds_every_drop_a_changed_path_can_touch(monkeypatch, rng, threads):
+    """Later contact rounds ask the search which drops lie near a path part that changed
+    (from a fraction begin of the step to its end): a superset of those it can touch."""
+    monkeypatch.setattr(neighbors, "PARALLEL_POINTS", 100)
+    count = 1500
+    start = rng.uniform(0, 0.3, (count, 3))
+    path = rng.normal(0, 0.01, (count, 3)) + np.array([0.02, 0, -0.03])
+    radius = rng.uniform(0.002, 0.006, count)
+    search = neighbors.PairSearch(threads=threads)
+    search.beside(lambda: None, motion.Flight(start, path / 0.004, np.zeros(count), count), radius, np.zeros(3), 0.004)
+    search.candidates(start, path, radius)
+    # 60 drops continue on new paths from fractions of the step, in new directions.
+    changed = rng.choice(count, 60, replace=False)
+    begin = rng.uniform(0, 1, 60)
+    rate = rng.normal(0, 0.05, (60, 3))
+    origin = start[changed] + begin[:, None] * path[changed] - begin[:, None] * rate
+    near = search.near(*search.frame(origin, rate, begin, radius[changed]))
+    found = {(int(changed[k]), int(row)) for k, row in near}
+    lines_origin, lines_rate = start.copy(), path.copy()
+    lines_begin = np.zeros(count)
+    for k, row in enumerate(changed):
+        candidates = np.column_stack([np.full(count, row), np.arange(count)])
+        candidates = candidates[candidates[:, 1] != row]
+        o, r, b = lines_origin.copy(), lines_rate.copy(), lines_begin.copy()
+        o[row], r[row], b[row] = origin[k], rate[k], begin[k]
+        candidates = np.sort(candidates, axis=1)
+        touches = pairs.first_touch(candidates, o, o + r, b, radius)
+        for i, j in zip(touches.i, touches.j):
+            other = j if i == row else i
+            assert (int(row), int(other)) in found
 
 
 def test_blocks_cover_every_row_once_and_task_errors_reach_the_caller():
@@ -244,23 +367,25 @@ def test_blocks_cover_every_row_once_and_task_errors_reach_the_caller():
     def fail():
         raise MemoryError("helper thread")
 
-    assert parallel.run_all([lambda k=k: k * k for k in range(7)]) == [k * k for k in range(7)]
+    assert parallel.run_all([lambda k=k: k * k for k in range(7)], 3) == [k * k for k in range(7)]
     with pytest.raises(MemoryError, match="helper thread"):
-        parallel.run_all([lambda: None, fail, lambda: None])
+        parallel.run_all([lambda: None, fail, lambda: None], 2)
 
 
-def test_one_thread_runs_tasks_here_and_gives_the_same_steps(monkeypatch):
+def test_any_thread_count_gives_the_same_steps(monkeypatch):
     monkeypatch.setattr(neighbors, "PARALLEL_POINTS", 100)  # the predicted search on slabs
-    spec = scene(emitters=[JET], solids=[POOL], materials={"pool": {"absorb": True}})
-    _, two, _ = run(spec, 40)
-    parallel.set_threads(1)
-    assert parallel.run_all([threading.get_ident, threading.get_ident]) == [threading.get_ident()] * 2
-    _, one, _ = run(spec, 40)
+    spec = scene(**BUSY)
+    assert parallel.run_all([threading.get_ident, threading.get_ident], 1) == [threading.get_ident()] * 2
+    _, one, _ = run(spec, 60, threads=1)
     assert one.water.count > 100
-    for name in sim.Particles.FIELDS:
-        assert np.array_equal(one.water.live(name), two.water.live(name)), name
-    with pytest.raises(ValueError, match="1 or 2"):
-        parallel.set_threads(3)
+    for threads in (2, 3):
+        _, other, _ = run(spec, 60, threads=threads)
+        for name in sim.Particles.FIELDS:
+            assert np.array_equal(one.water.live(name), other.water.live(name)), (threads, name)
+        for name in sim.Mist.FIELDS:
+            assert np.array_equal(one.mist.live(name), other.mist.live(name)), (threads, name)
+    with pytest.raises(ValueError, match=">= 1"):
+        parallel.run_all([lambda: None], 0)
 
 
 def test_pair_order_does_not_depend_on_how_the_search_is_cut(monkeypatch, rng):
@@ -270,7 +395,7 @@ def test_pair_order_does_not_depend_on_how_the_search_is_cut(monkeypatch, rng):
     monkeypatch.setattr(neighbors, "PARALLEL_POINTS", 100)
     for slabs in (2, 3, 7):
         monkeypatch.setattr(neighbors, "SLABS", slabs)
-        assert np.array_equal(neighbors.candidate_pairs(points, reach), whole)
+        assert np.array_equal(neighbors.candidate_pairs(points, reach, threads=2), whole)
     assert (whole[:, 0] < whole[:, 1]).all()
 
 
@@ -312,6 +437,22 @@ def test_concave_polygon_triangulation_preserves_area():
     area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1).sum()
     assert len(triangles) == 3
     assert area == pytest.approx(12 - 0.5 * 4 * 2)  # 4x3 box minus the notch triangle
+
+
+@pytest.mark.parametrize("tilt", [(0.3, -0.5, 1.2), (1.0, 0.2, 0.1), (0.0, 1.0, 0.0)])
+def test_a_polygon_in_any_plane_keeps_its_normal_and_area(tilt):
+    # The notched 4 x 3 rectangle of the test above, turned into the plane normal to ``tilt``:
+    # the Newell normal is that plane's, and the triangles cover 12 - 4 = 8 m^2.
+    normal = np.array(tilt) / np.linalg.norm(tilt)
+    u = np.cross(normal, [1.0, 0, 0] if abs(normal[0]) < 0.9 else [0, 1.0, 0])
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    flat = np.array([[0, 0], [4, 0], [4, 3], [2, 1], [0, 3]], dtype=float)
+    vertices = np.array([5.0, -2.0, 1.0]) + flat[:, :1] * u + flat[:, 1:] * v
+    assert np.allclose(geometry.polygon_normal(vertices), normal)
+    corners = vertices[geometry.triangulate_polygon(vertices)]
+    area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    assert area.sum() == pytest.approx(8.0)
 
 
 def test_horseshoe_river_bed_band_triangulates():

@@ -20,6 +20,9 @@ from pipeline import readers, runner, scenes
 from pipeline.sinks.audio import PEAK, synthesize
 from pipeline.sinks.base import STATE_COLORS
 
+#: End-to-end: real runs of bundled scenes and the CLI (``pytest -m 'not slow'`` skips them).
+pytestmark = pytest.mark.slow
+
 os.environ["RERUN_STRICT"] = "1"  # silently dropped bad data becomes an error (child processes too)
 rr.set_strict_mode(True)
 

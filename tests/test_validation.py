@@ -53,7 +53,7 @@ def test_numeric_ranges():
     rejects("solids.0.radius", "must be > 0", solids=[{"kind": "sphere", "center": [0, 0, 0], "radius": -0.1}])
     rejects("emitters.0.drops.radius", "must be > 0", emitters=[{**NOZZLE, "drops": {"radius": -1e-3}}])
     rejects("emitters.0.spread_deg", "<= 90", emitters=[{**NOZZLE, "spread_deg": 120}])
-    rejects("materials.rock.friction", "<= 1", materials={"rock": {"friction": 1.5}})
+    rejects("materials.rock.friction", "<= 2", materials={"rock": {"friction": 2.5}})
     rejects("dt", "nan", dt=float("nan"))
 
 

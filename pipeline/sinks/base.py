@@ -166,7 +166,7 @@ def solid_drawables(model: sim.Model) -> list[dict]:
     spheres = {int(s): (c, r) for s, c, r in zip(solids.sphere_solid, solids.sphere_center, solids.sphere_radius)}
     planes = {int(s): (p, n) for s, p, n in zip(solids.plane_solid, solids.plane_point, solids.plane_normal)}
     for index, (name, kind) in enumerate(zip(solids.names, solids.kinds)):
-        item = {"name": name, "kind": kind, "absorb": bool(solids.materials.absorb[index])}
+        item = {"name": name, "kind": kind, "absorb": bool(model.materials.absorb[index])}
         if index in spheres:
             item["center"], item["radius"] = spheres[index][0], float(spheres[index][1])
         elif index in planes:

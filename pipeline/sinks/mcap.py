@@ -32,6 +32,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 import sim
+from pipeline.scenes import Compression
 from pipeline.sinks.base import (
     POOL_COLOR,
     SOLID_COLOR,
@@ -48,7 +49,11 @@ PARTICLE_DTYPE = np.dtype(
     + [(name, "u1") for name in ("red", "green", "blue", "alpha")]
 )
 IMPACT_DTYPE = np.dtype([(name, "<f4") for name in ("x", "y", "z", "speed", "angle", "mass", "solid", "outcome")])
-COMPRESSION = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
+COMPRESSION = {
+    Compression.LZ4: CompressionType.LZ4,
+    Compression.ZSTD: CompressionType.ZSTD,
+    Compression.NONE: CompressionType.NONE,
+}
 LOG_LEVELS = {"INFO": Log.INFO, "WARN": Log.WARNING, "ERROR": Log.ERROR}
 
 STATS_SCHEMA = {

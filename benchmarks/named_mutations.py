@@ -1,0 +1,192 @@
+"""Break each mechanism on purpose and check that the fast tests notice.
+
+    python benchmarks/named_mutations.py [NAME ...] [--list]
+
+Each mutation below is a small, plausible bug in one mechanism of ``sim/`` (a sign, a dropped
+factor, a step-size assumption, a mechanism switched off). For each one the script copies the
+project into a temporary folder, applies the change, runs ``pytest -m "not slow" -x`` there and
+reports whether the tests failed (killed) or passed (survived). A survivor is a mechanism the
+tests do not specify. The full, undirected study is ``mutmut run`` (see the README).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: name -> (file, original text, mutated text)
+MUTATIONS = {
+    "shield law exponential": (
+        "sim/wind.py",
+        "return np.exp(-count / wind.shield_count)",
+        "return 1.0 / (1.0 + count / wind.shield_count)",
+    ),
+    "shield law none": (
+        "sim/wind.py",
+        "if wind.shield_law is ShieldLaw.NONE or len(positions) == 0:",
+        "if len(positions) == 0:",
+    ),
+    "friction at impacts": (
+        "sim/impacts.py",
+        "np.minimum(friction * impulse, speed)",
+        "np.minimum(0.0 * impulse, speed)",
+    ),
+    "friction while sliding": (
+        "sim/impacts.py",
+        "return coulomb(along - normal_part, approach, friction) + normal_part",
+        "return along",
+    ),
+    "lifetime jitter": ("sim/shedding.py", "rng.uniform(-1.0, 1.0, k)", "rng.uniform(0.0, 1.0, k)"),
+    "puffs born aged (the old head start)": (
+        "sim/shedding.py",
+        "puffs.age[rows] = 0.0",
+        "puffs.age[rows] = spec.lifetime * spec.lifetime_jitter * rng.random(k)",
+    ),
+    "holding mist at solids": ("sim/mist.py", "    hold_at_solids(model, puffs)\n", "\n"),
+    "entrainment weight": (
+        "sim/mist.py",
+        "air = air + spec.entrainment * neighbors",
+        "air = air + 0.5 * spec.entrainment * neighbors",
+    ),
+    "O'Rourke f(gamma)": (
+        "sim/pairs.py",
+        "f = gamma**3 - 2.4 * gamma**2 + 2.7 * gamma",
+        "f = gamma**3 - 2.4 * gamma**2 + 2.7",
+    ),
+    "O'Rourke on the diameter (the old We)": (
+        "sim/pairs.py",
+        "weber_number(speed, small, physics)",
+        "weber_number(speed, 2.0 * small, physics)",
+    ),
+    "Weber criterion on the radius": (
+        "sim/pairs.py",
+        "weber_number(speed, 2.0 * np.minimum(radius_i, radius_j), physics)",
+        "weber_number(speed, np.minimum(radius_i, radius_j), physics)",
+    ),
+    "split children's spread": (
+        "sim/impacts.py",
+        "np.minimum(spread * vec.norm(rebound), spare)",
+        "np.minimum(0.5 * spread * vec.norm(rebound), spare)",
+    ),
+    "split_min_radius": ("sim/impacts.py", "    split &= radius > materials.split_min_radius[solid]\n", "\n"),
+    "sign of buoyancy": ("sim/mist.py", "np.array([0.0, 0.0, spec.buoyancy])", "np.array([0.0, 0.0, -spec.buoyancy])"),
+    "velocity mist inherits": (
+        "sim/shedding.py",
+        "spec.inherit * water.velocity[parents]",
+        "0.5 * spec.inherit * water.velocity[parents]",
+    ),
+    "perturbed-normal guard: tilt": (
+        "sim/impacts.py",
+        "keep = (vec.dot(tilted, normal) < SMALLEST_TILT_COSINE) | (vec.dot(tilted, velocity) >= 0)",
+        "keep = vec.dot(tilted, velocity) >= 0",
+    ),
+    "perturbed-normal guard: facing": (
+        "sim/impacts.py",
+        "keep = (vec.dot(tilted, normal) < SMALLEST_TILT_COSINE) | (vec.dot(tilted, velocity) >= 0)",
+        "keep = vec.dot(tilted, normal) < SMALLEST_TILT_COSINE",
+    ),
+    "turbulence decay for a fixed step": (
+        "sim/mist.py",
+        "decay = np.exp(-dt / spec.turbulence_time)",
+        "decay = np.exp(-0.004 / spec.turbulence_time)",
+    ),
+    "turbulence noise for a fixed step": (
+        "sim/mist.py",
+        "np.sqrt(-np.expm1(-2.0 * dt / spec.turbulence_time))",
+        "np.sqrt(-np.expm1(-2.0 * 0.004 / spec.turbulence_time))",
+    ),
+    "speed mist capped at one per step (the old cap)": (
+        "sim/shedding.py",
+        "rng.poisson(spec.speed_rate * flown[fast])",
+        "np.minimum(rng.poisson(spec.speed_rate * flown[fast]), 1)",
+    ),
+    "braking mist per braking step (the old count)": (
+        "sim/shedding.py",
+        "rng.poisson(spec.deceleration_per_speed * lost)",
+        "np.ones(len(lost), dtype=np.int64)",
+    ),
+    "drag of a rigid sphere (no deformation)": (
+        "sim/drag.py",
+        "return np.minimum(1.0 + SHAPE_COEFFICIENT * weber**SHAPE_EXPONENT, DISC_FACTOR)",
+        "return 1.0 + 0.0 * weber",
+    ),
+    "new drops not swept in their first flight": (
+        "sim/contacts.py",
+        "hits = first_hits(model.solids, start, paths.end[:n] - start, radius[:n])",
+        "hits = first_hits(model.solids, start, paths.end[:n] - start, radius[:n], np.arange(n) < flight.launched)",
+    ),
+    "one contact round per step": ("sim/contacts.py", "MAX_ROUNDS = 16", "MAX_ROUNDS = 1"),
+    "pressed drops bounce": ("sim/pairs.py", "        bounce &= ~pressed\n", "\n"),
+    "bounce restitution ignored": (
+        "sim/pairs.py",
+        "impulse = -(1.0 + restitution) * np.minimum(approach, 0.0)",
+        "impulse = -2.0 * np.minimum(approach, 0.0)",
+    ),
+    "restitution smooth law": ("sim/impacts.py", "* np.cos(angle) ** 2", "* np.cos(angle)"),
+}
+
+
+def mutate(name: str, folder: Path) -> None:
+    path, original, mutated = MUTATIONS[name]
+    target = folder / path
+    text = target.read_text()
+    if text.count(original) != 1:
+        raise SystemExit(f"{name}: expected the text once in {path}, found it {text.count(original)} times")
+    target.write_text(text.replace(original, mutated))
+
+
+def killed(name: str) -> tuple[bool, float]:
+    """(whether the fast tests fail with the mutation, seconds)."""
+    with tempfile.TemporaryDirectory() as scratch:
+        folder = Path(scratch)
+        for part in ("sim", "pipeline", "tests", "scenes", "pyproject.toml"):
+            source = ROOT / part
+            if source.is_dir():
+                shutil.copytree(source, folder / part, ignore=shutil.ignore_patterns("__pycache__"))
+            else:
+                shutil.copy(source, folder / part)
+        mutate(name, folder)
+        env = dict(os.environ, PYTHONPATH=str(folder))
+        began = time.perf_counter()
+        done = subprocess.run(
+            [sys.executable, "-m", "pytest", "-m", "not slow", "-x", "-q", "-p", "no:cacheprovider"],
+            cwd=folder,
+            env=env,
+            capture_output=True,
+            text=True,
+        )
+        return done.returncode != 0, time.perf_counter() - began
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("names", nargs="*", help="mutations to try (default: all)")
+    parser.add_argument("--list", action="store_true", help="list the mutations and exit")
+    args = parser.parse_args()
+    if args.list:
+        print("\n".join(MUTATIONS))
+        return 0
+    names = args.names or list(MUTATIONS)
+    unknown = [name for name in names if name not in MUTATIONS]
+    if unknown:
+        raise SystemExit(f"unknown mutation {unknown[0]!r}; see --list")
+    survivors = 0
+    print("| mutation | result | s |\n|---|---|---|")
+    for name in names:
+        caught, seconds = killed(name)
+        survivors += not caught
+        print(f"| {name} | {'killed' if caught else '**survived**'} | {seconds:.0f} |", flush=True)
+    print(f"\n{len(names) - survivors} of {len(names)} killed")
+    return 1 if survivors else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,172 @@
+"""Particle-solid impacts (Howes & Forrest): reflection about a randomly perturbed normal,
+damping by incidence angle, Coulomb friction, sliding, splitting in two, absorption.
+
+A drop meeting a solid faster than its material's ``slide_speed`` along the normal *impacts*:
+its velocity is split about the surface normal tilted at random by ``roughness``; the normal
+part is reversed and scaled by the restitution e(theta) of the incidence angle theta (near 1 at
+grazing, near 0 head-on), and the tangential part loses at most ``friction`` times the normal
+impulse (1 + e) v_n (Coulomb). Above ``split_speed`` a drop larger than ``split_min_radius``
+splits into two halves. A slower contact is *sliding*: the normal velocity is removed and
+friction acts on the tangential velocity with the removed normal speed as the impulse.
+An absorbing solid (a pool) takes the drop.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim import vec
+from sim.events import ImpactOutcome
+from sim.spec import MaterialSpec, RestitutionLaw
+
+#: A tilted normal must keep this cosine with the true one, else the true normal is used.
+SMALLEST_TILT_COSINE = 0.2
+
+
+@dataclass(frozen=True)
+class Materials:
+    """Per-solid material arrays (S,), named as the :class:`sim.spec.MaterialSpec` keys."""
+
+    restitution: tuple[RestitutionLaw, ...]
+    restitution_grazing: np.ndarray
+    restitution_head_on: np.ndarray
+    restitution_value: np.ndarray
+    roughness: np.ndarray
+    friction: np.ndarray
+    split_speed: np.ndarray
+    split_min_radius: np.ndarray
+    split_spread: np.ndarray
+    absorb: np.ndarray
+    slide_speed: np.ndarray
+
+    @functools.cached_property
+    def laws(self) -> dict[RestitutionLaw, np.ndarray]:
+        """(S,) bool per law: which solids use it."""
+        return {law: np.array([used is law for used in self.restitution], dtype=bool) for law in RestitutionLaw}
+
+
+def compile_materials(specs: list[MaterialSpec]) -> Materials:
+    """Materials of each solid, in solid order."""
+    column = lambda name: np.array([getattr(m, name) for m in specs], dtype=float)  # noqa: E731
+    return Materials(
+        restitution=tuple(m.restitution for m in specs),
+        restitution_grazing=column("restitution_grazing"),
+        restitution_head_on=column("restitution_head_on"),
+        restitution_value=column("restitution_value"),
+        roughness=column("roughness"),
+        friction=column("friction"),
+        split_speed=column("split_speed"),
+        split_min_radius=column("split_min_radius"),
+        split_spread=column("split_spread"),
+        absorb=np.array([m.absorb for m in specs], dtype=bool),
+        slide_speed=column("slide_speed"),
+    )
+
+
+def restitution(angle: np.ndarray, solid: np.ndarray, materials: Materials) -> np.ndarray:
+    """(K,) normal restitution at incidence ``angle`` (K,) rad from the surface on ``solid`` (K,)."""
+    laws = materials.laws
+    smooth = (
+        materials.restitution_head_on[solid]
+        + (materials.restitution_grazing[solid] - materials.restitution_head_on[solid]) * np.cos(angle) ** 2
+    )
+    bai_gosman = np.clip(0.993 - 1.76 * angle + 1.56 * angle**2 - 0.49 * angle**3, 0.0, 1.0)
+    return np.select(
+        [laws[RestitutionLaw.SMOOTH][solid], laws[RestitutionLaw.BAI_GOSMAN][solid]],
+        [smooth, bai_gosman],
+        materials.restitution_value[solid],
+    )
+
+
+def perturbed_normals(
+    normal: np.ndarray, roughness: np.ndarray, velocity: np.ndarray, *, rng: np.random.Generator
+) -> np.ndarray:
+    """(K, 3) unit normals tilted at random by ``roughness`` (K,); a tilt that would turn the
+    normal more than ~78 degrees from the true one, or face it along the incoming velocity (so
+    that the drop would not be reflected at all), keeps the true normal."""
+    tilted = vec.unit(normal + rng.standard_normal(normal.shape) * roughness[:, None])
+    keep = (vec.dot(tilted, normal) < SMALLEST_TILT_COSINE) | (vec.dot(tilted, velocity) >= 0)
+    return np.where(keep[:, None], normal, tilted)
+
+
+def coulomb(tangential: np.ndarray, impulse: np.ndarray, friction: np.ndarray) -> np.ndarray:
+    """(K, 3) tangential velocities after a tangential impulse of at most ``friction`` x
+    ``impulse`` (K,) m/s against them (it stops them, never reverses them)."""
+    speed = vec.norm(tangential)
+    kept = 1.0 - np.minimum(friction * impulse, speed) / np.maximum(speed, 1e-300)
+    return tangential * kept[:, None]
+
+
+def reflect(velocity: np.ndarray, normal: np.ndarray, solid: np.ndarray, materials: Materials, *, rng):
+    """Rebound velocities (K, 3) about randomly perturbed normals, and the incidence angles (K,).
+
+    About the tilted normal n': v_n = v.n' n', v_t = v - v_n; v_out = coulomb(v_t, (1 + e)|v.n'|)
+    - e v_n with e = e(theta), theta the incidence angle on the true surface; any part still
+    heading into the true surface is removed. |v_out| <= |v| always.
+    """
+    speed = vec.norm(velocity)
+    into = -vec.dot(velocity, normal)
+    angle = np.arcsin(np.clip(into / np.maximum(speed, 1e-300), 0.0, 1.0))
+    tilted = perturbed_normals(normal, materials.roughness[solid], velocity, rng=rng)
+    normal_speed = vec.dot(velocity, tilted)
+    tangential = velocity - normal_speed[:, None] * tilted
+    e = restitution(angle, solid, materials)
+    out = coulomb(tangential, (1.0 + e) * np.abs(normal_speed), materials.friction[solid])
+    out -= (e * normal_speed)[:, None] * tilted
+    inward = np.minimum(vec.dot(out, normal), 0.0)
+    return out - inward[:, None] * normal, angle
+
+
+def slide(velocity: np.ndarray, normal: np.ndarray, friction: np.ndarray) -> np.ndarray:
+    """(K, 3) velocities of drops sliding on surfaces of unit ``normal`` (K, 3): the approach
+    along the normal is removed, and friction takes at most ``friction`` x that speed from the
+    tangential velocity (Coulomb; so a drop on a slope of angle a brakes at friction g cos a)."""
+    approach = np.maximum(-vec.dot(velocity, normal), 0.0)
+    along = velocity + approach[:, None] * normal
+    normal_part = vec.dot(along, normal)[:, None] * normal  # what is left moving away, if anything
+    return coulomb(along - normal_part, approach, friction) + normal_part
+
+
+@dataclass(frozen=True)
+class Response:
+    """How each of K contacts is answered: ``velocity`` (K, 3) m/s afterwards, incidence
+    ``angle`` (K,) rad, ``outcome`` (K,) :class:`ImpactOutcome` and ``sliding`` (K,) bool
+    (a sliding contact is not an impact)."""
+
+    velocity: np.ndarray
+    angle: np.ndarray
+    outcome: np.ndarray
+    sliding: np.ndarray
+
+
+def respond(velocity: np.ndarray, normal: np.ndarray, solid: np.ndarray, radius: np.ndarray, materials, *, rng):
+    """The :class:`Response` to contacts of drops of ``radius`` (K,) m arriving at ``velocity``
+    (K, 3) on surfaces of unit ``normal`` (K, 3) of solids ``solid`` (K,)."""
+    outgoing, angle = reflect(velocity, normal, solid, materials, rng=rng)
+    absorb = materials.absorb[solid]
+    sliding = ~absorb & (-vec.dot(velocity, normal) < materials.slide_speed[solid])
+    if sliding.any():
+        outgoing[sliding] = slide(velocity[sliding], normal[sliding], materials.friction[solid[sliding]])
+    split = ~absorb & ~sliding & (vec.norm(velocity) > materials.split_speed[solid])
+    split &= radius > materials.split_min_radius[solid]
+    outcome = np.where(absorb, ImpactOutcome.ABSORB, np.where(split, ImpactOutcome.SPLIT, ImpactOutcome.REFLECT))
+    return Response(outgoing, angle, outcome.astype(np.uint8), sliding)
+
+
+def split_velocities(
+    incoming: np.ndarray, rebound: np.ndarray, normal: np.ndarray, spread: np.ndarray, *, rng
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Velocities (K, 3) of the two equal halves of drops that split, and the unit tangent
+    (K, 3) along which they separate.
+
+    The halves leave with the rebound velocity +- delta t, t a random unit tangent of the
+    surface, |delta| = min(``spread`` |v_out|, sqrt(|v_in|^2 - |v_out|^2)): momentum is that of
+    the rebound exactly, and kinetic energy does not rise above the incoming drop's.
+    """
+    spare = np.sqrt(np.maximum(vec.dot(incoming, incoming) - vec.dot(rebound, rebound), 0.0))
+    tangent = vec.unit(np.cross(normal, rng.standard_normal(normal.shape)))
+    delta = np.minimum(spread * vec.norm(rebound), spare)[:, None] * tangent
+    return rebound + delta, rebound - delta, tangent
