@@ -4,7 +4,7 @@
 
 Each mutation below is a small, plausible bug in one mechanism of ``sim/`` (a sign, a dropped
 factor, a step-size assumption, a mechanism switched off). For each one the script copies the
-project into a temporary folder, applies the change, runs ``pytest -m "not slow" -x`` there and
+project into a temporary folder, applies the change, runs ``pytest -m "not slow"`` there and
 reports whether the tests failed (killed) or passed (survived). A survivor is a mechanism the
 tests do not specify. The full, undirected study is ``mutmut run`` (see the README).
 """
@@ -124,7 +124,7 @@ MUTATIONS = {
         "hits = first_hits(model.solids, start, paths.end[:n] - start, radius[:n], np.arange(n) < flight.launched)",
     ),
     "one contact round per step": ("sim/contacts.py", "MAX_ROUNDS = 16", "MAX_ROUNDS = 1"),
-    "pressed drops bounce": ("sim/pairs.py", "        bounce &= ~pressed\n", "\n"),
+    "pressed drops bounce": ("sim/pairs.py", "        bounce &= ~pressed\n", "        pass\n"),
     "bounce restitution ignored": (
         "sim/pairs.py",
         "impulse = -(1.0 + restitution) * np.minimum(approach, 0.0)",
@@ -144,7 +144,11 @@ def mutate(name: str, folder: Path) -> None:
 
 
 def killed(name: str) -> tuple[bool, float]:
-    """(whether the fast tests fail with the mutation, seconds)."""
+    """(whether the fast tests fail with the mutation, seconds).
+
+    Only pytest's "tests failed" exit code (1) counts as a kill: a mutation that breaks
+    collection (exit code 2, a syntax error) is a broken script, not a caught bug.
+    """
     with tempfile.TemporaryDirectory() as scratch:
         folder = Path(scratch)
         for part in ("sim", "pipeline", "tests", "scenes", "pyproject.toml"):
@@ -157,13 +161,15 @@ def killed(name: str) -> tuple[bool, float]:
         env = dict(os.environ, PYTHONPATH=str(folder))
         began = time.perf_counter()
         done = subprocess.run(
-            [sys.executable, "-m", "pytest", "-m", "not slow", "-x", "-q", "-p", "no:cacheprovider"],
+            [sys.executable, "-m", "pytest", "-m", "not slow", "-q", "-p", "no:cacheprovider"],
             cwd=folder,
             env=env,
             capture_output=True,
             text=True,
         )
-        return done.returncode != 0, time.perf_counter() - began
+        if done.returncode not in (0, 1):
+            raise SystemExit(f"{name}: pytest exited with {done.returncode}\n{done.stdout[-2000:]}")
+        return done.returncode == 1, time.perf_counter() - began
 
 
 def main() -> int:

@@ -210,6 +210,13 @@ def test_removal_by_bounds_and_absorption_is_counted():
     assert sum(int(np.sum(e.impacts.outcome == sim.ImpactOutcome.ABSORB)) for e in events) == 1
 
 
+def test_the_state_counts_its_steps_and_time():
+    # After n steps of dt: step_index = n (it paces the spatial re-sort) and time = n dt.
+    spec = quiet(emitters=[JET])
+    _, state, _ = run(spec, 37)
+    assert state.step_index == 37 and state.time == pytest.approx(37 * spec.dt, rel=1e-12)
+
+
 def test_full_capacity_is_an_overflow_event_not_a_crash():
     spec = quiet(max_particles=50, duration=1.0, emitters=[{**JET, "rate": 2000}])
     _, state, events = run(spec, 50)

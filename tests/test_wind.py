@@ -58,9 +58,14 @@ def test_gusts_vary_smoothly_and_stay_within_their_amplitude():
     assert factors.min() >= 0.5 - 1e-12 and factors.max() <= 1.5 + 1e-12
     assert factors.std() > 0.05
     assert np.abs(np.diff(factors)).max() < 0.02  # no jumps between 2.5 ms samples
-    # The air moves at speed x the gust factor, along the wind.
-    air = wind.air_velocity(model.winds, np.zeros((1, 3)), 1.3, shielded=False)
-    assert np.allclose(air, [[10.0 * wind.gust_factor(model.winds[0], 1.3), 0, 0]])
+    # At t = j x gust_period the factor is exactly 1 + gust x knot j (the knots are a period apart).
+    knots = model.winds[0].gust_knots
+    assert np.allclose([wind.gust_factor(model.winds[0], 0.5 * j) for j in range(8)], 1.0 + 0.5 * knots[:8])
+    # The air moves at speed x the gust factor, along the wind (checked where the gust is strong).
+    strong = times[np.argmax(np.abs(factors - 1.0))]
+    air = wind.air_velocity(model.winds, np.zeros((1, 3)), strong, shielded=False)
+    assert abs(wind.gust_factor(model.winds[0], strong) - 1.0) > 0.2
+    assert np.allclose(air, [[10.0 * wind.gust_factor(model.winds[0], strong), 0, 0]])
 
 
 def test_region_wind_acts_only_inside_its_box_and_fades_at_its_faces():
