@@ -9,6 +9,7 @@ others.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import multiprocessing
 from collections.abc import Callable, Sequence
@@ -53,6 +54,14 @@ class Member:
     seed: int | None = None
     sinks: tuple[str, ...] = tuple(runner.SINKS)
     params: dict[str, object] = field(default_factory=dict)
+    threads: int | None = None  # None: chosen by execute() so that members x threads fits the cores
+
+
+def threads_per_member(workers: int, cores: int | None = None) -> int:
+    """Step threads for each of ``workers`` members running at once: the cores shared out
+    (at least one each); results do not depend on it."""
+    cores = runner.available_cores() if cores is None else cores
+    return max(1, cores // max(1, workers))
 
 
 def summary_row(member: Member, manifest: dict, stats: dict | None) -> dict:
@@ -85,7 +94,9 @@ def run_member(member: Member) -> dict:
     except scenes.SceneError as error:
         return summary_row(member, {"status": "invalid", "error": str(error)}, None)
     try:
-        result = runner.run(spec, Path(member.out_dir), seed=member.seed, sinks=member.sinks)
+        result = runner.run(
+            spec, Path(member.out_dir), seed=member.seed, sinks=member.sinks, threads=member.threads or 1
+        )
     except Exception as error:  # reported in the row, the batch goes on
         return summary_row(member, {"status": "failed", "error": f"{type(error).__name__}: {error}"}, None)
     return summary_row(member, result.manifest, result.stats)
@@ -126,6 +137,9 @@ def execute(
     (``tcp://host:port``).
     """
     rows: list[dict | None] = [None] * len(members)
+    at_once = 1 if scheduler is None and (jobs <= 1 or len(members) <= 1) else min(jobs, len(members))
+    share = 1 if scheduler not in (None, "local") else threads_per_member(at_once)  # remote: one core each
+    members = [m if m.threads is not None else dataclasses.replace(m, threads=share) for m in members]
 
     def finish(index: int, row: dict) -> None:
         rows[index] = row

@@ -23,7 +23,7 @@ from rich.console import Console
 from rich.table import Table
 
 import sim
-from pipeline import batch, regress, runner, scenes, sweep
+from pipeline import batch, frames, regress, runner, scenes, sweep
 
 app = typer.Typer(
     name="falls",
@@ -66,6 +66,10 @@ def interactive() -> bool:
     return sys.stderr.isatty() and not os.environ.get("CI")
 
 
+#: A run whose recordings can pass this many bytes says so before it starts.
+LARGE_RECORDING = 2e9
+
+
 def load_scene(path: Path, overrides: list[str] | None) -> scenes.RunSpec:
     try:
         return scenes.load(path, tuple(overrides or ()))
@@ -90,17 +94,21 @@ def run_command(
         list[SinkName] | None,
         typer.Option(help="Recorder to write (repeatable; default all). stats.json is always written."),
     ] = None,
-    every: Annotated[
-        int | None, typer.Option(min=1, help="Record particles every k-th step (overrides `recording.every`).")
+    fps: Annotated[
+        float | None,
+        typer.Option(
+            min=0.001,
+            help="Recorded frames per second of simulated time (overrides `recording.fps`; >= 1/dt: every step).",
+        ),
     ] = None,
     threads: Annotated[
-        int,
+        int | None,
         typer.Option(
             min=1,
-            max=256,
-            help="Threads for the step (results are identical for any count); 1 can be faster where cores are shared.",
+            max=1024,
+            help="Threads for the step (default: the cores available); results are identical for any count.",
         ),
-    ] = 2,
+    ] = None,
 ) -> None:
     """Simulate one scene and record it: `recording.rrd`, `recording.mcap`, `impacts.wav`, `stats.json`.
 
@@ -110,16 +118,24 @@ def run_command(
 
         falls run scenes/horseshoe.toml --set winds.0.speed=6 --seed 3 --out outputs/windy
 
-        falls run scenes/veil.toml --sink rerun --every 5
+        falls run scenes/veil.toml --sink rerun --fps 250
     """
     overrides = list(set_ or [])
-    if every is not None:
-        overrides.append(f"recording.every={every}")
+    if fps is not None:
+        overrides.append(f"recording.fps={fps}")
     run_spec = load_scene(scene, overrides)
     seed = run_spec.scene.seed if seed is None else seed
     out_dir = out if out is not None else runner.default_run_dir(run_spec, seed)
     chosen = [s.value for s in sink] if sink else list(runner.SINKS)
+    largest = frames.largest_recording(run_spec.recording, run_spec.scene, tuple(chosen))
+    if largest > LARGE_RECORDING:
+        typer.echo(
+            f"falls: note: the recordings may reach {largest / 1e9:.1f} GB (every frame full to max_particles); "
+            "lower recording.fps / recording.mist_fps or record a subset (recording.stride, recording.fraction)",
+            err=True,
+        )
     try:
+        threads = runner.available_cores() if threads is None else threads
         result = runner.run(run_spec, out_dir, seed=seed, sinks=chosen, progress=interactive(), threads=threads)
     except OSError as error:  # the output folder cannot be made or written
         raise fail(f"{out_dir}: cannot write the run there: {error.strerror or error}") from None
@@ -454,6 +470,35 @@ def recording_of(target: Path) -> Path:
     return target
 
 
+#: The Rerun web viewer's server keeps at most this much of a recording by default (rerun 0.41).
+SERVER_DEFAULT_MEMORY = 1 << 30
+#: Recordings grow when loaded (decoded chunks, indexes): memory asked per byte of file.
+MEMORY_PER_FILE_BYTE = 2.0
+
+
+def total_memory() -> int:
+    """Bytes of RAM on this machine."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 16 << 30
+
+
+def viewer_memory(file_size: int, ram: int) -> tuple[int, str | None]:
+    """(bytes of memory for the viewer and its server, a warning or None): enough to hold the
+    whole recording (its file size x MEMORY_PER_FILE_BYTE, at least the viewer's default), but
+    no more than 3/4 of the RAM; a recording that does not fit gets a warning saying what to do."""
+    wanted = max(SERVER_DEFAULT_MEMORY, int(file_size * MEMORY_PER_FILE_BYTE))
+    allowed = int(0.75 * ram)
+    if wanted <= allowed:
+        return wanted, None
+    return allowed, (
+        f"the recording ({file_size / 1e9:.1f} GB) may not fit in {allowed / 1e9:.1f} GB of memory: the viewer "
+        "drops the oldest data past that; record fewer frames (recording.fps, recording.mist_fps) or a subset "
+        "(recording.stride, recording.fraction, recording.region_min/max)"
+    )
+
+
 def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform in ("darwin", "win32")
 
@@ -482,11 +527,18 @@ def view_command(
         link.unlink(missing_ok=True)
         link.symlink_to(path.name)
         path = link
-    command = [sys.executable, "-m", "rerun", str(path)]
+    memory, warning = viewer_memory(path.stat().st_size, total_memory())
+    if warning:
+        typer.echo(f"falls: warning: {warning}", err=True)
+    limit = f"{max(memory >> 20, 1)}MiB"
+    command = [sys.executable, "-m", "rerun", str(path), "--memory-limit", limit]
     if web or not has_display():
         command += ["--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(port), "--port", str(grpc_port)]
+        command += ["--server-memory-limit", limit]  # its default (1 GiB) drops a long run's start
         proxy = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
-        typer.echo(f"web viewer: http://127.0.0.1:{port}/?url={proxy}  (Ctrl-C to stop)")
+        typer.echo(
+            f"web viewer: http://127.0.0.1:{port}/?url={proxy}  (Ctrl-C to stop; keeps up to {memory / 1e9:.1f} GB)"
+        )
     # Its own process group: `python -m rerun` starts a child viewer that must stop with us.
     viewer = subprocess.Popen(command, start_new_session=True)
 
@@ -573,9 +625,11 @@ def info_command(run: Annotated[Path, typer.Argument(help="A run folder.")]) -> 
         )
     if manifest.get("error"):
         typer.echo(f"  error: {manifest['error']}")
+    frames_done = manifest.get("frames_done", 0)
     for file in manifest.get("files", {}).values():
         size = (run / file).stat().st_size if (run / file).exists() else 0
-        typer.echo(f"  {file}  {size / 1e6:.1f} MB")
+        per_frame = f", {size / frames_done / 1e3:.0f} kB a frame" if frames_done and "recording" in file else ""
+        typer.echo(f"  {file}  {size / 1e6:.1f} MB{per_frame}")
     stats_path = next((run / n for n in ("stats.json", "stats.json.partial") if (run / n).exists()), None)
     if stats_path is not None:
         stats = json.loads(stats_path.read_text())

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 import sim
+from pipeline.frames import Framer, frame_steps, largest_recording
 from pipeline.memory import retain_freed_memory
 from pipeline.scenes import RunSpec
 from pipeline.sinks.audio import AudioSink
@@ -51,6 +52,14 @@ class RunResult:
     manifest: dict
     stats: dict
     error: str | None = None
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on (its affinity mask, else the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
 
 def package_versions() -> dict[str, str]:
@@ -139,7 +148,11 @@ def run(
         "dt": spec.dt,
         "duration": spec.step_count * spec.dt,
         "sinks": [name for name in SINKS if name in sinks],
-        "recording_every": run_spec.recording.every,
+        "recording_fps": run_spec.recording.fps,
+        "recording_mist_fps": run_spec.recording.mist_fps,
+        "frames": int(np.count_nonzero(frame_steps(spec.step_count, spec.dt, run_spec.recording.fps))),
+        "mist_frames": int(np.count_nonzero(frame_steps(spec.step_count, spec.dt, run_spec.recording.mist_fps))),
+        "recording_bytes_at_most": largest_recording(run_spec.recording, spec, tuple(sinks)),
         "threads": threads,
         "versions": package_versions(),
         "command": sys.argv,
@@ -163,6 +176,8 @@ def run(
     stats_sink = StatsSink()
     chosen: list[Sink] = [stats_sink, *(SINKS[name]() for name in SINKS if name in sinks), *extra_sinks]
     status, error, steps_done = "completed", None, 0
+    framer = Framer(run_spec.recording, spec.step_count, spec.dt)
+    drawn = bool(extra_sinks) or any(name in sinks for name in ("rerun", "mcap"))  # else no drawing is needed
     began = time.perf_counter()
     opened: list[Sink] = []
     bar = None
@@ -171,12 +186,12 @@ def run(
             sink.open(context)
             opened.append(sink)
         bar = _progress(progress, spec.step_count, spec.name)
-        every, seen = run_spec.recording.every, set()
+        seen: set[str] = set()
         for index in range(spec.step_count):
             result = sim.step(model, state, spec.dt, rng=rng, threads=threads)
             state = result.state
             steps_done = index + 1
-            frame = StepFrame.of(index, result, index % every == 0 or index == spec.step_count - 1, seen, model)
+            frame = StepFrame.of(index, result, framer.draw(index, state) if drawn else None, seen, model)
             for sink in opened:
                 sink.write(frame)
             if bar is not None:
@@ -211,6 +226,7 @@ def run(
         status=status,
         error=error,
         steps_done=steps_done,
+        frames_done=int(np.count_nonzero(framer.water_frames[:steps_done])),
         simulated_time=steps_done * spec.dt,
         wall_time=wall,
         particle_steps_per_second=(sum(summary["series"]["water_count"]) + sum(summary["series"]["mist_count"])) / wall

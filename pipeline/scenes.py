@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sim.spec import SceneSpec, SpecError, param, parse
+from sim.spec import RENAMED, SceneSpec, SpecError, Vec3, param, parse
 
 
 class SceneError(ValueError):
@@ -35,17 +35,39 @@ class Compression(enum.StrEnum):
     NONE = "none"
 
 
+class ArrowSpan(enum.StrEnum):
+    """What a water arrow spans: the step's displacement (Howes & Forrest's picture) or the
+    path since the previous recorded frame (streaks)."""
+
+    STEP = "step"
+    FRAME = "frame"
+
+
 @dataclass(frozen=True)
 class RecordingSpec:
-    """What the sinks log: particles every ``every``-th step (statistics, events and sound
-    every step); mist puffs drawn ``mist_display_radius`` m wide (the physical puffs are tens
-    of microns); arrows ``arrow_radius`` thick (m, or screen points if negative); MCAP chunks
-    compressed with ``mcap_compression``."""
+    """What the sinks log. Water is recorded ``fps`` and mist ``mist_fps`` frames per second of
+    simulated time (every step when the rate is >= 1 / dt; statistics, events and sound every
+    step), optionally only a subset: ids divisible by ``stride``, a fixed random ``fraction`` of ids, those inside
+    ``region_min``..``region_max``. Water arrows span ``arrows``; mist puffs are drawn
+    ``mist_display_radius`` m wide (the physical puffs are tens of microns); arrows
+    ``arrow_radius`` thick (m, or screen points if negative); MCAP chunks are compressed with
+    ``mcap_compression``."""
 
-    every: int = param(1, ge=1)
-    mcap_compression: Compression = Compression.LZ4
+    fps: float = param(60.0, gt=0, doc="water frames per second of simulated time")
+    mist_fps: float = param(30.0, gt=0, doc="mist frames per second of simulated time")
+    arrows: ArrowSpan = ArrowSpan.STEP
+    stride: int = param(1, ge=1, doc="record particles whose id is a multiple of stride")
+    fraction: float = param(1.0, gt=0, le=1, doc="record this fixed random fraction of particle ids")
+    region_min: Vec3 = (-math.inf, -math.inf, -math.inf)
+    region_max: Vec3 = (math.inf, math.inf, math.inf)
+    mcap_compression: Compression = Compression.ZSTD
     mist_display_radius: float = param(0.006, gt=0, doc="m")
     arrow_radius: float = param(-1.0, doc="m; negative: screen points, visible at any zoom")
+
+
+RENAMED[(RecordingSpec, "every")] = (
+    "was replaced by fps (recorded frames per second of simulated time; fps >= 1/dt records every step)"
+)
 
 
 @dataclass(frozen=True)
@@ -159,6 +181,8 @@ def load_text(text: str, source: str = "<scene>", overrides: tuple[str, ...] = (
             if error.path == path or error.path.startswith(path + ".") or path.startswith(error.path + "."):
                 raise SceneError(f"--set {item}", error.path, error.message) from None
         raise
+    if any(low >= high for low, high in zip(recording.region_min, recording.region_max)):
+        raise SceneError(source, "recording.region_max", "must be above region_min in x, y and z")
     steps = scene.duration / scene.dt
     if not math.isfinite(steps) or steps > 10_000_000:
         raise SceneError(source, "dt", f"duration / dt = {steps:.3g} steps; at most 1e7 allowed")

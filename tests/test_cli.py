@@ -10,13 +10,15 @@ import subprocess
 import sys
 import time
 import urllib.request
+from pathlib import Path
 
 import pytest
 from conftest import ROOT, SCENES
 from typer.testing import CliRunner
 
-from pipeline import readers
+from pipeline import batch, cli, frames, readers, scenes
 from pipeline.cli import app
+from pipeline.runner import available_cores
 
 #: End-to-end: real runs of bundled scenes and the CLI (``pytest -m 'not slow'`` skips them).
 pytestmark = pytest.mark.slow
@@ -91,13 +93,13 @@ def test_run_writes_a_complete_run_folder(tmp_path):
 
 def test_run_default_folder_and_chosen_sinks(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    result = falls("run", SCENES / "fountain.toml", *TINY, "--sink", "audio", "--every", 3)
+    result = falls("run", SCENES / "fountain.toml", *TINY, "--sink", "audio", "--fps", 25)
     assert result.exit_code == 0, result.output
     (folder,) = (tmp_path / "outputs" / "fountain").iterdir()
     assert folder.name.endswith("-seed7")
     assert {p.name for p in folder.iterdir()} == {"impacts.wav", "stats.json", "manifest.json"}
     manifest = json.loads((folder / "manifest.json").read_text())
-    assert manifest["recording_every"] == 3 and manifest["threads"] == 2
+    assert manifest["recording_fps"] == 25 and manifest["threads"] == available_cores()
 
 
 @pytest.mark.parametrize(
@@ -340,6 +342,32 @@ def test_info_summarises_a_run(tmp_path):
     assert "not a run folder" in one_line_error(falls("info", tmp_path))
 
 
+def test_the_viewer_is_given_memory_for_the_whole_recording():
+    # At least the viewer's default (1 GiB), 2x the file otherwise; past 3/4 of the RAM a warning
+    # says how to make the recording smaller.
+    assert cli.viewer_memory(10_000_000, 16 << 30) == (cli.SERVER_DEFAULT_MEMORY, None)
+    assert cli.viewer_memory(3 << 30, 16 << 30) == (6 << 30, None)
+    memory, warning = cli.viewer_memory(20 << 30, 16 << 30)
+    assert memory == 12 << 30 and "recording.fps" in warning and "oldest" in warning
+
+
+def test_threads_are_shared_out_among_the_members_running_at_once():
+    assert [batch.threads_per_member(w, cores=8) for w in (1, 2, 3, 8, 16)] == [8, 4, 2, 1, 1]
+
+
+def test_a_run_that_may_write_a_huge_recording_says_so_first(tmp_path, monkeypatch):
+    quiet = falls("run", SCENES / "fountain.toml", *TINY, "--out", tmp_path / "small")
+    assert quiet.exit_code == 0 and "may reach" not in quiet.output
+    manifest = json.loads((tmp_path / "small" / "manifest.json").read_text())
+    spec = scenes.load(SCENES / "fountain.toml", ("duration=0.2",))
+    assert manifest["recording_bytes_at_most"] == frames.largest_recording(spec.recording, spec.scene)
+    info = falls("info", tmp_path / "small")
+    assert "kB a frame" in info.output
+    monkeypatch.setattr(cli, "LARGE_RECORDING", manifest["recording_bytes_at_most"] - 1)
+    loud = falls("run", SCENES / "fountain.toml", *TINY, "--out", tmp_path / "loud")
+    assert loud.exit_code == 0 and "may reach" in loud.output and "recording.fps" in loud.output
+
+
 def test_view_errors():
     assert "no such file" in one_line_error(falls("view", "nowhere.rrd"))
     assert "expected a .rrd or .mcap" in one_line_error(falls("view", SCENES / "fountain.toml"))
@@ -388,6 +416,16 @@ def test_view_serves_the_web_viewer_without_a_display(tmp_path, recording):
             except OSError:
                 assert time.time() < deadline, "web viewer did not come up"
                 time.sleep(0.5)
+        # The server keeps the whole recording (its default 1 GiB drops a long run's start).
+        assert "keeps up to 1.1 GB" in address
+        commands = []
+        for proc in Path("/proc").glob("[0-9]*"):
+            try:
+                commands.append((proc / "cmdline").read_bytes().split(b"\0"))
+            except OSError:
+                continue
+        rerun = [c for c in commands if b"--serve-web" in c and str(grpc).encode() in c]
+        assert rerun and all(c[c.index(b"--server-memory-limit") + 1] == b"1024MiB" for c in rerun)
     finally:
         viewer.terminate()
         viewer.wait(timeout=30)

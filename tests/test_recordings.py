@@ -16,7 +16,7 @@ import soundfile
 from conftest import ROOT, SCENES
 
 import sim
-from pipeline import readers, runner, scenes
+from pipeline import frames, readers, runner, scenes
 from pipeline.sinks.audio import PEAK, synthesize
 from pipeline.sinks.base import STATE_COLORS
 
@@ -47,6 +47,18 @@ def result(request, recorded):
     return recorded[request.param]
 
 
+def frame_indices(result, kind: str = "water") -> np.ndarray:
+    """The steps the run recorded water (or mist) at: its scene's recording.fps (or mist_fps)."""
+    spec = scenes.load(SCENES / f"{result.manifest['scene']}.toml").recording
+    fps = spec.fps if kind == "water" else spec.mist_fps
+    return np.flatnonzero(frames.frame_steps(result.manifest["steps"], result.manifest["dt"], fps))
+
+
+def at_frames(result, name: str) -> list[int]:
+    kind = "mist" if name.startswith("mist") else "water"
+    return [int(result.stats["series"][name][k]) for k in frame_indices(result, kind)]
+
+
 def test_run_folder_holds_every_file_and_no_partials(result):
     assert result.status == "completed", result.error
     names = sorted(p.name for p in result.out_dir.iterdir())
@@ -58,17 +70,23 @@ def test_run_folder_holds_every_file_and_no_partials(result):
     assert manifest["steps_done"] == manifest["steps"] and manifest["wall_time"] > 0
 
 
-def test_rrd_verifies_and_has_one_arrow_row_per_step_with_every_drop(result):
+def test_rrd_verifies_and_has_one_arrow_row_per_frame_with_every_drop(result):
     path = result.out_dir / "recording.rrd"
     ok, output = readers.verify_rrd(path)
     assert ok, output
     summary = readers.rrd_summary(path)
     steps = result.manifest["steps"]
     water = summary["/world/water"]
-    assert water["rows"] == steps
-    assert water["instances"]["Arrows3D:vectors"] == [int(n) for n in result.stats["series"]["water_count"]]
+    # 60 water and 30 mist frames per simulated second (the defaults), the first and last step
+    # included.
+    assert water["rows"] == result.manifest["frames"] == len(frame_indices(result))
+    assert abs(result.manifest["frames"] - 1 - 60 * result.manifest["duration"]) <= 1
+    assert summary["/world/mist"]["rows"] == result.manifest["mist_frames"] == len(frame_indices(result, "mist"))
+    assert abs(result.manifest["mist_frames"] - 1 - 30 * result.manifest["duration"]) <= 1
+    assert water["instances"]["Arrows3D:vectors"] == at_frames(result, "water_count")
     mist = summary["/world/mist"]
-    assert mist["instances"]["Points3D:positions"] == [int(n) for n in result.stats["series"]["mist_count"]]
+    assert mist["instances"]["Points3D:positions"] == at_frames(result, "mist_count")
+    assert summary["/world/events/impacts"]["rows"] == steps  # events stay per step
     assert summary["/metrics/events/impacts"]["rows"] == steps + 1  # + the static series style
     assert summary["/metrics/particles/water_count"]["rows"] == steps + 1
     assert "AssetAudio:blob" in summary["/audio/impacts"]["components"]
@@ -81,7 +99,7 @@ def test_rrd_arrows_are_the_drawn_displacements_and_colours_follow_state(recorde
     path = result.out_dir / "recording.rrd"
     steps, vectors = readers.rrd_column(path, "/world/water", "Arrows3D:vectors")
     _, colors = readers.rrd_column(path, "/world/water", "Arrows3D:colors")
-    assert list(steps) == list(range(result.manifest["steps"]))
+    assert list(steps) == list(frame_indices(result))
     last = vectors[-1].reshape(-1, 3)
     assert np.all(np.isfinite(last)) and np.abs(last).max() < 1.0  # metres per 4 ms step
     palette = {int.from_bytes(bytes(row), "big") for row in STATE_COLORS}  # stored as 0xRRGGBBAA
@@ -95,12 +113,15 @@ def test_mcap_checks_clean_and_matches_the_steps(result):
     assert ok, output
     topics = readers.mcap_messages(path)
     steps = result.manifest["steps"]
-    assert len(topics["/water"]) == len(topics["/mist"]) == len(topics["/stats"]) == steps
+    assert len(topics["/water"]) == result.manifest["frames"]
+    assert len(topics["/mist"]) == result.manifest["mist_frames"]
+    assert len(topics["/stats"]) == steps
     assert len(topics["/solids"]) == 1
     water_counts = [len(m.data) // m.point_stride for m in topics["/water"]]
-    assert water_counts == [int(n) for n in result.stats["series"]["water_count"]]
+    assert water_counts == at_frames(result, "water_count")
+    assert {m.point_stride for m in topics["/water"]} == {33} and {m.point_stride for m in topics["/mist"]} == {16}
     mist_counts = [len(m.data) // m.point_stride for m in topics["/mist"]]
-    assert mist_counts == [int(n) for n in result.stats["series"]["mist_count"]]
+    assert mist_counts == at_frames(result, "mist_count")
     impacts = sum(len(m.data) // m.point_stride for m in topics.get("/events/impacts", []))
     assert impacts == result.stats["totals"]["impacts"]
     assert [m["impacts"] for m in topics["/stats"]] == result.stats["series"]["impacts"]
@@ -116,9 +137,9 @@ def test_mcap_checks_clean_and_matches_the_steps(result):
 def test_mcap_point_positions_match_the_rrd(recorded):
     result = recorded["fountain"]
     topics = readers.mcap_messages(result.out_dir / "recording.mcap")
-    from pipeline.sinks.mcap import PARTICLE_DTYPE
+    from pipeline.sinks.mcap import WATER_DTYPE
 
-    last = np.frombuffer(topics["/water"][-1].data, dtype=PARTICLE_DTYPE)
+    last = np.frombuffer(topics["/water"][-1].data, dtype=WATER_DTYPE)
     _, origins = readers.rrd_column(result.out_dir / "recording.rrd", "/world/water", "Arrows3D:origins")
     _, vectors = readers.rrd_column(result.out_dir / "recording.rrd", "/world/water", "Arrows3D:vectors")
     tips = origins[-1].reshape(-1, 3) + vectors[-1].reshape(-1, 3)
@@ -132,9 +153,7 @@ def test_mcap_converts_to_a_verifying_rrd_with_points_and_logs(recorded, tmp_pat
     assert ok, output
     summary = readers.rrd_summary(converted)
     assert "Points3D:positions" in summary["/water"]["components"]
-    assert summary["/water"]["instances"]["Points3D:positions"] == [
-        int(n) for n in result.stats["series"]["water_count"]
-    ]
+    assert summary["/water"]["instances"]["Points3D:positions"] == at_frames(result, "water_count")
     assert "TextLog:text" in summary["/events/log"]["components"]
 
 
@@ -170,14 +189,68 @@ def test_event_counts_do_not_depend_on_the_sinks(tmp_path, recorded):
     assert bare.stats["series"]["water_count"] == recorded["obstacle"].stats["series"]["water_count"]
 
 
-def test_recording_every_kth_step(tmp_path):
-    spec = scenes.load(SCENES / "fountain.toml", ("duration=0.2", "recording.every=5"))
+def test_recording_at_a_frame_rate_keeps_events_and_statistics_per_step(tmp_path):
+    # fountain: dt = 4 ms; 50 frames/s is a frame every 5 steps (steps 0, 4, 9, ..., and the last).
+    spec = scenes.load(SCENES / "fountain.toml", ("duration=0.2", "recording.fps=50", "recording.mist_fps=50"))
     result = runner.run(spec, tmp_path, sinks=("rerun", "mcap"))
     steps = result.manifest["steps"]
-    expected = len(set(range(0, steps, 5)) | {steps - 1})
-    assert readers.rrd_summary(tmp_path / "recording.rrd")["/world/water"]["rows"] == expected
+    expected = [0, *range(4, steps, 5), steps - 1]
+    assert sorted(set(expected)) == list(np.flatnonzero(frames.frame_steps(steps, spec.scene.dt, 50.0)))
+    rrd_steps, _ = readers.rrd_column(tmp_path / "recording.rrd", "/world/water", "Arrows3D:vectors")
+    assert list(rrd_steps) == sorted(set(expected))
     topics = readers.mcap_messages(tmp_path / "recording.mcap")
-    assert len(topics["/water"]) == expected and len(topics["/stats"]) == steps
+    assert len(topics["/water"]) == len(topics["/mist"]) == len(set(expected)) and len(topics["/stats"]) == steps
+    every = scenes.load(SCENES / "fountain.toml", ("duration=0.2", "recording.fps=1000", "recording.mist_fps=1000"))
+    runner.run(every, tmp_path / "every", sinks=("rerun",))  # fps >= 1/dt: every step
+    summary = readers.rrd_summary(tmp_path / "every" / "recording.rrd")
+    assert summary["/world/water"]["rows"] == summary["/world/mist"]["rows"] == steps
+
+
+def test_a_subset_of_particles_is_recorded_by_id(tmp_path):
+    # stride 3 keeps the ids divisible by 3; fraction 0.5 about half of those; a region only
+    # drops above z = 1 m. The MCAP and the .rrd show the same drops.
+    subset = ("duration=0.4", "recording.fps=1000", "recording.stride=3", "recording.fraction=0.5")
+    region = ("recording.region_min=[-10, -10, 1.0]",)
+    full = runner.run(scenes.load(SCENES / "fountain.toml", ("duration=0.4", "recording.fps=1000")), tmp_path / "a")
+    part = runner.run(scenes.load(SCENES / "fountain.toml", subset + region), tmp_path / "b")
+    assert part.stats["totals"] == full.stats["totals"]  # recording never changes the simulation
+    whole = readers.mcap_messages(tmp_path / "a" / "recording.mcap")["/water"]
+    shown = readers.mcap_messages(tmp_path / "b" / "recording.mcap")["/water"]
+    from pipeline.sinks.mcap import WATER_DTYPE
+
+    total = kept = 0
+    for all_drops, some in zip(whole, shown):
+        a = np.frombuffer(all_drops.data, dtype=WATER_DTYPE)
+        b = np.frombuffer(some.data, dtype=WATER_DTYPE)
+        total += len(a)
+        kept += len(b)
+        assert np.all(b["z"] >= 1.0)
+        assert set(map(tuple, np.column_stack([b["x"], b["y"], b["z"]]).tolist())) <= set(
+            map(tuple, np.column_stack([a["x"], a["y"], a["z"]]).tolist())
+        )
+    assert 0 < kept < total / 6
+    _, vectors = readers.rrd_column(tmp_path / "b" / "recording.rrd", "/world/water", "Arrows3D:vectors")
+    assert [len(v) // 3 for v in vectors] == [len(m.data) // m.point_stride for m in shown]
+
+
+def test_streak_arrows_join_one_frame_to_the_next(tmp_path):
+    # arrows = "frame": each arrow runs from the drop's position at the previous frame, so its
+    # tail is that frame's head for every drop seen in both (all but the newly born).
+    spec = scenes.load(
+        SCENES / "fountain.toml",
+        ("duration=0.4", "recording.fps=25", 'recording.arrows="frame"', "collision.enabled=false"),
+    )
+    runner.run(spec, tmp_path, sinks=("rerun",))
+    _, origins = readers.rrd_column(tmp_path / "recording.rrd", "/world/water", "Arrows3D:origins")
+    _, vectors = readers.rrd_column(tmp_path / "recording.rrd", "/world/water", "Arrows3D:vectors")
+    heads = [
+        set(map(tuple, np.round(o.reshape(-1, 3) + v.reshape(-1, 3), 4).tolist())) for o, v in zip(origins, vectors)
+    ]
+    tails = [set(map(tuple, np.round(o.reshape(-1, 3), 4).tolist())) for o in origins]
+    joined = [len(tails[k] & heads[k - 1]) / max(len(heads[k - 1]), 1) for k in range(2, len(heads))]
+    assert min(joined) > 0.9
+    lengths = np.linalg.norm(vectors[-1].reshape(-1, 3), axis=1)
+    assert np.median(lengths) > 5 * 4.0 * 0.004  # spans ~10 steps of a drop at > 4 m/s
 
 
 def test_same_inputs_give_the_same_recording_id_and_counts(tmp_path):
@@ -224,9 +297,13 @@ def test_interrupted_run_keeps_readable_partial_files_and_says_so(tmp_path):
         "stats.json.partial",
     ]
     assert readers.verify_rrd(tmp_path / "recording.rrd.partial")[0]
-    assert readers.rrd_summary(tmp_path / "recording.rrd.partial")["/world/water"]["rows"] == 60
+    frames_done = int(
+        np.count_nonzero(frames.frame_steps(spec.scene.step_count, spec.scene.dt, spec.recording.fps)[:60])
+    )
+    assert readers.rrd_summary(tmp_path / "recording.rrd.partial")["/world/water"]["rows"] == frames_done
     assert readers.check_mcap(tmp_path / "recording.mcap.partial")[0]
-    assert len(readers.mcap_messages(tmp_path / "recording.mcap.partial")["/water"]) == 60
+    assert len(readers.mcap_messages(tmp_path / "recording.mcap.partial")["/water"]) == frames_done
+    assert len(readers.mcap_messages(tmp_path / "recording.mcap.partial")["/stats"]) == 60
     audio, rate = soundfile.read(tmp_path / "impacts.wav.partial")
     assert len(audio) == round(60 * spec.scene.dt * rate)
 

@@ -164,11 +164,20 @@ def test_overrides_set_values_and_blame_the_flag():
 def test_recording_and_audio_tables_are_validated(tmp_path):
     base = 'name = "x"\nduration = 1.0\ndt = 0.01\nmax_particles = 10\n'
     path = tmp_path / "r.toml"
-    path.write_text(base + "[recording]\nevery = 0\n")
-    with pytest.raises(scenes.SceneError, match=r"recording\.every: must be >= 1"):
+    path.write_text(base + "[recording]\nfps = 0\n")
+    with pytest.raises(scenes.SceneError, match=r"recording\.fps: must be > 0"):
+        scenes.load(path)
+    path.write_text(base + "[recording]\nevery = 5\n")  # the key of earlier versions
+    with pytest.raises(scenes.SceneError, match=r"recording\.every: was replaced by fps"):
+        scenes.load(path)
+    path.write_text(base + '[recording]\narrows = "streak"\n')
+    with pytest.raises(scenes.SceneError, match=r"recording\.arrows: .*step.*frame"):
+        scenes.load(path)
+    path.write_text(base + "[recording]\nregion_min = [0, 0, 2]\nregion_max = [1, 1, 1]\n")
+    with pytest.raises(scenes.SceneError, match=r"recording\.region_max: must be above region_min"):
         scenes.load(path)
     path.write_text(base + "[audio]\nvolume = 3\n")
     with pytest.raises(scenes.SceneError, match=r"audio\.volume: unknown key"):
         scenes.load(path)
-    path.write_text(base + "[recording]\nevery = 5\n")
-    assert scenes.load(path).recording.every == 5
+    path.write_text(base + "[recording]\nfps = 30\nstride = 4\n")
+    assert (scenes.load(path).recording.fps, scenes.load(path).recording.stride) == (30, 4)

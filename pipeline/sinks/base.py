@@ -9,6 +9,7 @@ from typing import Protocol
 import numpy as np
 
 import sim
+from pipeline.frames import Drawing
 from pipeline.scenes import RunSpec
 
 #: Suffix of a file that is still being written (or was left by an interrupted run).
@@ -67,8 +68,8 @@ class RunContext:
 class StepFrame:
     """One step as the sinks see it: ``index`` (0-based), ``time`` s at the step's end, the new
     ``state``, its ``events``, ``stats`` (:func:`sim.step_statistics`), ``notes`` worth a log
-    line (see :func:`notable_events`) and whether the particles of this step are to be
-    ``recorded`` (every ``recording.every``-th step)."""
+    line (see :func:`notable_events`) and, on a recorded frame, the ``drawing`` of its particles
+    (None between frames; see :mod:`pipeline.frames`)."""
 
     index: int
     time: float
@@ -76,14 +77,16 @@ class StepFrame:
     events: sim.StepEvents
     stats: dict[str, float]
     notes: list[tuple[str, str]]
-    recorded: bool
+    drawing: Drawing | None
 
     @classmethod
-    def of(cls, index: int, result: sim.StepResult, recorded: bool, seen: set[str], model: sim.Model) -> StepFrame:
+    def of(
+        cls, index: int, result: sim.StepResult, drawing: Drawing | None, seen: set[str], model: sim.Model
+    ) -> StepFrame:
         """The frame of step ``index``; ``seen`` carries the reported firsts across steps."""
         state, events = result.state, result.events
         notes = notable_events(events, seen, model.solids.names)
-        return cls(index, state.time, state, events, sim.step_statistics(state, events), notes, recorded)
+        return cls(index, state.time, state, events, sim.step_statistics(state, events), notes, drawing)
 
 
 class Sink(Protocol):

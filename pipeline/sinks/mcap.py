@@ -1,9 +1,10 @@
 """MCAP sink: the run as ``recording.mcap``, readable by Foxglove and by Rerun's importer.
 
 Topics (log time = simulation time in ns):
-    /water            foxglove.PointCloud per recorded step; packed float32 x, y, z, vx, vy, vz,
-                      radius, state (ParticleState) and uint8 red, green, blue, alpha
-    /mist             foxglove.PointCloud, same layout
+    /water            foxglove.PointCloud per recorded frame (see pipeline.frames); packed
+                      float32 x, y, z, vx, vy, vz, radius, uint8 state (ParticleState) and uint8
+                      red, green, blue, alpha (33 bytes a drop)
+    /mist             foxglove.PointCloud per mist frame; float32 x, y, z, radius (16 bytes)
     /events/impacts   foxglove.PointCloud of the step's impacts: x, y, z, speed, angle, mass,
                       solid, outcome (every step with impacts)
     /events/log       foxglove.Log of notable events
@@ -32,6 +33,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 import sim
+from pipeline.frames import Drawn
 from pipeline.scenes import Compression
 from pipeline.sinks.base import (
     POOL_COLOR,
@@ -44,10 +46,11 @@ from pipeline.sinks.base import (
 )
 
 F32, U8 = PackedElementField.FLOAT32, PackedElementField.UINT8
-PARTICLE_DTYPE = np.dtype(
-    [(name, "<f4") for name in ("x", "y", "z", "vx", "vy", "vz", "radius", "state")]
-    + [(name, "u1") for name in ("red", "green", "blue", "alpha")]
+WATER_DTYPE = np.dtype(
+    [(name, "<f4") for name in ("x", "y", "z", "vx", "vy", "vz", "radius")]
+    + [(name, "u1") for name in ("state", "red", "green", "blue", "alpha")]
 )
+MIST_DTYPE = np.dtype([(name, "<f4") for name in ("x", "y", "z", "radius")])
 IMPACT_DTYPE = np.dtype([(name, "<f4") for name in ("x", "y", "z", "speed", "angle", "mass", "solid", "outcome")])
 COMPRESSION = {
     Compression.LZ4: CompressionType.LZ4,
@@ -123,19 +126,26 @@ def _cloud(data: np.ndarray, dtype: np.dtype, stamp: int) -> bytes:
     return b"".join([cloud.SerializeToString(), _DATA_TAG, _varint(payload.nbytes), payload])
 
 
-def particle_records(particles: sim.Particles) -> np.ndarray:
-    """(N,) PARTICLE_DTYPE records of the live particles."""
-    n = particles.count
-    records = np.empty(n, dtype=PARTICLE_DTYPE)
+def water_records(water: Drawn) -> np.ndarray:
+    """(n,) WATER_DTYPE records of the drawn drops."""
+    records = np.empty(len(water), dtype=WATER_DTYPE)
     for k, name in enumerate(("x", "y", "z")):
-        records[name] = particles.position[:n, k]
-        records[f"v{name}"] = particles.velocity[:n, k]
-    records["radius"] = particles.radius[:n]
-    state = particles.state[:n]
-    records["state"] = state
-    colors = STATE_COLORS[state]
+        records[name] = water.position[:, k]
+        records[f"v{name}"] = water.velocity[:, k]
+    records["radius"] = water.radius
+    records["state"] = water.state
+    colors = STATE_COLORS[water.state]
     for k, name in enumerate(("red", "green", "blue", "alpha")):
         records[name] = colors[:, k]
+    return records
+
+
+def mist_records(mist: Drawn) -> np.ndarray:
+    """(n,) MIST_DTYPE records of the drawn puffs."""
+    records = np.empty(len(mist), dtype=MIST_DTYPE)
+    for k, name in enumerate(("x", "y", "z")):
+        records[name] = mist.position[:, k]
+    records["radius"] = mist.radius
     return records
 
 
@@ -233,13 +243,12 @@ class McapSink:
         stamp = self.last_stamp = time_ns(frame.time)
         messages = []
 
-        def cloud(particles: sim.Particles):
-            # Built on the writer thread: a step never modifies the state it returned.
-            return lambda: _cloud(particle_records(particles), PARTICLE_DTYPE, stamp)
-
-        if frame.recorded:
-            messages.append(("/water", stamp, cloud(frame.state.water)))
-            messages.append(("/mist", stamp, cloud(frame.state.mist)))
+        if frame.drawing is not None:  # packed on the writer thread (the drawing is never modified)
+            water, mist = frame.drawing.water, frame.drawing.mist
+            if water is not None:
+                messages.append(("/water", stamp, lambda: _cloud(water_records(water), WATER_DTYPE, stamp)))
+            if mist is not None:
+                messages.append(("/mist", stamp, lambda: _cloud(mist_records(mist), MIST_DTYPE, stamp)))
         impacts = frame.events.impacts
         if len(impacts):
             records = np.empty(len(impacts), dtype=IMPACT_DTYPE)

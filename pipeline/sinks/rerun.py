@@ -3,10 +3,11 @@
 Entities:
     world                      Z-up view coordinates (static)
     world/solids/<name>        meshes, ellipsoids, plane patches (static)
-    world/water                Arrows3D per recorded step: origin = position at the step's start,
-                               vector = displacement in the step, colour by particle state
-    world/mist                 flat-shaded Points3D, sized by the puffs' swelling
-    world/events/{impacts,splits,coalescences}   Points3D of this step's event sites
+    world/water                Arrows3D per recorded frame (see pipeline.frames): vector = the
+                               step's displacement (or the path since the previous frame), ending
+                               at the drop's position; colour by particle state
+    world/mist                 flat-shaded Points3D per recorded frame, sized by the puffs' swelling
+    world/events/{impacts,splits,coalescences}   Points3D of the event sites, every step
     metrics/<group>/<stat>     scalar series (send_columns); groups particles, events, mist, mass,
                                energy
     events                     TextLog of notable events
@@ -143,39 +144,42 @@ class RerunSink:
             self.series[name].append(float(frame.stats[name]))
         for level, text in frame.notes:
             self.log_lines.append((frame.index, frame.time, level, text))
-        if frame.recorded:
+        if frame.drawing is not None:
             self._log_particles(frame)
+        self._log_events(frame)
         if len(self.series_steps) >= COLUMN_BATCH:
             self._send_columns()
 
     def _log_particles(self, frame: StepFrame) -> None:
-        rec = self.rec
+        rec, drawing = self.rec, frame.drawing
         rec.set_time("step", sequence=frame.index)
         rec.set_time("sim_time", duration=np.timedelta64(time_ns(frame.time), "ns"))
-        water = frame.state.water
-        # Fresh row-major float32 arrays each step (particle vectors are column-major): rerun
-        # wraps C-contiguous float32 input without copying.
-        displacement = water.live("displacement").astype(np.float32, order="C")
-        origin = np.empty_like(displacement)
-        np.subtract(water.live("position"), water.live("displacement"), out=origin, casting="same_kind")
-        rec.log(
-            "world/water",
-            rr.Arrows3D(
-                vectors=displacement, origins=origin, colors=STATE_COLORS[water.live("state")], radii=self.arrow_radius
-            ),
-        )
-        mist = frame.state.mist
-        swell = mist.live("radius") / self.mist_base
-        rec.log(
-            "world/mist",
-            rr.Points3D(
-                mist.live("position").astype(np.float32, order="C"),
-                radii=(self.mist_radius * swell).astype(np.float32),
-                colors=MIST_COLOR,
-                point_shading="flat",
-            ),
-        )
-        events = frame.events
+        water, mist = drawing.water, drawing.mist  # row-major float32: rerun wraps it as it is
+        if water is not None:
+            rec.log(
+                "world/water",
+                rr.Arrows3D(
+                    vectors=water.arrow,
+                    origins=water.position - water.arrow,
+                    colors=STATE_COLORS[water.state],
+                    radii=self.arrow_radius,
+                ),
+            )
+        if mist is not None:
+            rec.log(
+                "world/mist",
+                rr.Points3D(
+                    mist.position,
+                    radii=mist.radius * np.float32(self.mist_radius / self.mist_base),
+                    colors=MIST_COLOR,
+                    point_shading="flat",
+                ),
+            )
+
+    def _log_events(self, frame: StepFrame) -> None:
+        rec, events = self.rec, frame.events
+        rec.set_time("step", sequence=frame.index)
+        rec.set_time("sim_time", duration=np.timedelta64(time_ns(frame.time), "ns"))
         coalesced = events.pairs.outcome == sim.PairOutcome.COALESCE
         sites = {
             "impacts": events.impacts.position,

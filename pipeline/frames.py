@@ -1,0 +1,164 @@
+"""Recorded frames: which steps the particle streams record, and which particles they show.
+
+The simulation steps at ``dt``; a viewer needs far fewer pictures than that. Water is
+recorded at ``recording.fps`` frames per second of simulated time and mist, which drifts at
+wind speed and usually outnumbers the water, at ``recording.mist_fps`` (events, statistics
+and sound stay per step); optionally only a subset of the particles: every ``stride``-th particle id, a
+random ``fraction`` of the ids, or those inside a region. The subset follows particle ids, so
+a particle that is shown stays shown for its whole life, and choosing it never touches the
+simulation's random numbers.
+
+Water is drawn as arrows, as Howes & Forrest draw it: from where a drop was to where it is,
+over the step (``arrows = "step"``, the paper's picture) or since the previous frame
+(``arrows = "frame"``, streaks that join up at a low frame rate).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+import sim
+from pipeline.scenes import ArrowSpan, RecordingSpec
+
+#: Bytes per recorded particle, by file and class: what the sinks write for each (see
+#: pipeline.sinks.rerun and pipeline.sinks.mcap), before compression.
+BYTES_PER_PARTICLE = {"rrd": {"water": 28, "mist": 16}, "mcap": {"water": 33, "mist": 16}}
+
+
+def frame_steps(step_count: int, dt: float, fps: float) -> np.ndarray:
+    """(step_count,) bool: step k (ending at (k + 1) dt) is a frame when it is the first step to
+    reach a new frame time n / fps; the first and the last step are always frames. At
+    fps >= 1 / dt every step is one."""
+    if step_count == 0:
+        return np.zeros(0, dtype=bool)
+    slot = np.floor((np.arange(1, step_count + 1) * dt) * fps * (1 + 1e-12)).astype(np.int64)
+    frames = np.ones(step_count, dtype=bool)
+    frames[1:] = slot[1:] > slot[:-1]
+    frames[-1] = True
+    return frames
+
+
+def unit_hash(ids: np.ndarray) -> np.ndarray:
+    """A fixed pseudo-random number in [0, 1) per particle id (SplitMix64's finaliser, Steele,
+    Lea & Flood 2014): the same id always gets the same number."""
+    with np.errstate(over="ignore"):
+        z = ids.astype(np.uint64) + np.uint64(0x9E3779B97F4A7C15)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z = z ^ (z >> np.uint64(31))
+    return (z >> np.uint64(11)).astype(np.float64) * 2.0**-53
+
+
+def subset(particles: sim.Particles, spec: RecordingSpec) -> np.ndarray:
+    """Rows of the live particles the recording shows (all of them unless the spec narrows it)."""
+    n = particles.count
+    keep = np.ones(n, dtype=bool)
+    ids = particles.id[:n]
+    if spec.stride > 1:
+        keep &= ids % spec.stride == 0
+    if spec.fraction < 1.0:
+        keep &= unit_hash(ids) < spec.fraction
+    low, high = np.asarray(spec.region_min), np.asarray(spec.region_max)
+    if np.isfinite(low).any() or np.isfinite(high).any():
+        position = particles.position[:n]
+        keep &= np.all((position >= low) & (position <= high), axis=1)
+    return np.flatnonzero(keep)
+
+
+@dataclass(frozen=True)
+class Drawn:
+    """The shown particles of one class in one frame, as row-major float32 arrays the sinks
+    hand to their writers without another copy.
+
+    Attributes:
+        position: (n, 3) m at the end of the step.
+        arrow: (n, 3) m, the drawn vector ending at ``position`` (water only; mist: (0, 3)).
+        velocity: (n, 3) m/s (water only; mist: (0, 3)).
+        radius: (n,) m.
+        state: (n,) uint8 :class:`sim.ParticleState`.
+    """
+
+    position: np.ndarray
+    arrow: np.ndarray
+    velocity: np.ndarray
+    radius: np.ndarray
+    state: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.position)
+
+
+@dataclass(frozen=True)
+class Drawing:
+    """What one recorded frame shows: ``water`` and ``mist`` (None for a class not recorded at
+    this step)."""
+
+    water: Drawn | None
+    mist: Drawn | None
+
+
+class Framer:
+    """Decides, step by step, whether the particles are recorded and draws the chosen subset.
+
+    ``arrows = "frame"`` keeps the previous frame's positions by particle id, so each arrow runs
+    from where the drop was at the previous frame (a drop born since then gets its step's
+    displacement).
+    """
+
+    def __init__(self, spec: RecordingSpec, step_count: int, dt: float):
+        self.spec = spec
+        self.water_frames = frame_steps(step_count, dt, spec.fps)
+        self.mist_frames = frame_steps(step_count, dt, spec.mist_fps)
+        self.previous: tuple[np.ndarray, np.ndarray] | None = None  # (sorted ids, positions)
+
+    def draw(self, index: int, state: sim.State) -> Drawing | None:
+        """The drawing of step ``index`` (``state`` is the state at its end), or None if
+        neither class is recorded at this step."""
+        water, mist = self.water_frames[index], self.mist_frames[index]
+        if not (water or mist):
+            return None
+        return Drawing(
+            self._drawn(state.water, arrows=True) if water else None,
+            self._drawn(state.mist, arrows=False) if mist else None,
+        )
+
+    def _drawn(self, particles: sim.Particles, *, arrows: bool) -> Drawn:
+        rows = subset(particles, self.spec)
+        position = np.ascontiguousarray(particles.position[rows], dtype=np.float32)
+        radius = particles.radius[rows].astype(np.float32)
+        state = particles.state[rows]
+        arrow = velocity = np.zeros((0, 3), dtype=np.float32)  # mist records neither
+        if arrows:
+            velocity = np.ascontiguousarray(particles.velocity[rows], dtype=np.float32)
+            arrow = np.ascontiguousarray(particles.displacement[rows], dtype=np.float32)
+            if self.spec.arrows is ArrowSpan.FRAME:
+                arrow = self._since_previous(particles.id[rows], particles.position[rows], arrow)
+        return Drawn(position, arrow, velocity, radius, state)
+
+    def _since_previous(self, ids: np.ndarray, position: np.ndarray, step_arrow: np.ndarray) -> np.ndarray:
+        arrow = step_arrow
+        if self.previous is not None and len(self.previous[0]):
+            known_ids, known_position = self.previous
+            at = np.minimum(np.searchsorted(known_ids, ids), len(known_ids) - 1)
+            seen = known_ids[at] == ids
+            arrow = step_arrow.copy()
+            arrow[seen] = (position[seen] - known_position[at[seen]]).astype(np.float32)
+        order = np.argsort(ids, kind="stable")
+        self.previous = (ids[order], position[order])
+        return arrow
+
+
+def largest_recording(spec: RecordingSpec, scene: sim.SceneSpec, sinks: tuple[str, ...] = ("rerun", "mcap")) -> int:
+    """Bytes the particle streams of a run can reach at most: every frame full to capacity
+    (``max_particles`` drops, ``mist.max_particles`` puffs), thinned by the subset's stride and
+    fraction (a region cannot be judged in advance). Events, statistics and sound add little."""
+    files = [name for name, sink in (("rrd", "rerun"), ("mcap", "mcap")) if sink in sinks]
+    thinning = spec.fraction / spec.stride
+    water = int(frame_steps(scene.step_count, scene.dt, spec.fps).sum()) * scene.max_particles
+    mist = int(frame_steps(scene.step_count, scene.dt, spec.mist_fps).sum()) * scene.mist.max_particles
+    if not scene.mist.enabled:
+        mist = 0
+    per_file = [water * BYTES_PER_PARTICLE[f]["water"] + mist * BYTES_PER_PARTICLE[f]["mist"] for f in files]
+    return int(sum(per_file) * thinning)
