@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from sim import geometry, neighbors, vec
+from sim import geometry, kernels, neighbors, vec
 from sim.spec import (
     HeightfieldSpec,
     MeshSpec,
@@ -225,27 +225,19 @@ def _planes(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndar
         hits.offer(hit, fraction, np.broadcast_to(normal, (len(hit), 3)).copy(), solid, contact)
 
 
-def _triangle_candidates(group: TriangleGroup, start, end, radius, active) -> tuple[np.ndarray, np.ndarray]:
-    """(particle, triangle) index pairs whose bounding boxes overlap."""
-    margin = radius.max(initial=0.0)
-    low = np.minimum(start, end) - margin
-    high = np.maximum(start, end) + margin
+def _near_group(group: TriangleGroup, low: np.ndarray, high: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """Rows whose box [low, high] (N, 3) overlaps the group's bounding box, among ``active``."""
     group_low, group_high = group.low.min(axis=0), group.high.max(axis=0)
-    near = np.flatnonzero(
+    return np.flatnonzero(
         ~vec.outside_box(high, group_low, np.full(3, np.inf))
         & ~vec.outside_box(low, np.full(3, -np.inf), group_high)
         & active
     )
-    if len(near) == 0:
-        return near, near
-    if group.tree is None:
-        low, high = low[near], high[near]
-        overlap = np.ones((len(near), len(group.a)), dtype=bool)
-        for k in range(3):
-            overlap &= high[:, k, None] >= group.low[None, :, k]
-            overlap &= low[:, k, None] <= group.high[None, :, k]
-        p, t = np.nonzero(overlap)
-        return near[p], t
+
+
+def _tree_candidates(group: TriangleGroup, start, end, near, margin) -> tuple[np.ndarray, np.ndarray]:
+    """(particle, triangle) pairs of a large group: the triangles whose centroid lies within
+    the group's reach of a path's midpoint, found with the group's cKDTree."""
     middle = 0.5 * (start[near] + end[near])
     half = 0.5 * vec.norm(end[near] - start[near]).max() + margin
     pairs = neighbors.build_tree(middle).sparse_distance_matrix(group.tree, group.reach + half, output_type="ndarray")
@@ -253,29 +245,28 @@ def _triangle_candidates(group: TriangleGroup, start, end, radius, active) -> tu
 
 
 def _triangles(solids: Solids, start, path, radius, hits: _Candidates, active) -> None:
+    """Each drop's earliest hit on each solid made of triangles (see :func:`sim.kernels.sweep_boxes`)."""
+    n = len(start)
+    margin = radius.max(initial=0.0)
     end = start + path
+    low, high = np.minimum(start, end) - margin, np.maximum(start, end) + margin
+    best = np.full(n, np.inf)
+    normal, contact = np.empty((n, 3)), np.empty((n, 3))
     for group in solids.triangle_groups:
-        p, t = _triangle_candidates(group, start, end, radius, active)
-        if len(p) == 0:
+        near = _near_group(group, low, high, active)
+        if len(near) == 0:
             continue
-        x0, d, r = start[p], path[p], radius[p]
-        normal = group.normal[t]
-        offset = x0 - group.a[t]
-        side = np.where(np.einsum("ij,ij->i", offset, normal) >= 0, 1.0, -1.0)
-        normal = normal * side[:, None]
-        height = np.einsum("ij,ij->i", offset, normal) - r
-        rate = np.einsum("ij,ij->i", d, normal)
-        crossing = (rate < 0) & (height + rate < 0)
-        fraction = np.clip(height / np.where(crossing, -rate, 1.0), 0.0, 1.0)
-        q = offset + fraction[:, None] * d
-        u = np.einsum("ij,ij->i", q, group.dual1[t])
-        v = np.einsum("ij,ij->i", q, group.dual2[t])
-        eps = 1e-9
-        hit = crossing & (u >= -eps) & (v >= -eps) & (u + v <= 1 + eps)
-        if not hit.any():
-            continue
-        contact = x0[hit] + fraction[hit, None] * d[hit] - np.minimum(height[hit], 0.0)[:, None] * normal[hit]
-        hits.offer(p[hit], fraction[hit], normal[hit], group.solid, contact)
+        geometry = (group.a, group.normal, group.dual1, group.dual2)
+        if group.tree is None:
+            boxes = (group.low, group.high)
+            kernels.sweep_boxes(near, start, path, radius, margin, *geometry, *boxes, best, normal, contact)
+        else:
+            drops, triangles = _tree_candidates(group, start, end, near, margin)
+            kernels.sweep_pairs(drops, triangles, start, path, radius, *geometry, best, normal, contact)
+        hit = near[np.isfinite(best[near])]
+        if len(hit):
+            hits.offer(hit, best[hit], normal[hit], group.solid, contact[hit])
+            best[hit] = np.inf
 
 
 def first_hits(
@@ -322,15 +313,13 @@ def near_surface(solids: Solids, points: np.ndarray, reach: np.ndarray) -> np.nd
         near |= vec.norm(gap) < sphere_radius + reach
     for point, normal in zip(solids.plane_point, solids.plane_normal):
         near |= (points - point) @ normal < reach
-    everyone = np.ones(len(points), dtype=bool)
+    margin = reach.max()
     for group in solids.triangle_groups:
-        p, t = _triangle_candidates(group, points, points, reach, everyone)
-        if len(p) == 0:
+        rows = _near_group(group, points - margin, points + margin, ~near)
+        if len(rows) == 0:
             continue
-        offset = points[p] - group.a[t]
-        height = vec.dot(offset, group.normal[t])
-        q = offset - height[:, None] * group.normal[t]
-        u, v = vec.dot(q, group.dual1[t]), vec.dot(q, group.dual2[t])
-        inside = (u >= 0) & (v >= 0) & (u + v <= 1)
-        near[p[inside & (np.abs(height) < reach[p])]] = True
+        found = np.zeros(len(rows), dtype=bool)
+        geometry = (group.a, group.normal, group.dual1, group.dual2, group.low, group.high)
+        kernels.near_faces(points[rows], reach[rows], margin, *geometry, found)
+        near[rows[found]] = True
     return near

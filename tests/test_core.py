@@ -505,3 +505,50 @@ def test_cell_means_of_a_huge_box_use_the_sorted_search(rng):
         same = (cell == np.floor(query[q] / 0.5)).all(axis=1)
         assert np.allclose(mean[q], values[same].mean(axis=0))
     assert np.allclose(mean[5], 0.0)
+
+
+def brute_triangle_hits(group, start, path, radius):
+    """Each drop's earliest hit on the group's triangles, testing every (drop, triangle) pair:
+    the swept sphere crosses the plane lifted by r (facing the drop) at fraction
+    f = h / -w in [0, 1] with its foot inside the triangle (barycentric u, v >= 0, u + v <= 1)."""
+    offset = start[:, None, :] - group.a[None]
+    side = np.where(np.einsum("ptk,tk->pt", offset, group.normal) >= 0, 1.0, -1.0)
+    normal = group.normal[None] * side[..., None]
+    height = np.einsum("ptk,ptk->pt", offset, normal) - radius[:, None]
+    rate = np.einsum("pk,ptk->pt", path, normal)
+    crossing = (rate < 0) & (height + rate < 0)
+    fraction = np.clip(height / np.where(crossing, -rate, 1.0), 0.0, 1.0)
+    q = offset + fraction[..., None] * path[:, None, :]
+    u, v = np.einsum("ptk,tk->pt", q, group.dual1), np.einsum("ptk,tk->pt", q, group.dual2)
+    hit = crossing & (u >= -1e-9) & (v >= -1e-9) & (u + v <= 1 + 1e-9)
+    earliest = np.where(hit, fraction, np.inf).min(axis=1)
+    return np.flatnonzero(np.isfinite(earliest)), earliest[np.isfinite(earliest)]
+
+
+@pytest.mark.parametrize("kind", ["box", "heightfield"])
+def test_triangle_culling_and_kernels_find_every_earliest_hit(kind):
+    # Against brute force over every triangle: the same drops hit, at the same fraction (to
+    # rounding), for a small solid (boxes, tested in full) and a large one (culled by a tree).
+    solid = (
+        {"kind": "mesh", **_box_mesh()}
+        if kind == "box"
+        else {"kind": "heightfield", "origin": [-1, -1, 0], "cell": [0.1, 0.1],
+              "heights": np.sin(np.arange(21 * 21).reshape(21, 21)).round(3).tolist()}
+    )  # fmt: skip
+    model, _ = sim.build(quiet(solids=[solid]), rng=np.random.default_rng(0))
+    rng = np.random.default_rng(3)
+    start = rng.uniform(-1.2, 1.2, (3000, 3))
+    path, radius = rng.normal(0, 0.2, (3000, 3)), rng.uniform(1e-4, 5e-3, 3000)
+    found = sim.solids.first_hits(model.solids, start, path, radius)
+    (group,) = model.solids.triangle_groups
+    assert (group.tree is None) == (kind == "box")
+    rows, fraction = brute_triangle_hits(group, start, path, radius)
+    assert len(rows) > 100 and np.array_equal(found.rows, rows)
+    assert np.allclose(found.fraction, fraction, rtol=0, atol=1e-12)
+
+
+def _box_mesh():
+    corners = [[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)]
+    faces = [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+             [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]]  # fmt: skip
+    return {"vertices": corners, "triangles": faces}
