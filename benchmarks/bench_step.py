@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 import sim
+from pipeline.frames import Framer
 from pipeline.memory import retain_freed_memory
 from pipeline.scenes import AudioSpec, RecordingSpec, RunSpec
 from pipeline.sinks.base import RunContext, StepFrame
@@ -106,16 +107,18 @@ def bench_recording(particles: int, steps: int, threads: int, rounds: int = 5) -
     spec = sheet_scene(particles)
     model, start = sim.build(spec, rng=rng)
     start = prefill(model, start, particles, rng)
-    run = RunSpec(spec, RecordingSpec(), AudioSpec(), "bench", "")
+    every_step = RecordingSpec(fps=1.0 / spec.dt, mist_fps=1.0 / spec.dt)  # each step a frame: bytes a frame
+    run = RunSpec(spec, every_step, AudioSpec(), "bench", "")
 
     def simulate(sinks) -> tuple[float, int]:
         step_rng, state, live, seen = np.random.default_rng(2), start, 0, set()
+        framer = Framer(every_step, steps, spec.dt)
         begin = time.perf_counter()
         for index in range(steps):
             result = sim.step(model, state, spec.dt, rng=step_rng, threads=threads)
             state = result.state
             live += state.water.count + state.mist.count
-            frame = StepFrame.of(index, result, True, seen, model)
+            frame = StepFrame.of(index, result, framer.draw(index, state) if sinks else None, seen, model)
             for sink in sinks:
                 sink.write(frame)
         for sink in sinks:
