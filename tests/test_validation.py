@@ -181,3 +181,14 @@ def test_recording_and_audio_tables_are_validated(tmp_path):
         scenes.load(path)
     path.write_text(base + "[recording]\nfps = 30\nstride = 4\n")
     assert (scenes.load(path).recording.fps, scenes.load(path).recording.stride) == (30, 4)
+
+
+def test_the_large_scene_is_valid_and_records_a_quarter_of_its_drops():
+    # scenes/large/ holds the Niagara-scale scene (minutes to run: not in CI's scene set, which
+    # globs scenes/*.toml); it must stay valid, and its recording subset keeps it near 0.5 GB.
+    from pipeline import frames
+
+    spec = scenes.load(SCENES / "large" / "niagara.toml")
+    assert spec.scene.max_particles >= 300_000 and spec.recording.fraction == 0.25
+    assert frames.largest_recording(spec.recording, spec.scene) < 6e9
+    assert "niagara.toml" not in {p.name for p in scenes.find_scenes([SCENES])}
