@@ -224,6 +224,24 @@ def test_full_capacity_is_an_overflow_event_not_a_crash():
     assert sum(int(e.overflow[sim.Overflow.EMISSION]) for e in events) > 0
 
 
+def test_a_full_capacity_is_logged_at_most_twice_a_second():
+    # 0.96 s of a jet that overflows nearly every step: one warning per 0.5 s window of simulated
+    # time ([0, 0.5) and [0.5, 1)), not one per step.
+    from pipeline.sinks.base import notable_events
+
+    spec = quiet(max_particles=50, duration=1.0, dt=0.004, emitters=[{**JET, "rate": 2000}])
+    _, _, events = run(spec, 240)
+    seen: set[str] = set()
+    warnings = [
+        line
+        for k, e in enumerate(events)
+        for level, line in notable_events(e, seen, (), (k + 1) * spec.dt)
+        if level == "WARN"
+    ]
+    assert sum(bool(e.overflow[sim.Overflow.EMISSION]) for e in events) > 190
+    assert len(warnings) == 2 and all("capacity full" in line and "emission" in line for line in warnings)
+
+
 def test_sliding_water_is_not_an_impact():
     spec = quiet(solids=[{"kind": "plane", "normal": [0, -0.2, 1]}], physics={"drag": False})
     model, state = sim.build(spec, rng=np.random.default_rng(0))

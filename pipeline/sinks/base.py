@@ -85,7 +85,7 @@ class StepFrame:
     ) -> StepFrame:
         """The frame of step ``index``; ``seen`` carries the reported firsts across steps."""
         state, events = result.state, result.events
-        notes = notable_events(events, seen, model.solids.names)
+        notes = notable_events(events, seen, model.solids.names, state.time)
         return cls(index, state.time, state, events, sim.step_statistics(state, events), notes, drawing)
 
 
@@ -180,10 +180,18 @@ def solid_drawables(model: sim.Model) -> list[dict]:
     return drawables
 
 
-def notable_events(events: sim.StepEvents, seen: set[str], solid_names: tuple[str, ...]) -> list[tuple[str, str]]:
-    """(level, text) lines worth a log entry: firsts, capacity overflow, and bursts.
+#: A full capacity is reported at most once per this many seconds of simulated time and cause
+#: (a scene that runs full would otherwise log a warning every step).
+OVERFLOW_REPORT_INTERVAL = 0.5
 
-    ``seen`` remembers which firsts were already reported (updated in place).
+
+def notable_events(
+    events: sim.StepEvents, seen: set[str], solid_names: tuple[str, ...], time: float = 0.0
+) -> list[tuple[str, str]]:
+    """(level, text) lines worth a log entry: firsts, capacity overflow (at most once per
+    OVERFLOW_REPORT_INTERVAL s of simulated ``time`` and cause), and bursts.
+
+    ``seen`` remembers what was already reported (updated in place).
     """
     lines = []
 
@@ -204,10 +212,11 @@ def notable_events(events: sim.StepEvents, seen: set[str], solid_names: tuple[st
     if len(events.mist):
         first("mist", f"first mist: {len(events.mist)} puff(s)")
     for cause in sim.Overflow:
-        if events.overflow[cause]:
-            lines.append(
-                ("WARN", f"capacity full: {int(events.overflow[cause])} {cause.name.lower()} creations dropped")
-            )
+        key = f"overflow:{cause.name}:{int(time // OVERFLOW_REPORT_INTERVAL)}"
+        if events.overflow[cause] and key not in seen:
+            seen.add(key)
+            count, name = int(events.overflow[cause]), cause.name.lower()
+            lines.append(("WARN", f"capacity full: {count} {name} creations dropped this step (totals: stats.json)"))
     if len(events.splits) >= 200:
         lines.append(("INFO", f"burst: {len(events.splits)} splits in one step"))
     return lines
