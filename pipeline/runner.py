@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 import sim
-from pipeline.frames import Framer, frame_steps, largest_recording
+from pipeline.frames import Framer, largest_recording
 from pipeline.memory import retain_freed_memory
 from pipeline.scenes import RunSpec
 from pipeline.sinks.audio import AudioSink
@@ -134,6 +134,7 @@ def run(
             stale.unlink(missing_ok=True)
     started = datetime.now(UTC)
     rid = recording_id(run_spec, seed)
+    framer = Framer(run_spec.recording, spec.step_count, spec.dt)
     manifest = {
         "status": "running",
         "scene": spec.name,
@@ -150,8 +151,8 @@ def run(
         "sinks": [name for name in SINKS if name in sinks],
         "recording_fps": run_spec.recording.fps,
         "recording_mist_fps": run_spec.recording.mist_fps,
-        "frames": int(np.count_nonzero(frame_steps(spec.step_count, spec.dt, run_spec.recording.fps))),
-        "mist_frames": int(np.count_nonzero(frame_steps(spec.step_count, spec.dt, run_spec.recording.mist_fps))),
+        "frames": int(np.count_nonzero(framer.water_frames)),
+        "mist_frames": int(np.count_nonzero(framer.mist_frames)),
         "recording_bytes_at_most": largest_recording(run_spec.recording, spec, tuple(sinks)),
         "threads": threads,
         "versions": package_versions(),
@@ -176,7 +177,6 @@ def run(
     stats_sink = StatsSink()
     chosen: list[Sink] = [stats_sink, *(SINKS[name]() for name in SINKS if name in sinks), *extra_sinks]
     status, error, steps_done = "completed", None, 0
-    framer = Framer(run_spec.recording, spec.step_count, spec.dt)
     drawn = bool(extra_sinks) or any(name in sinks for name in ("rerun", "mcap"))  # else no drawing is needed
     began = time.perf_counter()
     opened: list[Sink] = []

@@ -15,7 +15,6 @@ import numpy as np
 
 from sim.events import Overflow
 from sim.spec import AreaSpec, DropSizeSpec, EmitterSpec, LipSpec, NozzleSpec
-from sim.state import ParticleState
 
 if TYPE_CHECKING:
     from sim.model import Model
@@ -206,20 +205,10 @@ def launch(model: Model, state: State, flight: Flight, dt: float, overflow: np.n
         position, velocity = emitter.sample(count, rng=rng)
         radius = sample_radius(emitter.drops, count, rng=rng)
         moment = begin + (end - begin) * rng.random(count)
-        rows = slice(water.count, water.count + count)
+        rows = state.add_water(position, velocity, radius, model.water_mass(radius))
         flight.start[rows] = position
         flight.velocity[rows] = velocity
         flight.begin[rows] = np.clip((moment - t0) / dt, 0.0, 1.0)
-        water.position[rows] = position
-        water.velocity[rows] = velocity
-        water.radius[rows] = radius
-        water.mass[rows] = model.water_mass(radius)
-        water.age[rows] = 0.0
-        water.state[rows] = ParticleState.FRESH
-        water.id[rows] = state.take_ids(count)
-        water.parent_id[rows] = -1
-        water.count += count
-        state.emitted_mass += float(water.mass[rows].sum())
         emitted += count
     flight.count = water.count
     return emitted

@@ -10,7 +10,7 @@ from sim.emit import Emitter, compile_emitter
 from sim.impacts import Materials, compile_materials
 from sim.solids import Solids, compile_solids
 from sim.spec import CollisionSpec, MistSpec, PhysicsSpec, SceneSpec
-from sim.state import ParticleState, State, empty_state
+from sim.state import State, empty_state
 from sim.wind import Wind, compile_wind
 
 
@@ -88,16 +88,5 @@ def spawn_water(
     k, start = len(position), water.count
     if start + k > water.capacity:
         raise ValueError(f"{k} drops do not fit: {start} of {water.capacity} slots used")
-    rows = slice(start, start + k)
-    water.position[rows] = position
-    water.velocity[rows] = velocity
-    water.displacement[rows] = 0.0
-    water.radius[rows] = radius
-    water.mass[rows] = model.water_mass(radius)
-    water.age[rows] = 0.0
-    water.state[rows] = ParticleState.FRESH
-    water.id[rows] = out.take_ids(k)
-    water.parent_id[rows] = -1
-    water.count += k
-    out.emitted_mass += float(water.mass[rows].sum())
+    out.add_water(position, velocity, radius, model.water_mass(radius))
     return out

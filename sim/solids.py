@@ -314,8 +314,9 @@ def near_surface(solids: Solids, points: np.ndarray, reach: np.ndarray) -> np.nd
     for point, normal in zip(solids.plane_point, solids.plane_normal):
         near |= (points - point) @ normal < reach
     margin = reach.max()
+    low, high = points - margin, points + margin
     for group in solids.triangle_groups:
-        rows = _near_group(group, points - margin, points + margin, ~near)
+        rows = _near_group(group, low, high, ~near)
         if len(rows) == 0:
             continue
         found = np.zeros(len(rows), dtype=bool)

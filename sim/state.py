@@ -176,6 +176,25 @@ class State:
         self.next_id += n
         return ids
 
+    def add_water(self, position: np.ndarray, velocity: np.ndarray, radius: np.ndarray, mass: np.ndarray) -> slice:
+        """Append fresh emitted drops (K,) at the end of the live water, in place, and count
+        their mass as emitted; returns their rows. The caller makes sure they fit."""
+        water = self.water
+        k = len(radius)
+        rows = slice(water.count, water.count + k)
+        water.position[rows] = position
+        water.velocity[rows] = velocity
+        water.displacement[rows] = 0.0
+        water.radius[rows] = radius
+        water.mass[rows] = mass
+        water.age[rows] = 0.0
+        water.state[rows] = ParticleState.FRESH
+        water.id[rows] = self.take_ids(k)
+        water.parent_id[rows] = -1
+        water.count += k
+        self.emitted_mass += float(water.mass[rows].sum())
+        return rows
+
     def mass_ledger(self) -> dict[str, float]:
         """kg: water, mist and removed mass, which sum to the emitted mass (to rounding)."""
         return {
