@@ -2,7 +2,8 @@
 
     python benchmarks/bench_step.py [--sizes 10000 100000 1000000] [--steps 10] [--threads 2] [--record]
 
-Prints particle-steps per second and peak memory per particle. A sheet of 3 mm drops (spacing
+Prints particle-steps per second (over all steps: rebuilds of the pair list included), the
+mean and best step, and peak memory per particle. A sheet of 3 mm drops (spacing
 ~1 cm, all physics on: drag, a shielded wind, collisions, a pool, mist) is pre-filled, then
 stepped. With --record the Rerun and MCAP sinks are attached and their cost reported.
 --threads 1 runs the step on one thread.
@@ -66,8 +67,15 @@ def prefill(model: sim.Model, state: sim.State, particles: int, rng: np.random.G
 
 
 def state_bytes(state: sim.State) -> int:
-    """Bytes held by the particle arrays (allocated before tracing started)."""
-    return sum(getattr(group, name).nbytes for group in (state.water, state.mist) for name in sim.Particles.FIELDS)
+    """Bytes held between steps (allocated before tracing started): the particle arrays and
+    the pair list the next step may reuse (its points, pairs, id index and trees' arrays)."""
+    held = sum(getattr(group, name).nbytes for group in (state.water, state.mist) for name in sim.Particles.FIELDS)
+    listed = getattr(state, "pair_list", None)
+    if listed is not None:
+        held += listed.points.nbytes + listed.pairs.nbytes + listed.ids.nbytes
+        held += sum(a.nbytes for a in (listed.table, listed.rank) if a is not None)
+        held += sum(part.tree.data.nbytes + part.tree.indices.nbytes for part in listed.parts if part.tree is not None)
+    return held
 
 
 def bench(particles: int, steps: int, threads: int) -> dict:
@@ -82,8 +90,9 @@ def bench(particles: int, steps: int, threads: int) -> dict:
         begin = time.perf_counter()
         state = sim.step(model, state, spec.dt, rng=rng, threads=threads).state
         times.append(time.perf_counter() - begin)
-    # The median step: this shared 2-core VM shows +-30% run-to-run noise in the mean.
-    step_time = float(np.median(times))
+    # All steps count: the pair list is rebuilt every few steps, so a median step would hide
+    # the rebuilds (this shared 2-core VM drifts by +-30 %, so compare runs alternately).
+    step_time = float(np.mean(times))
     # Peak memory of one more step (tracemalloc slows numpy down, so it is not timed).
     tracemalloc.start()
     held = tracemalloc.get_traced_memory()[0]
@@ -171,7 +180,7 @@ def main() -> None:
                 f" {100 * r['overhead']:>8.0f}%  {files}"
             )
         return
-    print(f"{'particles':>10} {'M p-steps/s':>12} {'median ms':>10} {'best ms':>8} {'peak B/particle':>16}")
+    print(f"{'particles':>10} {'M p-steps/s':>12} {'mean ms':>10} {'best ms':>8} {'peak B/particle':>16}")
     for size in args.sizes:
         r = bench(size, args.steps, args.threads)
         print(

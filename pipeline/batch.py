@@ -52,7 +52,7 @@ class Member:
     out_dir: str
     overrides: tuple[str, ...] = ()
     seed: int | None = None
-    sinks: tuple[str, ...] = tuple(runner.SINKS)
+    sinks: tuple[str, ...] = runner.DEFAULT_SINKS
     params: dict[str, object] = field(default_factory=dict)
     threads: int | None = None  # None: chosen by execute() so that members x threads fits the cores
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import enum
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -29,14 +30,26 @@ app = typer.Typer(
     name="falls",
     help="Headless simulator of waterfalls and fountains (Howes & Forrest), recorded to Rerun, MCAP and WAV.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,
     rich_markup_mode="markdown",
     pretty_exceptions_enable=False,
 )
 
 
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import version
+
+        typer.echo(f"falls {version('falls')}")
+        raise typer.Exit()
+
+
 @app.callback()
-def falls() -> None:
+def falls(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")
+    ] = False,
+) -> None:
     """Headless simulator of waterfalls, fountains and falling water (Howes & Forrest).
 
     Every run writes a Rerun recording, an MCAP file, a WAV of the impact sound and its event
@@ -48,6 +61,13 @@ class SinkName(enum.StrEnum):
     rerun = "rerun"
     mcap = "mcap"
     audio = "audio"
+    usd = "usd"
+    ply = "ply"
+
+
+class ReportFormat(enum.StrEnum):
+    junit = "junit"
+    json = "json"
 
 
 def fail(message: str, code: int = 2) -> typer.Exit:
@@ -89,7 +109,7 @@ def run_command(
     scene: Annotated[Path, typer.Argument(help="Scene file (.toml).")],
     set_: SetOption = None,
     seed: SeedOption = None,
-    out: Annotated[Path | None, typer.Option(help="Run folder (default: outputs/<scene>/<time>-seed<seed>).")] = None,
+    out: Annotated[Path | None, typer.Option(help="Run folder (default: `outputs/SCENE/TIME-seedSEED`).")] = None,
     sink: Annotated[
         list[SinkName] | None,
         typer.Option(help="Recorder to write (repeatable; default all). stats.json is always written."),
@@ -126,7 +146,7 @@ def run_command(
     run_spec = load_scene(scene, overrides)
     seed = run_spec.scene.seed if seed is None else seed
     out_dir = out if out is not None else runner.default_run_dir(run_spec, seed)
-    chosen = [s.value for s in sink] if sink else list(runner.SINKS)
+    chosen = [s.value for s in sink] if sink else list(runner.DEFAULT_SINKS)
     largest = frames.largest_recording(run_spec.recording, run_spec.scene, tuple(chosen))
     if largest > LARGE_RECORDING:
         typer.echo(
@@ -179,6 +199,20 @@ def show_table(rows: list[dict], title: str, columns: list[str]) -> None:
     console().print(table)
 
 
+def scheduler_address(value: str | None) -> str | None:
+    """``--scheduler``: None, ``local`` or ``tcp://HOST:PORT`` (checked; else exit 2)."""
+    if value is None or value == "local":
+        return value
+    parsed = urllib.parse.urlsplit(value)
+    try:
+        port = parsed.port
+    except ValueError:
+        port = None
+    if parsed.scheme != "tcp" or not parsed.hostname or port is None or parsed.path not in ("", "/"):
+        raise fail(f"--scheduler: expected `local` or `tcp://HOST:PORT` (a Dask scheduler), got {value!r}")
+    return value
+
+
 def run_members(members: list[batch.Member], jobs: int, scheduler: str | None, label: str) -> list[dict]:
     bar = None
     if interactive():
@@ -212,10 +246,13 @@ def report_failures(rows: list[dict]) -> None:
 def chosen_sinks(sink: list[SinkName] | None, stats_only: bool) -> tuple[str, ...]:
     if stats_only:
         return ()
-    return tuple(s.value for s in sink) if sink else tuple(runner.SINKS)
+    return tuple(s.value for s in sink) if sink else tuple(runner.DEFAULT_SINKS)
 
 
-SinkOption = Annotated[list[SinkName] | None, typer.Option(help="Recorder to write (repeatable; default all).")]
+SinkOption = Annotated[
+    list[SinkName] | None,
+    typer.Option(help="Recorder to write (repeatable; default rerun, mcap and audio; usd and ply on request)."),
+]
 StatsOnlyOption = Annotated[bool, typer.Option("--stats-only", help="Write only stats.json and manifest.json.")]
 
 
@@ -223,7 +260,7 @@ StatsOnlyOption = Annotated[bool, typer.Option("--stats-only", help="Write only 
 def batch_command(
     paths: Annotated[list[Path], typer.Argument(help="Scene files, or folders of them.")],
     jobs: JobsOption = 2,
-    out: Annotated[Path | None, typer.Option(help="Folder for the runs (default: outputs/batch-<time>).")] = None,
+    out: Annotated[Path | None, typer.Option(help="Folder for the runs (default: `outputs/batch-TIME`).")] = None,
     set_: SetOption = None,
     sink: SinkOption = None,
     stats_only: StatsOnlyOption = False,
@@ -263,7 +300,7 @@ def sweep_command(
     ] = None,
     seeds: Annotated[int, typer.Option(min=1, help="Seeds per combination, spawned from the scene's seed.")] = 1,
     jobs: JobsOption = 2,
-    out: Annotated[Path | None, typer.Option(help="Sweep folder (default: outputs/<scene>-sweep-<time>).")] = None,
+    out: Annotated[Path | None, typer.Option(help="Sweep folder (default: `outputs/SCENE-sweep-TIME`).")] = None,
     scheduler: Annotated[
         str | None,
         typer.Option(help="Dask scheduler: `local` (a LocalCluster of --jobs workers) or `tcp://HOST:PORT`."),
@@ -285,6 +322,7 @@ def sweep_command(
     """
     if not set_:
         raise fail("sweep needs at least one --set PATH=V1,V2,...")
+    scheduler = scheduler_address(scheduler)
     try:
         axes = sweep.parse_axes(set_)
         out = out or stamped(f"{scenes.load(scene).scene.name}-sweep")
@@ -318,29 +356,45 @@ def sweep_command(
 
 # --- regression --------------------------------------------------------------------------------
 
-BaselineOption = Annotated[Path, typer.Option(help="Folder of baseline files (<scene>.json).")]
+BaselineOption = Annotated[Path, typer.Option(help="Folder of baseline files (`SCENE.json`).")]
+
+
+#: What a set of runs of a scene was: (scene sha256, simulated duration s, overrides).
+Identity = tuple[str, float, tuple[str, ...]]
 
 
 def measure(
     paths: list[Path], overrides: list[str] | None, seeds_of, jobs: int
-) -> dict[str, tuple[scenes.RunSpec | None, dict]]:
-    """scene name -> (run spec or None, {seed: measurements}), running scene files (stats only,
-    in a temporary folder) and reading run folders (their stats.json)."""
+) -> dict[str, tuple[scenes.RunSpec | None, dict, Identity]]:
+    """scene name -> (run spec or None, {seed: measurements}, identity), running scene files
+    (stats only, in a temporary folder) and reading run folders (their stats.json)."""
     with tempfile.TemporaryDirectory(prefix="falls-check-") as folder:
         return _measure(paths, overrides, seeds_of, jobs, Path(folder))
 
 
-def _measure(paths, overrides, seeds_of, jobs: int, scratch: Path) -> dict[str, tuple[scenes.RunSpec | None, dict]]:
-    results: dict[str, tuple[scenes.RunSpec | None, dict]] = {}
+def _measure(paths, overrides, seeds_of, jobs: int, scratch: Path) -> dict:
+    results: dict[str, tuple[scenes.RunSpec | None, dict, Identity]] = {}
     members, specs = [], {}
     for path in paths:
         if path.is_dir() and (path / "manifest.json").exists():
-            manifest = json.loads((path / "manifest.json").read_text())
+            manifest = read_manifest(path)
             stats_path = path / "stats.json"
             if manifest.get("status") != "completed" or not stats_path.exists():
                 raise fail(f"{path}: run is {manifest.get('status')}, not completed")
-            stats = json.loads(stats_path.read_text())
-            results.setdefault(manifest["scene"], (None, {}))[1][int(manifest["seed"])] = regress.measurements(stats)
+            try:
+                stats = json.loads(stats_path.read_text())
+                measured = regress.measurements(stats)
+            except (OSError, ValueError, KeyError, TypeError) as error:
+                raise fail(f"{stats_path}: damaged ({type(error).__name__}: {error})") from None
+            identity = (
+                manifest["scene_sha256"],
+                float(manifest.get("steps", 0)) * float(manifest.get("dt", 0.0)),
+                tuple(manifest.get("overrides") or ()),
+            )
+            entry = results.setdefault(manifest["scene"], (None, {}, identity))
+            if entry[2] != identity:
+                raise fail(f"{path}: runs of {manifest['scene']!r} differ in scene, duration or overrides")
+            entry[1][int(manifest["seed"])] = measured
             continue
         for scene_path in scenes.find_scenes([path]):
             spec = load_scene(scene_path, overrides)
@@ -355,7 +409,9 @@ def _measure(paths, overrides, seeds_of, jobs: int, scratch: Path) -> dict[str, 
             raise fail(f"{member.scene}: run {row['status']}: {row['error']}", 1)
         stats = json.loads((Path(member.out_dir) / "stats.json").read_text())
         name = row["scene"]
-        results.setdefault(name, (specs[name], {}))[1][int(member.seed)] = regress.measurements(stats)
+        spec = specs[name]
+        identity = (spec.source_hash, spec.scene.step_count * spec.scene.dt, tuple(overrides or ()))
+        results.setdefault(name, (spec, {}, identity))[1][int(member.seed)] = regress.measurements(stats)
     return results
 
 
@@ -364,25 +420,32 @@ def baseline_command(
     paths: Annotated[list[Path], typer.Argument(help="Scene files or folders of them.")],
     baseline: BaselineOption = Path("baselines"),
     seeds: Annotated[int, typer.Option(min=1, help="Seeds to record: the scene's seed plus spawned ones.")] = 3,
+    set_: SetOption = None,
     jobs: JobsOption = 2,
 ) -> None:
     """Run scenes with several seeds and store their event statistics as baselines.
+
+    With `--set`, the baseline is of the scene with those overrides, and `falls check` then
+    compares only runs with the same overrides.
 
     Examples:
 
         falls baseline scenes/ --baseline baselines
 
         falls baseline scenes/veil.toml --seeds 5
+
+        falls baseline scenes/fountain.toml --set collision.bounce_speed=3 --baseline baselines/fast
     """
 
     def seeds_of(spec: scenes.RunSpec) -> list[int]:
         base = spec.scene.seed
         return [base, *sweep.member_seeds(base, seeds - 1)] if seeds > 1 else [base]
 
-    for name, (spec, runs) in measure(paths, None, seeds_of, jobs).items():
+    for name, (spec, runs, _) in measure(paths, set_, seeds_of, jobs).items():
         if spec is None:
             raise fail(f"{name}: baselines are made from scene files, not run folders")
-        document = regress.make_baseline(name, spec.source_hash, runs, spec.scene.step_count * spec.scene.dt)
+        duration = spec.scene.step_count * spec.scene.dt
+        document = regress.make_baseline(name, spec.source_hash, runs, duration, tuple(set_ or ()))
         typer.echo(f"wrote {regress.write_baseline(baseline, document)} ({len(runs)} seeds)")
 
 
@@ -393,6 +456,15 @@ def check_command(
     set_: SetOption = None,
     jobs: JobsOption = 2,
     show_all: Annotated[bool, typer.Option("--all", help="List every statistic, not only those that moved.")] = False,
+    force: Annotated[
+        bool,
+        typer.Option(
+            "--force", help="Compare even if the scene, its duration or overrides differ from the baseline's."
+        ),
+    ] = False,
+    report: Annotated[
+        ReportFormat | None, typer.Option(help="Print a machine-readable report (junit or json) instead of the table.")
+    ] = None,
 ) -> None:
     """Compare event statistics with stored baselines; exit 1 if any moved beyond tolerance.
 
@@ -404,9 +476,14 @@ def check_command(
 
         falls check scenes/ --baseline baselines
 
-        falls check scenes/fountain.toml --set collision.bounce_speed=3
+        falls check scenes/fountain.toml --set collision.bounce_speed=3 --force
 
         falls check outputs/fountain/20261213-101500-seed7
+
+        falls check scenes/ --report junit > falls-check.xml
+
+    Runs are compared only with a baseline of the same scene text (and terrain files), duration
+    and overrides; `--force` compares anyway, to see what a change moves.
     """
     documents = {}
 
@@ -421,12 +498,28 @@ def check_command(
 
     measured = measure(paths, set_, seeds_of, jobs)
     differences = []
-    for name, (_, runs) in measured.items():
+    for name, (_, runs, identity) in measured.items():
         document = documents.get(name) or regress.load_baseline(baseline, name)
         if document is None:
             raise fail(f"{baseline / (name + '.json')}: no baseline for scene {name!r}; run falls baseline")
+        refused = regress.mismatch(document, *identity)
+        if refused and not force:
+            raise fail(f"{baseline / (name + '.json')}: cannot compare {name!r}: {refused} (--force compares anyway)")
         differences.extend(regress.compare(document, runs))
     failed = [d for d in differences if d.failed]
+    verdict = (
+        f"regression: {', '.join(sorted({f'{d.scene}:{d.statistic}' for d in failed}))}"
+        if failed
+        else f"ok: {len(differences)} statistics of {len(measured)} scenes match the baselines"
+    )
+    if report is not None:
+        typer.echo(
+            regress.junit_report(differences) if report is ReportFormat.junit else regress.json_report(differences)
+        )
+        if failed:
+            raise fail(verdict, 1)
+        typer.echo(verdict, err=True)
+        return
     shown = differences if show_all else [d for d in differences if d.failed or d.change]
     table = Table(title=f"check against {baseline}: {len(failed)} regressions in {len(differences)} comparisons")
     for column in ("scene", "statistic", "mode", "seed", "baseline", "now", "change", "allowed", "verdict"):
@@ -434,7 +527,7 @@ def check_command(
             column, justify="left" if column in ("scene", "statistic", "mode", "seed", "verdict") else "right"
         )
     for d in shown:
-        verdict = "[red]REGRESSION[/]" if d.failed else "[green]ok[/]"
+        mark = "[red]REGRESSION[/]" if d.failed else "[green]ok[/]"
         change = f"{d.change:+.6g}" + (f" ({100 * d.relative:+.1f}%)" if d.baseline else "")
         table.add_row(
             d.scene,
@@ -445,13 +538,13 @@ def check_command(
             f"{d.measured:.6g}",
             change,
             f"{d.allowed:.3g}",
-            verdict,
+            mark,
         )
-    console().print(table)
+    if shown:  # nothing to list when every statistic matched
+        console().print(table)
     if failed:
-        moved = ", ".join(sorted({f"{d.scene}:{d.statistic}" for d in failed}))
-        raise fail(f"regression: {moved}", 1)
-    typer.echo(f"ok: {len(differences)} statistics of {len(measured)} scenes match the baselines")
+        raise fail(verdict, 1)
+    typer.echo(verdict)
 
 
 # --- viewing and listing -----------------------------------------------------------------------
@@ -599,6 +692,99 @@ def scenes_command(folder: Annotated[Path, typer.Argument(help="Folder of scene 
         raise typer.Exit(2)
 
 
+@app.command("schema")
+def schema_command(
+    out: Annotated[Path | None, typer.Option(help="Write the schema to this file instead of printing it.")] = None,
+) -> None:
+    """Print the JSON Schema of the scene format (types, units, ranges, defaults, choices).
+
+    Editors that read JSON Schema for TOML use it: taplo and VS Code's Even Better TOML take a
+    `#:schema ./scene.schema.json` first line in a scene file. The bundled copy is
+    scenes/scene.schema.json.
+
+    Examples:
+
+        falls schema > my-scenes/scene.schema.json
+    """
+    from pipeline import schema
+
+    text = schema.schema_text()
+    if out is None:
+        typer.echo(text, nl=False)
+        return
+    try:
+        out.write_text(text, encoding="utf-8")
+    except OSError as error:
+        raise fail(f"{out}: cannot write: {error.strerror or error}") from None
+
+
+class ExportFormat(enum.StrEnum):
+    usd = "usd"
+    ply = "ply"
+
+
+def read_manifest(run: Path) -> dict:
+    """The run folder's manifest, or a one-line error (exit 2) saying what is wrong with it."""
+    path = run / "manifest.json"
+    if not path.is_file():
+        raise fail(f"{run}: not a run folder (no manifest.json)")
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise fail(f"{path}: damaged ({type(error).__name__}: {error})") from None
+    missing = [key for key in ("scene", "scene_file", "scene_sha256", "seed", "status") if key not in manifest]
+    if not isinstance(manifest, dict) or missing:
+        raise fail(f"{path}: damaged (no {', '.join(missing) or 'object'})")
+    return manifest
+
+
+@app.command("export")
+def export_command(
+    run: Annotated[Path, typer.Argument(help="A completed run folder.")],
+    format: Annotated[ExportFormat, typer.Option("--format", "-f", help="Point cache to write.")] = ExportFormat.usd,
+    threads: Annotated[int | None, typer.Option(help="Threads the step uses (default: the cores).", min=1)] = None,
+) -> None:
+    """Write a run's point cache for DCC tools: an OpenUSD stage (recording.usdc) or PLY per frame.
+
+    The run is simulated again from its scene file, seed and overrides (runs are reproducible,
+    so the frames are the recording's, ids included, which the .rrd and MCAP do not keep); the
+    scene file must be unchanged since the run. Only the cache is written into the run folder.
+
+    Examples:
+
+        falls export outputs/fountain/20261213-101500-seed7 --format usd
+
+        falls export outputs/veil/latest --format ply
+    """
+    manifest = read_manifest(run)
+    if manifest["status"] != "completed":
+        raise fail(f"{run}: the run is {manifest['status']}; export needs a completed run")
+    spec = load_scene(Path(manifest["scene_file"]), list(manifest.get("overrides") or []))
+    if spec.source_hash != manifest["scene_sha256"]:
+        raise fail(
+            f"{manifest['scene_file']}: changed since the run (sha256 differs); export re-runs it, so it must not"
+        )
+    scratch = Path(tempfile.mkdtemp(prefix=".export-", dir=run))
+    try:
+        result = runner.run(
+            spec,
+            scratch,
+            seed=int(manifest["seed"]),
+            sinks=(format.value,),
+            threads=threads or runner.available_cores(),
+        )
+        if result.status != "completed":
+            raise fail(f"export failed: {result.error}", code=1)
+        name = "recording.usdc" if format is ExportFormat.usd else "ply"
+        target = run / name
+        if target.is_dir():
+            shutil.rmtree(target)
+        os.replace(scratch / name, target)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    typer.echo(f"wrote {target}")
+
+
 @app.command("info")
 def info_command(run: Annotated[Path, typer.Argument(help="A run folder.")]) -> None:
     """Summarise a run from its manifest and statistics.
@@ -607,10 +793,7 @@ def info_command(run: Annotated[Path, typer.Argument(help="A run folder.")]) -> 
 
         falls info outputs/fountain/20261213-101500-seed7
     """
-    manifest_path = run / "manifest.json"
-    if not manifest_path.exists():
-        raise fail(f"{run}: not a run folder (no manifest.json)")
-    manifest = json.loads(manifest_path.read_text())
+    manifest = read_manifest(run)
     typer.echo(
         f"{manifest['scene']}: {manifest['status']}, seed {manifest['seed']}, "
         f"{manifest.get('steps_done', 0)}/{manifest['steps']} steps"

@@ -75,9 +75,10 @@ class Drawn:
     Attributes:
         position: (n, 3) m at the end of the step.
         arrow: (n, 3) m, the drawn vector ending at ``position`` (water only; mist: (0, 3)).
-        velocity: (n, 3) m/s (water only; mist: (0, 3)).
+        velocity: (n, 3) m/s.
         radius: (n,) m.
         state: (n,) uint8 :class:`sim.ParticleState`.
+        id: (n,) int64 particle ids (unique over the run).
     """
 
     position: np.ndarray
@@ -85,6 +86,7 @@ class Drawn:
     velocity: np.ndarray
     radius: np.ndarray
     state: np.ndarray
+    id: np.ndarray
 
     def __len__(self) -> int:
         return len(self.position)
@@ -129,13 +131,14 @@ class Framer:
         position = np.ascontiguousarray(particles.position[rows], dtype=np.float32)
         radius = particles.radius[rows].astype(np.float32)
         state = particles.state[rows]
-        arrow = velocity = np.zeros((0, 3), dtype=np.float32)  # mist records neither
+        ids = particles.id[rows]
+        velocity = np.ascontiguousarray(particles.velocity[rows], dtype=np.float32)
+        arrow = np.zeros((0, 3), dtype=np.float32)  # mist has none
         if arrows:
-            velocity = np.ascontiguousarray(particles.velocity[rows], dtype=np.float32)
             arrow = np.ascontiguousarray(particles.displacement[rows], dtype=np.float32)
             if self.spec.arrows is ArrowSpan.FRAME:
-                arrow = self._since_previous(particles.id[rows], particles.position[rows], arrow)
-        return Drawn(position, arrow, velocity, radius, state)
+                arrow = self._since_previous(ids, particles.position[rows], arrow)
+        return Drawn(position, arrow, velocity, radius, state, ids)
 
     def _since_previous(self, ids: np.ndarray, position: np.ndarray, step_arrow: np.ndarray) -> np.ndarray:
         arrow = step_arrow

@@ -11,6 +11,7 @@ plus the platform they were measured on. ``check`` compares new measurements:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import platform
@@ -48,14 +49,17 @@ def measurements(stats: dict) -> dict[str, float]:
     return values
 
 
-def make_baseline(scene: str, scene_sha256: str, runs: dict[int, dict], duration: float) -> dict:
-    """A baseline document from ``runs`` (seed -> measurements)."""
+def make_baseline(
+    scene: str, scene_sha256: str, runs: dict[int, dict], duration: float, overrides: tuple[str, ...] = ()
+) -> dict:
+    """A baseline document from ``runs`` (seed -> measurements) of the scene run with ``overrides``."""
     names = list(next(iter(runs.values())))
     table = np.array([[runs[seed][name] for name in names] for seed in runs], dtype=float)
     return {
         "scene": scene,
         "scene_sha256": scene_sha256,
         "duration": duration,
+        "overrides": list(overrides),
         "platform": platform_fingerprint(),
         "seeds": [int(seed) for seed in runs],
         "runs": {str(seed): values for seed, values in runs.items()},
@@ -64,6 +68,43 @@ def make_baseline(scene: str, scene_sha256: str, runs: dict[int, dict], duration
             for k, name in enumerate(names)
         },
     }
+
+
+def mismatch(baseline: dict, scene_sha256: str, duration: float, overrides: tuple[str, ...]) -> str | None:
+    """Why runs of a scene (its hash, simulated ``duration`` s, ``overrides``) cannot be
+    compared with ``baseline``, or None if they can."""
+    if baseline.get("scene_sha256") != scene_sha256:
+        return "the scene file changed since its baseline (sha256 differs); run falls baseline again"
+    if not math.isclose(float(baseline.get("duration", duration)), duration, rel_tol=1e-9):
+        return f"the baseline covers {baseline['duration']:g} s, these runs {duration:g} s"
+    recorded = tuple(baseline.get("overrides", ()))
+    if recorded != tuple(overrides):
+        return f"the baseline was made with overrides [{' '.join(recorded)}], these runs with [{' '.join(overrides)}]"
+    return None
+
+
+def junit_report(differences: list[Difference], name: str = "falls check") -> str:
+    """The comparisons as JUnit XML: one test case per scene and statistic (and seed), a
+    failure for each regression; what CI systems show as test results."""
+    from xml.etree import ElementTree as ET
+
+    suite = ET.Element("testsuite", name=name, tests=str(len(differences)))
+    suite.set("failures", str(sum(d.failed for d in differences)))
+    for d in differences:
+        case = ET.SubElement(suite, "testcase", classname=f"falls.{d.scene}", name=f"{d.statistic}[{d.mode} {d.seed}]")
+        if d.failed:
+            failure = ET.SubElement(case, "failure", message=f"{d.statistic}: {d.baseline:.6g} -> {d.measured:.6g}")
+            failure.text = f"change {d.change:+.6g}, allowed {d.allowed:.3g} ({d.mode}, seed {d.seed})"
+    root = ET.Element("testsuites")
+    root.append(suite)
+    return ET.tostring(root, encoding="unicode", xml_declaration=True) + "\n"
+
+
+def json_report(differences: list[Difference]) -> str:
+    """The comparisons as JSON: a list of {scene, statistic, mode, seed, baseline, measured,
+    change, allowed, failed}, and the regression count."""
+    rows = [{**dataclasses.asdict(d), "change": d.change} for d in differences]
+    return json.dumps({"regressions": sum(d.failed for d in differences), "comparisons": rows}, indent=2)
 
 
 def load_baseline(folder: Path, scene: str) -> dict | None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import shutil
 import sys
 import time
 import traceback
@@ -36,12 +37,15 @@ from pipeline.sinks.base import PARTIAL, RunContext, Sink, StepFrame
 from pipeline.sinks.mcap import McapSink
 from pipeline.sinks.rerun import RerunSink
 from pipeline.sinks.stats import StatsSink
+from pipeline.sinks.usd import PlySink, UsdSink
 
 #: Selectable recorders, by name; stats.json and manifest.json are always written.
-SINKS = {"rerun": RerunSink, "mcap": McapSink, "audio": AudioSink}
+SINKS = {"rerun": RerunSink, "mcap": McapSink, "audio": AudioSink, "usd": UsdSink, "ply": PlySink}
+#: The recorders a run writes unless told otherwise (the point caches are asked for).
+DEFAULT_SINKS = ("rerun", "mcap", "audio")
 #: Sinks close in this order: the .rrd embeds the finished WAV.
 CLOSE_ORDER = ("stats", "audio", "mcap", "rerun")
-OUTPUT_FILES = ("recording.rrd", "recording.mcap", "impacts.wav", "stats.json")
+OUTPUT_FILES = ("recording.rrd", "recording.mcap", "impacts.wav", "stats.json", "recording.usdc", "ply")
 RECORDING_NAMESPACE = uuid.UUID("6f0c1b8e-7d0a-4a53-9a38-8f1f0c2a6d15")
 
 
@@ -114,7 +118,7 @@ def run(
     out_dir: Path,
     *,
     seed: int | None = None,
-    sinks: Sequence[str] = tuple(SINKS),
+    sinks: Sequence[str] = DEFAULT_SINKS,
     extra_sinks: Sequence[Sink] = (),
     progress: bool = False,
     threads: int = 1,
@@ -130,8 +134,11 @@ def run(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     for name in OUTPUT_FILES:  # an earlier run's outputs must not pass for this run's
-        for stale in (out_dir / name, out_dir / f"{name}{PARTIAL}"):
-            stale.unlink(missing_ok=True)
+        for stale in (out_dir / name, out_dir / f"{name}{PARTIAL}", out_dir / f"recording{PARTIAL}.usdc"):
+            if stale.is_dir() and not stale.is_symlink():
+                shutil.rmtree(stale)
+            else:
+                stale.unlink(missing_ok=True)
     started = datetime.now(UTC)
     rid = recording_id(run_spec, seed)
     framer = Framer(run_spec.recording, spec.step_count, spec.dt)
@@ -177,7 +184,7 @@ def run(
     stats_sink = StatsSink()
     chosen: list[Sink] = [stats_sink, *(SINKS[name]() for name in SINKS if name in sinks), *extra_sinks]
     status, error, steps_done = "completed", None, 0
-    drawn = bool(extra_sinks) or any(name in sinks for name in ("rerun", "mcap"))  # else no drawing is needed
+    drawn = bool(extra_sinks) or any(name in sinks for name in ("rerun", "mcap", "usd", "ply"))  # audio draws none
     began = time.perf_counter()
     opened: list[Sink] = []
     bar = None

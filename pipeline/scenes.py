@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pipeline import terrain
 from sim.spec import RENAMED, SceneSpec, SpecError, Vec3, param, parse
 
 
@@ -91,10 +92,16 @@ class RunSpec:
     source: str
     source_text: str
     overrides: tuple[str, ...] = ()
+    #: (file as written, SHA-256) of the terrain files the scene reads.
+    assets: tuple[tuple[str, str], ...] = ()
 
     @property
     def source_hash(self) -> str:
-        return hashlib.sha256(self.source_text.encode()).hexdigest()
+        """SHA-256 of the scene text, and of the terrain files it reads, if any."""
+        text = self.source_text
+        if self.assets:
+            text += "".join(f"\0{name}\0{digest}" for name, digest in self.assets)
+        return hashlib.sha256(text.encode()).hexdigest()
 
 
 def parse_value(text: str) -> Any:
@@ -156,8 +163,9 @@ def _parse_table(cls, data: dict, key: str, source: str):
         raise SceneError(source, error.path, error.message) from None
 
 
-def load_text(text: str, source: str = "<scene>", overrides: tuple[str, ...] = ()) -> RunSpec:
-    """Parse and validate scene TOML ``text``; raises :class:`SceneError`."""
+def load_text(text: str, source: str = "<scene>", overrides: tuple[str, ...] = (), base: Path | None = None) -> RunSpec:
+    """Parse and validate scene TOML ``text``; terrain files it names are read relative to the
+    folder ``base`` (the working folder if None); raises :class:`SceneError`."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
@@ -169,6 +177,10 @@ def load_text(text: str, source: str = "<scene>", overrides: tuple[str, ...] = (
         apply_override(raw, path, parse_value(value), f"--set {item}")
         set_paths[path] = item
     try:
+        try:
+            assets = terrain.resolve(raw, Path.cwd() if base is None else base)
+        except terrain.TerrainError as error:
+            raise SceneError(source, error.path, error.message) from None
         recording = _parse_table(RecordingSpec, raw, "recording", source)
         audio = _parse_table(AudioSpec, raw, "audio", source)
         try:
@@ -186,7 +198,7 @@ def load_text(text: str, source: str = "<scene>", overrides: tuple[str, ...] = (
     steps = scene.duration / scene.dt
     if not math.isfinite(steps) or steps > 10_000_000:
         raise SceneError(source, "dt", f"duration / dt = {steps:.3g} steps; at most 1e7 allowed")
-    return RunSpec(scene, recording, audio, source, text, tuple(overrides))
+    return RunSpec(scene, recording, audio, source, text, tuple(overrides), assets)
 
 
 def load(path: str | Path, overrides: tuple[str, ...] = ()) -> RunSpec:
@@ -200,7 +212,7 @@ def load(path: str | Path, overrides: tuple[str, ...] = ()) -> RunSpec:
         raise SceneError(str(path), "", "no such file") from None
     except (OSError, UnicodeDecodeError) as error:
         raise SceneError(str(path), "", f"cannot read: {error}") from None
-    return load_text(text, str(path), overrides)
+    return load_text(text, str(path), overrides, base=path.parent)
 
 
 def find_scenes(paths: list[Path]) -> list[Path]:

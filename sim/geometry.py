@@ -125,6 +125,24 @@ def check_mesh(vertices: np.ndarray, triangles: np.ndarray) -> None:
         raise GeometryError(f"triangle {int(bad[0])} is degenerate (zero area)")
 
 
+def rotation(degrees: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation turning by ``degrees`` (3,) about x, then y, then z (fixed axes)."""
+    rx, ry, rz = np.radians(degrees)
+    cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
+    about_x = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    about_y = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    about_z = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return about_z @ about_y @ about_x
+
+
+def placed(mesh) -> np.ndarray:
+    """(V, 3) m vertices of a mesh spec where its transform puts them: translate + R (scale v)."""
+    vertices = np.array(mesh.vertices, dtype=float).reshape(-1, 3) * np.array(mesh.scale)
+    if any(mesh.rotate_deg):
+        vertices = vertices @ rotation(np.array(mesh.rotate_deg)).T
+    return vertices + np.array(mesh.translate)
+
+
 def heightfield_mesh(origin: np.ndarray, cell: np.ndarray, heights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Triangulate a grid of heights (rows along y, columns along x).
 

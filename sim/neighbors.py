@@ -8,6 +8,8 @@ machinery of the pair search (prediction, slabs, threads, per-point reaches) liv
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import itertools
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -16,7 +18,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.spatial import cKDTree
 
-from sim import parallel, vec
+from sim import kernels, parallel, vec
 
 if TYPE_CHECKING:
     from sim.motion import Flight
@@ -31,10 +33,25 @@ SLABS = 3
 SHARED_REACH_QUANTILE = 0.999
 #: Bits per axis of the Morton code used to sort particles spatially.
 MORTON_BITS = 10
-#: Largest error allowed in a predicted path midpoint, as a share of the drops' median radius;
-#: beyond it the search is run again on the actual paths (drag and wind bend a 4 m/s, 1.5 mm
-#: drop's 4 ms step by ~0.04 mm, 3 % of its radius).
-PREDICTION_MARGIN = 0.25
+#: Skin of a new pair list, as a multiple of the reach shared by nearly all drops, and the
+#: range it adapts within (see :class:`PairList`).
+SKIN = 1.0
+SKIN_RANGE = (0.125, 2.0)
+#: A list serves while at most this share of the drops stray from it (or are new); beyond it
+#: the step builds a new one.
+STRAY_SHARE = 0.05
+#: Listed pairs per drop above which the next list's skin halves (dense water) ...
+LIST_PAIRS_PER_POINT = 4.0
+#: ... and steps of service from which it grows by half.
+LONG_SERVICE = 4
+#: Steps searched afresh (no skin) after which a list with a skin is tried again.
+PROBE_INTERVAL = 32
+#: Fewer drops than this search afresh every step, on a list with no skin: their search is
+#: cheap, and keeping a list costs more than it saves (measured on the bundled fountain).
+LIST_POINTS = 20_000
+#: Largest span of particle ids, per listed drop, that a list indexes with a table (beyond it,
+#: with a binary search): drops stranded for long among young water make the span wide.
+ID_TABLE_SPAN = 16
 
 
 def in_slabs(count: int, threads: int) -> bool:
@@ -144,7 +161,7 @@ def candidate_pairs(points: np.ndarray, reach: np.ndarray | float, threads: int 
 
 
 def search_points(
-    origin: np.ndarray, rate: np.ndarray, radius: np.ndarray, margin: float = 0.0
+    origin: np.ndarray, rate: np.ndarray, radius: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Midpoints (N, 3) m, reaches (N,) m and the common displacement c (3,) m for a search
     of the straight paths x(t) = origin + t rate, t in [0, 1], such that two spheres of
@@ -153,8 +170,7 @@ def search_points(
     Paths i, j touch only if |m_i - m_j| < r_i + r_j + |d_i - d_j| / 2 (midpoints
     m = origin + rate / 2), and |d_i - d_j| <= |d_i - c| + |d_j - c| for any common c:
     reach = r + |d - c| / 2 with c the median displacement, so that only motion relative to
-    the bulk of the water widens the search. If the paths are predictions whose midpoints may
-    be up to ``margin`` m off, each reach grows by 2 ``margin``.
+    the bulk of the water widens the search.
     """
     count = len(radius)
     midpoint, reach = vec.empty_rows(count), np.empty(count)
@@ -165,40 +181,246 @@ def search_points(
     def block(rows: slice) -> None:
         step = rate[rows]
         midpoint[rows] = origin[rows] + 0.5 * step
-        reach[rows] = radius[rows] + 0.5 * vec.norm(step - common) + 2.0 * margin
+        reach[rows] = radius[rows] + 0.5 * vec.norm(step - common)
 
     vec.blockwise(count, block)
     return midpoint, reach, common
 
 
-class PairSearch:
-    """The step's search for pairs of water drops that can touch, on straight paths
-    x(t) = origin + t rate over the step's fraction t in [0, 1].
+@dataclass(frozen=True)
+class PairList:
+    """Verlet's neighbour list (Verlet 1967) of the water: every pair of the search points of
+    one step that lie within 2 ``half`` of each other, kept so that later steps can reuse it.
 
-    A large search on several threads starts on *predicted* (drag-free) paths so that its tree
-    work runs while the water actually moves (:meth:`beside`); :meth:`candidates` then checks
-    the prediction against the actual paths (searching again if a midpoint strayed beyond the
-    margin) and returns the candidate pairs. The trees stay, so that later contact rounds can
-    ask which drops lie near a path that changed (:meth:`near`). Results do not depend on the
-    thread count or on whether the prediction was used.
+    A later step's drops are matched to the list's rows by particle id. A drop i whose search
+    point m_i lies within drift_i of its listed point p_i once the water's common shift is taken
+    out, and whose reach a_i satisfies a_i + drift_i <= ``half``, is *settled*: two settled drops
+    within reach (|m_i - m_j| <= a_i + a_j) have |p_i - p_j| <= a_i + drift_i + a_j + drift_j
+    <= 2 half, so the list holds their pair. The rest (strays, and drops born since) search the
+    list's trees for their own neighbourhoods. The list's skin is what its half exceeds the
+    reach shared by nearly all drops by; it adapts to how long lists serve and how many pairs
+    they hold, which changes the work but never the pairs found.
+
+    Attributes:
+        points: (M, 3) m, the search points the list was built on.
+        half: m, half the list radius.
+        pairs: (P, 2) rows of ``points`` within 2 ``half`` of each other.
+        parts: the trees over ``points`` (one per slab).
+        ids: (M,) the particle ids of the rows.
+        table: the row of each particle id from ``low`` on (-1 for ids not listed), if the
+            ids span at most :data:`ID_TABLE_SPAN` times the rows; else ``rank``, the rows
+            sorted by id, serves a binary search.
+        skin: the skin, as a multiple of the shared reach.
+        served: steps the list has served (0 on the step that built it).
+        retired: the list is not to serve again (so many drops would stray that the next step
+            builds a new one beside the motion); it still passes on its skin.
+        idle: steps in a row searched with no skin (lists that never served); after
+            :data:`PROBE_INTERVAL` of them a list with a skin is tried again.
     """
 
-    def __init__(self, enabled: bool = True, *, threads: int = 1):
+    points: np.ndarray
+    half: float
+    pairs: np.ndarray
+    parts: tuple[SearchPart, ...]
+    ids: np.ndarray
+    low: int
+    table: np.ndarray | None
+    rank: np.ndarray | None
+    skin: float
+    served: int = 0
+    retired: bool = False
+    idle: int = 0
+
+    @staticmethod
+    def tasks(points: np.ndarray, reach: np.ndarray, ids: np.ndarray, threads: int, skin: float):
+        """Independent tasks whose results :meth:`of` assembles into a list over ``points``
+        (N, 3) m with reaches ``reach`` (N,) m and particle ``ids`` (N,)."""
+        shared = min(float(np.quantile(reach[::16], SHARED_REACH_QUANTILE)), float(reach.max()))
+        half = shared * (1.0 + skin)
+        return pair_tasks(points, half, threads), half
+
+    @classmethod
+    def of(cls, found: list, points: np.ndarray, ids: np.ndarray, half: float, skin: float, idle: int = 0) -> PairList:
+        (low, table, rank), parts = _id_index(ids), tuple(found)
+        pairs = np.concatenate([part.pairs for part in parts]) if parts else np.zeros((0, 2), dtype=np.intp)
+        return cls(points, half, pairs, parts, ids, low, table, rank, skin, idle=idle)
+
+    def next_skin(self) -> float:
+        """The skin of the list that replaces this one: thinner if this one held many pairs per
+        drop (dense water) or served at most one step after its own (its drops strayed faster
+        than any skin pays for: tall falls, impacts, splits, new drops), down to none (every
+        step searches afresh, as a skin would cost more than it saves) until a probe after
+        :data:`PROBE_INTERVAL` steps; thicker if it served :data:`LONG_SERVICE` steps or more."""
+        if self.skin == 0:
+            return SKIN if self.idle >= PROBE_INTERVAL else 0.0
+        if len(self.pairs) > LIST_PAIRS_PER_POINT * len(self.points) or self.served < 2:
+            return 0.0 if self.skin <= SKIN_RANGE[0] else max(SKIN_RANGE[0], 0.5 * self.skin)
+        if self.served >= LONG_SERVICE:
+            return min(SKIN_RANGE[1], 1.5 * self.skin)
+        return self.skin
+
+    def rows(self, ids: np.ndarray) -> np.ndarray:
+        """(N,) the list row of each particle of ``ids`` (N,), -1 for particles not listed."""
+        if ids is self.ids:
+            return np.arange(len(ids))
+        if self.table is not None:
+            rows = np.empty(len(ids), dtype=np.intp)
+            kernels.lookup(ids, self.low, self.table, rows)
+            return rows
+        ordered = self.ids[self.rank]
+        where = np.minimum(np.searchsorted(ordered, ids), len(ordered) - 1)
+        return np.where(ordered[where] == ids, self.rank[where], -1)
+
+    def view(
+        self, points: np.ndarray, reach: np.ndarray, ids: np.ndarray, limit: float = STRAY_SHARE
+    ) -> ListView | None:
+        """This step's candidates from the list, for search ``points`` (N, 3) m with ``reach``
+        (N,) m of the drops ``ids`` (N,); None if more than a share ``limit`` of them stray."""
+        count = len(ids)
+        listed_row = self.rows(ids)
+        sample = np.flatnonzero(listed_row[::16] >= 0) * 16
+        shift = points[sample] - self.points[listed_row[sample]]
+        common = np.median(shift, axis=0) if len(sample) else np.zeros(3)
+        row_of = np.full(len(self.points), -1, dtype=np.intp)
+        stray = np.zeros(count, dtype=bool)
+        # Drifts, and the drops born or knocked off course since the list, grow about linearly
+        # with the steps served: one step more makes them (s + 1) / s as many.
+        growth = (self.served + 1) / max(self.served, 1)
+        strays, crossing = kernels.settle(
+            listed_row, points, self.points, reach, common, self.half, growth, row_of, stray
+        )
+        if strays > limit * count:
+            return None
+        later = round(growth * strays) + crossing - strays
+        return ListView(self, points, reach, common, row_of, np.flatnonzero(stray), later)
+
+
+def _id_index(ids: np.ndarray) -> tuple[int, np.ndarray | None, np.ndarray | None]:
+    """(low, table, rank) of :class:`PairList` for the particle ``ids`` (M,) of its rows."""
+    if len(ids) == 0:
+        return 0, np.zeros(0, dtype=np.intp), None
+    low, span = int(ids.min()), int(ids.max() - ids.min()) + 1
+    if span > ID_TABLE_SPAN * len(ids):
+        return low, None, np.argsort(ids, kind="stable")
+    table = np.full(span, -1, dtype=np.intp)
+    table[ids - low] = np.arange(len(ids))
+    return low, table, None
+
+
+@dataclass(frozen=True)
+class ListView:
+    """One step's use of a :class:`PairList`: the settled drops' rows (``row_of``, (M,) the
+    step's row of each list row, -1 if not settled), the ``strays`` (S,) rows, and the step's
+    search ``points`` and ``reach``; ``common`` (3,) m is the water's shift since the list;
+    ``later`` the strays expected on the next step, as drifts grow."""
+
+    listed: PairList
+    points: np.ndarray
+    reach: np.ndarray
+    common: np.ndarray
+    row_of: np.ndarray
+    strays: np.ndarray
+    later: int = 0
+
+    @functools.cached_property
+    def stray_tree(self) -> cKDTree:
+        """A tree over the strays' search points (built at the first :meth:`near`)."""
+        return build_tree(self.points[self.strays])
+
+    def balls(self, centre: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(query, row) of the settled drops whose listed points lie within ``radius`` (K,) m
+        of ``centre`` (K, 3) m minus the common shift."""
+        queries, rows = [np.zeros(0, dtype=np.intp)], [np.zeros(0, dtype=np.intp)]
+        for part in self.listed.parts:
+            k, local = _flatten(
+                np.arange(len(centre)), part.tree.query_ball_point(centre - self.common, radius, return_sorted=False)
+            )
+            found = self.row_of[local if part.rows is None else part.rows[local]]
+            queries.append(k[found >= 0])
+            rows.append(found[found >= 0])
+        return np.concatenate(queries), np.concatenate(rows)
+
+    def pairs(self) -> np.ndarray:
+        """(P, 2) pairs (i < j, sorted) within reach: the listed pairs of settled drops, the
+        strays' pairs with settled drops (from the trees) and with each other."""
+        listed = np.empty((len(self.listed.pairs), 2), dtype=np.intp)
+        found = [listed[: kernels.listed_within(self.listed.pairs, self.row_of, self.points, self.reach, listed)]]
+        strays = self.strays
+        if len(strays):
+            k, rows = self.balls(self.points[strays], self.reach[strays] + self.listed.half)
+            pairs = np.column_stack([strays[k], rows])
+            gap = self.points[pairs[:, 0]] - self.points[pairs[:, 1]]
+            span = np.take(self.reach, pairs[:, 0]) + np.take(self.reach, pairs[:, 1])
+            found.append(pairs[vec.dot(gap, gap) <= span * span])
+            if len(strays) > 1:
+                found.append(strays[candidate_pairs(self.points[strays], self.reach[strays])])
+        return unique_pairs(np.concatenate(found))
+
+    def near(self, points: np.ndarray, reach: np.ndarray) -> np.ndarray:
+        """(Q, 2) (k, row): drops whose search point lies within ``reach`` (K,) m plus their
+        own reach of ``points`` (K, 3) m. A settled drop j does only if its listed point lies
+        within reach + a_j + drift_j <= reach + half of the point less the common shift."""
+        k, rows = self.balls(points, reach + self.listed.half)
+        found = [np.column_stack([k, rows])]
+        strays = self.strays
+        if len(strays):
+            ball = self.stray_tree.query_ball_point(
+                points, reach + float(self.reach[strays].max()), return_sorted=False
+            )
+            q, local = _flatten(np.arange(len(points)), ball)
+            found.append(np.column_stack([q, strays[local]]))
+        found = np.concatenate(found)
+        if len(found) == 0:
+            return found
+        found = found[np.lexsort((found[:, 1], found[:, 0]))]
+        return found[np.r_[True, (found[1:] != found[:-1]).any(axis=1)]]
+
+
+class PairSearch:
+    """The step's search for pairs of water drops that can touch, on straight paths
+    x(t) = origin + t rate over the step's fraction t in [0, 1], through a :class:`PairList`.
+
+    The list of the previous step serves while few drops stray from it. A new list is built
+    on the step's actual paths, or, for a large search on several threads, on the drops'
+    *predicted* (drag-free) paths while the water actually moves (:meth:`beside`): the actual
+    paths then differ from the listed ones by a small drift, as on any later step.
+    :meth:`candidates` returns the candidate pairs; later contact rounds ask which drops lie
+    near a path that changed (:meth:`near`). Results do not depend on the thread count, on
+    whether a list was reused or predicted, or on its skin.
+    """
+
+    def __init__(self, enabled: bool = True, *, threads: int = 1, listed: PairList | None = None):
         self.enabled = enabled
         self.threads = threads
-        self._predicted: np.ndarray | None = None  # (N, 3) predicted rates, if predicting
-        self._found: list[SearchPart] = []
-        self._margin = 0.0
+        self.listed = listed if enabled else None
+        self._retired = listed is not None and listed.retired
+        self._view: ListView | None = None
         self._common = np.zeros(3)
-        self._longest = 0.0
 
-    def beside(self, motion: Callable[[], None], flight: Flight, radius: np.ndarray, gravity: np.ndarray, dt: float):
-        """Run ``motion``; a large search on several threads meanwhile builds and searches its
-        trees on the drag-free paths of the ``flight`` (its drops start at ``flight.start``
-        with ``flight.velocity`` from step fraction ``flight.begin``), of ``radius`` (C,) m:
-        their rates are v dt + g dt^2 (1 - begin) / 2, extended back to t = 0."""
+    def _skin(self, count: int) -> tuple[float, int]:
+        """Skin and idle count of a new list over ``count`` drops (see :meth:`PairList.next_skin`)."""
+        if count < LIST_POINTS:
+            return 0.0, 0
+        if self.listed is None:
+            return SKIN, 0
+        skin = self.listed.next_skin()
+        return skin, (self.listed.idle + 1 if skin == 0 else 0)
+
+    def beside(
+        self,
+        motion: Callable[[], None],
+        flight: Flight,
+        radius: np.ndarray,
+        ids: np.ndarray,
+        gravity: np.ndarray,
+        dt: float,
+    ):
+        """Run ``motion``. With no list to reuse, a large search on several threads meanwhile
+        builds one on the drag-free paths of the ``flight`` (its drops start at ``flight.start``
+        with ``flight.velocity`` from step fraction ``flight.begin``), of ``radius`` (C,) m and
+        ``ids`` (C,): their rates are v dt + g dt^2 (1 - begin) / 2, extended back to t = 0."""
         count = flight.count
-        if not (self.enabled and in_slabs(count, self.threads)):
+        if not self.enabled or (self.listed is not None and not self._retired) or not in_slabs(count, self.threads):
             motion()
             return
         start, begin = flight.start[:count], flight.begin[:count]
@@ -210,49 +432,52 @@ class PairSearch:
             rate[late] -= (0.5 * dt * dt) * begin[late, None] * gravity
             origin = start.copy()
             origin[late] -= begin[late, None] * rate[late]
-        radius = radius[:count]
-        self._margin = PREDICTION_MARGIN * float(np.median(radius[::16]))
-        self._predicted = rate
-        points, reach, self._common = search_points(origin, rate, radius, self._margin)
-        self._longest = float(reach.max(initial=0.0))
-        self._found = parallel.run_all([motion, *pair_tasks(points, reach, self.threads)], self.threads)[1:]
+        points, reach, _ = search_points(origin, rate, radius[:count])
+        ids = ids[:count].copy()
+        skin, idle = self._skin(count)
+        tasks, half = PairList.tasks(points, reach, ids, self.threads, skin)
+        found = parallel.run_all([motion, *tasks], self.threads)[1:]
+        self.listed = PairList.of(found, points, ids, half, skin, idle)
+        self._retired = False
 
-    def candidates(self, origin: np.ndarray, rate: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    def candidates(self, origin: np.ndarray, rate: np.ndarray, radius: np.ndarray, ids: np.ndarray) -> np.ndarray:
         """(P, 2) pairs (i < j, sorted) of drops whose spheres can touch on the actual paths
-        ``origin`` + t ``rate`` (both (N, 3) m), t in [0, 1]; ``radius`` (N,) m."""
+        ``origin`` + t ``rate`` (both (N, 3) m), t in [0, 1]; ``radius`` (N,) m, ``ids`` (N,)."""
         if not self.enabled or len(radius) < 2:
-            self._found = []
+            self.listed, self._view = None, None
             return np.zeros((0, 2), dtype=np.intp)
-        if self._predicted is None or vec.largest_distance(rate, self._predicted) > 2.0 * self._margin:
-            self._margin = 0.0
-            points, reach, self._common = search_points(origin, rate, radius)
-            self._longest = float(reach.max(initial=0.0))
-            self._found = parallel.run_all(pair_tasks(points, reach, self.threads), self.threads)
-        self._predicted = None
-        return merge_pairs(self._found)
+        points, reach, self._common = search_points(origin, rate, radius)
+        view = None if self.listed is None or self._retired else self.listed.view(points, reach, ids)
+        if view is None:
+            ids = ids.copy()
+            skin, idle = self._skin(len(ids))
+            tasks, half = PairList.tasks(points, reach, ids, self.threads, skin)
+            self.listed = PairList.of(parallel.run_all(tasks, self.threads), points, ids, half, skin, idle)
+            view = self.listed.view(points, reach, ids, limit=1.0)
+        self._view = view
+        return view.pairs()
+
+    def kept(self) -> PairList | None:
+        """The list for the next step: this one, one step older, unless so many drops are
+        expected to stray that the next step would rebuild it anyway (it then builds one
+        beside the motion)."""
+        view = self._view
+        if view is None or len(view.reach) < LIST_POINTS:
+            return None
+        retired = self.listed.skin == 0 or view.later > STRAY_SHARE * len(view.reach)
+        return dataclasses.replace(self.listed, served=self.listed.served + 1, retired=retired)
 
     def near(self, points: np.ndarray, reach: np.ndarray) -> np.ndarray:
         """(Q, 2) (k, row): drops ``row`` of the search whose path can come within ``reach``
         (K,) m of ``points`` (K, 3) m, where ``points`` are in the search's frame (see
         :meth:`frame`). A superset: the caller tests the touch exactly."""
-        if not self._found or len(points) == 0:
+        if self._view is None or len(points) == 0:
             return np.zeros((0, 2), dtype=np.intp)
-        radius = reach + self._longest
-        parts = []
-        for part in self._found:
-            if part.tree is None:
-                continue
-            k, local = _flatten(np.arange(len(points)), part.tree.query_ball_point(points, radius, return_sorted=False))
-            parts.append(np.column_stack([k, local if part.rows is None else part.rows[local]]))
-        found = np.concatenate(parts) if parts else np.zeros((0, 2), dtype=np.intp)
-        if len(found) == 0:
-            return found
-        found = found[np.lexsort((found[:, 1], found[:, 0]))]
-        return found[np.r_[True, (found[1:] != found[:-1]).any(axis=1)]]
+        return self._view.near(points, reach)
 
     def frame(self, origin: np.ndarray, rate: np.ndarray, begin: np.ndarray, radius: np.ndarray):
         """Centres (K, 3) m and reaches (K,) m of the path parts origin + t rate, t in
-        [begin, 1], in the search's frame: the tree's points are path midpoints and every
+        [begin, 1], in the search's frame: the search points are path midpoints and every
         drop's path stays within its reach of its midpoint once the common motion is taken
         out. Two parts can touch only if their centres are closer than the sum of reaches."""
         middle = 0.5 * (1.0 + begin)

@@ -29,13 +29,41 @@ CONTACT_GAP = 1e-6
 #: Triangle groups up to this size are culled by testing every bounding box; larger ones use a
 #: KD-tree over triangle centroids.
 DENSE_TRIANGLES = 256
+#: Ratio of triangle sizes that share one centroid tree.
+SIZE_CLASS = 2.0
+
+
+@dataclass(frozen=True)
+class CentroidTree:
+    """A tree over the centroids of the group's ``triangles`` (K,) whose corners all lie within
+    ``reach`` m of their centroid."""
+
+    tree: cKDTree
+    reach: float
+    triangles: np.ndarray
+
+
+def centroid_trees(centroid: np.ndarray, corners: np.ndarray) -> tuple[CentroidTree, ...]:
+    """Trees over triangle centroids (T, 3) m, one per size class: triangles whose reach
+    (largest centroid-to-corner distance) lies within a factor :data:`SIZE_CLASS` of each
+    other share one, so each is searched only as far as its own triangles need."""
+    reach = np.linalg.norm(corners - centroid[:, None, :], axis=2).max(axis=1)
+    smallest = max(float(reach.min()), 1e-9)
+    size_class = np.floor(np.log(np.maximum(reach, smallest) / smallest) / np.log(SIZE_CLASS)).astype(np.int64)
+    trees = []
+    for k in np.unique(size_class):
+        members = np.flatnonzero(size_class == k)
+        trees.append(CentroidTree(cKDTree(centroid[members]), float(reach[members].max()), members))
+    return tuple(trees)
 
 
 @dataclass(frozen=True)
 class TriangleGroup:
     """The triangles of one solid: corner ``a`` (T, 3), edges ``e1``, ``e2`` (T, 3), unit
     ``normal`` (T, 3), ``dual1``/``dual2`` (T, 3) with q . dual = barycentric coordinate,
-    bounding boxes ``low``/``high`` (T, 3), and a tree over centroids for large groups."""
+    bounding boxes ``low``/``high`` (T, 3), and for large groups ``trees`` over the centroids
+    of triangles of similar size (a few large triangles, such as a cliff's faces, then do not
+    widen every drop's search)."""
 
     solid: int
     a: np.ndarray
@@ -47,8 +75,7 @@ class TriangleGroup:
     low: np.ndarray
     high: np.ndarray
     centroid: np.ndarray
-    reach: float  # max distance from a centroid to its corners, m
-    tree: cKDTree | None
+    trees: tuple[CentroidTree, ...]
 
 
 @dataclass(frozen=True)
@@ -83,8 +110,7 @@ def _triangle_group(solid: int, vertices: np.ndarray, triangles: np.ndarray) -> 
     dual2 = np.cross(normal, e1)
     dual2 /= np.einsum("ij,ij->i", e2, dual2)[:, None]
     centroid = corners.mean(axis=1)
-    reach = float(np.linalg.norm(corners - centroid[:, None, :], axis=2).max())
-    tree = cKDTree(centroid) if len(triangles) > DENSE_TRIANGLES else None
+    trees = centroid_trees(centroid, corners) if len(triangles) > DENSE_TRIANGLES else ()
     return TriangleGroup(
         solid=solid,
         a=a,
@@ -96,8 +122,7 @@ def _triangle_group(solid: int, vertices: np.ndarray, triangles: np.ndarray) -> 
         low=corners.min(axis=1),
         high=corners.max(axis=1),
         centroid=centroid,
-        reach=reach,
-        tree=tree,
+        trees=trees,
     )
 
 
@@ -118,11 +143,10 @@ def compile_solids(spec: SceneSpec) -> Solids:
             vertices = np.array(solid.vertices, dtype=float)
             triangles = geometry.triangulate_polygon(vertices)
         elif isinstance(solid, MeshSpec):
-            vertices, triangles = np.array(solid.vertices, dtype=float), np.array(solid.triangles, dtype=np.int64)
+            vertices, triangles = geometry.placed(solid), np.array(solid.triangles, dtype=np.int64)
         elif isinstance(solid, HeightfieldSpec):
-            vertices, triangles = geometry.heightfield_mesh(
-                np.array(solid.origin), np.array(solid.cell), np.array(solid.heights, dtype=float)
-            )
+            heights = solid.vertical_scale * np.array(solid.heights, dtype=float)
+            vertices, triangles = geometry.heightfield_mesh(np.array(solid.origin), np.array(solid.cell), heights)
         else:
             raise TypeError(f"unknown solid {solid!r}")
         groups.append(_triangle_group(index, vertices, triangles))
@@ -235,13 +259,16 @@ def _near_group(group: TriangleGroup, low: np.ndarray, high: np.ndarray, active:
     )
 
 
-def _tree_candidates(group: TriangleGroup, start, end, near, margin) -> tuple[np.ndarray, np.ndarray]:
-    """(particle, triangle) pairs of a large group: the triangles whose centroid lies within
-    the group's reach of a path's midpoint, found with the group's cKDTree."""
-    middle = 0.5 * (start[near] + end[near])
-    half = 0.5 * vec.norm(end[near] - start[near]).max() + margin
-    pairs = neighbors.build_tree(middle).sparse_distance_matrix(group.tree, group.reach + half, output_type="ndarray")
-    return near[pairs["i"]], pairs["j"].astype(np.intp)
+def _tree_candidates(group: TriangleGroup, centre: np.ndarray, rows: np.ndarray, extra: float):
+    """(row, triangle) pairs of a large group: the triangles whose centroid lies within their
+    size class's reach plus ``extra`` m of a ``centre`` (K, 3) m of ``rows`` (K,)."""
+    found = neighbors.build_tree(centre)
+    drops, triangles = [np.zeros(0, dtype=np.intp)], [np.zeros(0, dtype=np.intp)]
+    for part in group.trees:
+        pairs = found.sparse_distance_matrix(part.tree, part.reach + extra, output_type="ndarray")
+        drops.append(rows[pairs["i"]])
+        triangles.append(part.triangles[pairs["j"]])
+    return np.concatenate(drops), np.concatenate(triangles)
 
 
 def _triangles(solids: Solids, start, path, radius, hits: _Candidates, active) -> None:
@@ -257,11 +284,13 @@ def _triangles(solids: Solids, start, path, radius, hits: _Candidates, active) -
         if len(near) == 0:
             continue
         geometry = (group.a, group.normal, group.dual1, group.dual2)
-        if group.tree is None:
+        if not group.trees:
             boxes = (group.low, group.high)
             kernels.sweep_boxes(near, start, path, radius, margin, *geometry, *boxes, best, normal, contact)
         else:
-            drops, triangles = _tree_candidates(group, start, end, near, margin)
+            middle = 0.5 * (start[near] + end[near])
+            half = 0.5 * vec.norm(end[near] - start[near]).max()
+            drops, triangles = _tree_candidates(group, middle, near, half + margin)
             kernels.sweep_pairs(drops, triangles, start, path, radius, *geometry, best, normal, contact)
         hit = near[np.isfinite(best[near])]
         if len(hit):
@@ -318,6 +347,12 @@ def near_surface(solids: Solids, points: np.ndarray, reach: np.ndarray) -> np.nd
     for group in solids.triangle_groups:
         rows = _near_group(group, low, high, ~near)
         if len(rows) == 0:
+            continue
+        if group.trees:
+            candidates, triangles = _tree_candidates(group, points[rows], rows, margin)
+            kernels.near_pairs(
+                candidates, triangles, points, reach, group.a, group.normal, group.dual1, group.dual2, near
+            )
             continue
         found = np.zeros(len(rows), dtype=bool)
         geometry = (group.a, group.normal, group.dual1, group.dual2, group.low, group.high)

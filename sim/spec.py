@@ -264,23 +264,34 @@ class PolygonSpec:
 
 @dataclass(frozen=True)
 class MeshSpec:
-    """A two-sided triangle mesh: ``vertices`` (V, 3) and ``triangles`` (T, 3) indices."""
+    """A two-sided triangle mesh: ``vertices`` (V, 3) m and ``triangles`` (T, 3) indices, or a
+    mesh ``file`` (OBJ, STL, PLY, glTF/GLB, OFF; relative to the scene file) that the scene
+    loader reads into them. The vertices are placed as translate + R (scale * v), R turning by
+    ``rotate_deg`` about x, then y, then z (a glTF file, Y up, needs ``rotate_deg = [90, 0, 0]``)."""
 
     kind: Literal["mesh"]
-    vertices: tuple[Vec3, ...]
-    triangles: tuple[tuple[int, int, int], ...]
+    vertices: tuple[Vec3, ...] = ()
+    triangles: tuple[tuple[int, int, int], ...] = ()
+    file: str = field(default="", metadata={"doc": "mesh file read by the scene loader, relative to the scene file"})
+    scale: Vec3 = (1.0, 1.0, 1.0)
+    rotate_deg: Vec3 = (0.0, 0.0, 0.0)
+    translate: Vec3 = (0.0, 0.0, 0.0)
     material: str = "default"
     name: str = ""
 
 
 @dataclass(frozen=True)
 class HeightfieldSpec:
-    """Terrain z = origin.z + heights[row][col] at (origin.x + col*cell.x, origin.y + row*cell.y)."""
+    """Terrain z = origin.z + vertical_scale heights[row][col] at (origin.x + col cell.x,
+    origin.y + row cell.y); the heights may come from a grid ``file`` (a greyscale PNG, top row
+    at the far +y edge, or a ``.npy`` array), a DEM, that the scene loader reads."""
 
     kind: Literal["heightfield"]
     origin: Vec3
     cell: Vec2
-    heights: tuple[tuple[float, ...], ...]
+    heights: tuple[tuple[float, ...], ...] = ()
+    file: str = field(default="", metadata={"doc": "height grid read by the scene loader, relative to the scene file"})
+    vertical_scale: float = param(1.0, gt=0, doc="m per unit of the heights (of a 16-bit PNG: m per grey level)")
     material: str = "default"
     name: str = ""
 
@@ -661,15 +672,25 @@ def _check_polygon(spec: PolygonSpec, path: str) -> None:
 
 
 def _check_mesh(spec: MeshSpec, path: str) -> None:
-    from sim.geometry import GeometryError, check_mesh
+    from sim.geometry import GeometryError, check_mesh, placed
 
+    if not spec.vertices and spec.file:
+        raise SpecError(_join(path, "file"), "is read by the scene loader (pipeline.scenes.load); sim reads no files")
+    if not spec.vertices or not spec.triangles:
+        raise SpecError(_join(path, "vertices"), "a mesh needs vertices and triangles, or a file")
+    _finite(spec.translate, _join(path, "translate"))
+    _finite(spec.rotate_deg, _join(path, "rotate_deg"))
+    if not all(math.isfinite(c) and c != 0 for c in spec.scale):
+        raise SpecError(_join(path, "scale"), f"must be three finite non-zero factors, got {list(spec.scale)}")
     try:
-        check_mesh(np.array(spec.vertices, dtype=float).reshape(-1, 3), np.array(spec.triangles).reshape(-1, 3))
+        check_mesh(placed(spec), np.array(spec.triangles).reshape(-1, 3))
     except GeometryError as error:
         raise SpecError(_join(path, "triangles"), str(error)) from None
 
 
 def _check_heightfield(spec: HeightfieldSpec, path: str) -> None:
+    if not spec.heights and spec.file:
+        raise SpecError(_join(path, "file"), "is read by the scene loader (pipeline.scenes.load); sim reads no files")
     rows = {len(r) for r in spec.heights}
     if len(spec.heights) < 2 or len(rows) != 1 or rows.pop() < 2:
         raise SpecError(_join(path, "heights"), "must be a rectangular grid of at least 2 x 2 numbers")

@@ -46,10 +46,12 @@ def step(model: Model, state: State, dt: float, *, rng: np.random.Generator, thr
     # 1. Emission: new drops fly from their launch moments.
     emitted = emit.launch(model, out, flight, dt, overflow, rng=rng)
     # 2. Motion of water and mist (the water's pair search runs beside it).
-    search = neighbors.PairSearch(model.collision.enabled, threads=threads)
-    search.beside(lambda: _move(model, out, flight, dt, rng=rng), flight, out.water.radius, model.gravity, dt)
+    search = neighbors.PairSearch(model.collision.enabled, threads=threads, listed=state.pair_list)
+    water = out.water
+    search.beside(lambda: _move(model, out, flight, dt, rng=rng), flight, water.radius, water.id, model.gravity, dt)
     # 3. Contacts in time order: pairs bounce or coalesce, solids reflect, split or absorb.
     met = contacts.resolve(model, out, flight, search, dt, overflow, rng=rng)
+    out.pair_list = search.kept()
     # 4. Mist from fast, striking, braking and splitting water.
     shed = shedding.shed_mist(model, out, met, dt, overflow, rng=rng)
     # 5. Removal; the mist swells or contracts with age.

@@ -56,6 +56,8 @@ EXPECTED = {
     "horseshoe": lambda t, r: all(t[f"mist_{c.name.lower()}"] > 0 for c in sim.MistCause) and t["splits"] > 0,
     "cascade": lambda t, r: all(r["impacts_by_solid"][:3] > 100) and t["splits"] > 0,
     "veil": lambda t, r: t["mist_speed"] > 0 and t["removed_bounds"] > 0,
+    # The rock read from terrain/gorge.obj is struck all along, and the water reaches the pool.
+    "gorge": lambda t, r: r["impacts_by_solid"][0] > 1000 and t["impacts_absorbed"] > 100 and t["splits"] > 0,
 }
 
 

@@ -25,7 +25,7 @@ pytestmark = pytest.mark.slow
 
 runner = CliRunner()
 TINY = ("--set", "duration=0.2")
-COMMANDS = ("run", "batch", "sweep", "baseline", "check", "view", "scenes", "info")
+COMMANDS = ("run", "batch", "sweep", "baseline", "check", "view", "scenes", "info", "export", "schema")
 
 
 def falls(*args: str):
@@ -274,9 +274,11 @@ def test_check_passes_on_the_stored_baselines_and_fails_when_physics_changes():
     result = falls("check", SCENES / "obstacle.toml", "--baseline", ROOT / "baselines")
     assert result.exit_code == 0, result.output
     assert result.output.strip().endswith("match the baselines")
-    changed = falls(
-        "check", SCENES / "obstacle.toml", "--baseline", ROOT / "baselines", "--set", "collision.bounce_speed=3"
-    )
+    assert "┃" not in result.output  # no empty table when everything matched
+    change = ("--set", "collision.bounce_speed=3")
+    refused = one_line_error(falls("check", SCENES / "obstacle.toml", "--baseline", ROOT / "baselines", *change))
+    assert "overrides [], these runs with [collision.bounce_speed=3]" in refused and "--force" in refused
+    changed = falls("check", SCENES / "obstacle.toml", "--baseline", ROOT / "baselines", *change, "--force")
     line = one_line_error(changed, code=1)
     assert line.startswith("falls: regression:") and "obstacle:coalescences" in line
     assert "REGRESSION" in changed.stdout
@@ -304,8 +306,40 @@ def test_baseline_then_check_a_run_folder_exactly_and_elsewhere_by_band(tmp_path
     assert banded.exit_code == 0, banded.output
     assert "band" in banded.stdout and "exact" not in banded.stdout
     # ...and a real change of the physics does not.
-    moved = falls("check", short, "--baseline", folder, "--set", "collision.bounce_speed=5")
+    moved = falls("check", short, "--baseline", folder, "--set", "collision.bounce_speed=5", "--force")
     assert "coalescences" in one_line_error(moved, code=1)
+    # Reports for CI systems: JUnit XML and JSON on stdout, the verdict on stderr.
+    junit = falls(
+        "check", short, "--baseline", folder, "--set", "collision.bounce_speed=5", "--force", "--report", "junit"
+    )
+    assert junit.exit_code == 1
+    from xml.etree import ElementTree
+
+    suite = ElementTree.fromstring(junit.stdout.split("?>", 1)[1]).find("testsuite")
+    assert int(suite.get("failures")) > 0 and int(suite.get("tests")) == len(suite.findall("testcase"))
+    assert any(
+        "coalescences" in case.get("name") for case in suite.iter("testcase") if case.find("failure") is not None
+    )
+    report = falls("check", run_dir, "--baseline", folder, "--report", "json")
+    assert report.exit_code == 0 and json.loads(report.stdout)["regressions"] == 0
+    # A different duration, or a changed scene file, is refused until the baseline is renewed.
+    shorter = falls("check", short, "--baseline", folder, "--set", "duration=0.2")
+    assert "the baseline covers 0.3 s, these runs 0.2 s" in one_line_error(shorter)
+    short.write_text(short.read_text() + "\n# an edit\n")
+    assert "scene file changed" in one_line_error(falls("check", short, "--baseline", folder))
+
+
+def test_baseline_with_overrides_is_checked_with_the_same_overrides(tmp_path):
+    folder = tmp_path / "baselines"
+    short = tmp_path / "fountain.toml"
+    short.write_text((SCENES / "fountain.toml").read_text().replace("duration = 3.0", "duration = 0.2"))
+    fast = ("--set", "collision.bounce_speed=3")
+    assert falls("baseline", short, "--baseline", folder, "--seeds", 1, *fast).exit_code == 0
+    assert json.loads((folder / "fountain.json").read_text())["overrides"] == ["collision.bounce_speed=3"]
+    assert falls("check", short, "--baseline", folder, *fast).exit_code == 0
+    assert "overrides [collision.bounce_speed=3], these runs with []" in one_line_error(
+        falls("check", short, "--baseline", folder)
+    )
 
 
 def test_check_errors(tmp_path):
@@ -313,7 +347,8 @@ def test_check_errors(tmp_path):
     assert "no baseline for 'veil'" in line
     interrupted = tmp_path / "run"
     interrupted.mkdir()
-    (interrupted / "manifest.json").write_text(json.dumps({"status": "interrupted", "scene": "veil", "seed": 9}))
+    manifest = {"status": "interrupted", "scene": "veil", "seed": 9, "scene_file": "veil.toml", "scene_sha256": "0"}
+    (interrupted / "manifest.json").write_text(json.dumps(manifest))
     assert "not completed" in one_line_error(falls("check", interrupted, "--baseline", ROOT / "baselines"))
 
 
@@ -432,3 +467,38 @@ def test_view_serves_the_web_viewer_without_a_display(tmp_path, recording):
     time.sleep(1)
     with socket.socket() as probe:  # the viewer process it started is gone too
         assert probe.connect_ex(("127.0.0.1", port)) != 0
+
+
+def test_version_completion_and_help_defaults_that_print():
+    from importlib.metadata import version
+
+    result = runner.invoke(app, ["--version"])
+    assert result.exit_code == 0 and result.output.strip() == f"falls {version('falls')}"
+    top = runner.invoke(app, ["--help"]).output
+    assert "--install-completion" in top and "--show-completion" in top
+    # Defaults with placeholders print (markdown ate "<scene>" before: "outputs//-seed").
+    assert "outputs/SCENE/TIME-seedSEED" in " ".join(runner.invoke(app, ["run", "--help"]).output.split())
+    assert "outputs//-seed" not in runner.invoke(app, ["run", "--help"]).output
+
+
+@pytest.mark.parametrize("address", ["lcoal", "bogus://x", "127.0.0.1", "tcp://:8786", "tcp://host:port"])
+def test_a_malformed_scheduler_is_one_line_and_exit_2(tmp_path, address):
+    args = ["sweep", str(SCENES / "fountain.toml"), "--set", "seed=1,2", "--scheduler", address, "--out", str(tmp_path)]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2, result.output
+    assert len(result.output.strip().splitlines()) == 1 and "--scheduler" in result.output
+    assert not list(tmp_path.iterdir())  # refused before any member ran
+
+
+def test_the_recording_carries_a_name_and_the_run_properties(tmp_path):
+    """The viewer's recording list shows `scene seed N overrides`; the run's identity is in the
+    recording properties (read back with Rerun's own CLI)."""
+    out = tmp_path / "run"
+    result = runner.invoke(app, ["run", str(SCENES / "fountain.toml"), *TINY, "--sink", "rerun", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    printed = readers.rerun_cli("rrd", "print", "-vvv", str(out / "recording.rrd")).stdout
+    assert "fountain seed 7 duration=0.2" in printed
+    at = printed.index("/__properties/falls")
+    block = printed[at : printed.index("Chunk(", at)]  # that chunk's table
+    assert all(key in block for key in ("run_id", "scene_sha256", "seed", "overrides", "falls"))
+    assert "duration=0.2" in block

@@ -336,15 +336,93 @@ def test_predicted_pair_search_finds_exactly_the_touching_pairs(monkeypatch, rng
     flight = motion.Flight(start, velocity, np.zeros(1200), count=1200)
     search = neighbors.PairSearch(threads=2)
     moved = []
-    search.beside(lambda: moved.append(True), flight, radius, gravity, dt)
+    ids = np.arange(1200)
+    search.beside(lambda: moved.append(True), flight, radius, ids, gravity, dt)
     assert moved == [True]
-    found = touching(search.candidates(start, path, radius), start, path, radius)
+    found = touching(search.candidates(start, path, radius, ids), start, path, radius)
     expected = brute_touching(start, path, radius)
     assert len(expected) > 20
     assert found == expected
     plain = neighbors.PairSearch(threads=1)
-    plain.beside(lambda: None, flight, radius, gravity, dt)
-    assert touching(plain.candidates(start, path, radius), start, path, radius) == expected
+    plain.beside(lambda: None, flight, radius, ids, gravity, dt)
+    assert touching(plain.candidates(start, path, radius, ids), start, path, radius) == expected
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_a_reused_pair_list_finds_exactly_the_touching_pairs(monkeypatch, rng, threads):
+    """A later step reuses the list while few drops stray: rows permuted, drops gone, new
+    drops born, some thrown far. The candidates still hold every pair that touches, as brute
+    force finds them, and the list served (it was not rebuilt)."""
+    monkeypatch.setattr(neighbors, "PARALLEL_POINTS", 100)
+    monkeypatch.setattr(neighbors, "LIST_POINTS", 100)  # lists kept, as for large sets
+    count, dt = 1500, 0.004
+    start = rng.uniform(0, 0.3, (count, 3))
+    velocity = rng.normal(0, 1.0, (count, 3)) + np.array([0.0, 0.0, -4.0])
+    radius = rng.uniform(0.002, 0.006, count)
+    ids = np.arange(count)
+    first = neighbors.PairSearch(threads=threads)
+    first.candidates(start, velocity * dt, radius, ids)
+    listed = first.kept()
+    assert listed is not None and listed.served == 1
+    # The next step: the drops moved on; 30 left, 20 were born, 10 were knocked far off course.
+    keep = np.sort(rng.choice(count, count - 30, replace=False))
+    order = rng.permutation(len(keep))
+    start2 = (start + velocity * dt)[keep][order]
+    velocity2 = velocity[keep][order]
+    velocity2[:10] += rng.normal(0, 20.0, (10, 3))
+    radius2, ids2 = radius[keep][order], ids[keep][order]
+    start2 = np.concatenate([start2, rng.uniform(0, 0.3, (20, 3))])
+    velocity2 = np.concatenate([velocity2, rng.normal(0, 1.0, (20, 3))])
+    radius2, ids2 = np.concatenate([radius2, rng.uniform(0.002, 0.006, 20)]), np.r_[ids2, np.arange(count, count + 20)]
+    second = neighbors.PairSearch(threads=threads, listed=listed)
+    path2 = velocity2 * dt
+    found = touching(second.candidates(start2, path2, radius2, ids2), start2, path2, radius2)
+    assert second.listed is listed  # reused, not rebuilt
+    assert len(second._view.strays) >= 30  # the new and the knocked drops search for themselves
+    expected = brute_touching(start2, path2, radius2)
+    assert len(expected) > 20
+    assert found == expected
+
+
+def test_a_drop_settles_only_while_its_reach_plus_drift_fits_the_list(rng):
+    """Settled drops need reach + drift <= half the list radius (drift: the move since the
+    list, less the water's common shift); a drop beyond that searches for itself, as do new
+    drops and none of the others."""
+    points = rng.uniform(0, 1, (400, 3))
+    reach = np.full(400, 0.01)
+    ids = np.arange(400)
+    tasks, half = neighbors.PairList.tasks(points, reach, ids, 1, 1.0)
+    listed = neighbors.PairList.of(parallel.run_all(tasks), points, ids, half, 1.0)
+    assert half == pytest.approx(0.02)
+    moved = points + np.array([0.3, 0.0, -0.2])  # the common shift: no drift
+    wider = reach.copy()
+    moved[0, 0] += 0.5 * half  # drift 0.5 half, reach 0.4 half: settled
+    wider[0] = 0.4 * half
+    moved[1, 0] += 0.5 * half  # drift 0.5 half, reach 0.6 half: strays
+    wider[1] = 0.6 * half
+    moved[2, 1] += 1.01 * half  # drift beyond half alone: strays
+    view = listed.view(moved, wider, np.r_[ids[:-1], 999])  # the last drop is new
+    assert view.strays.tolist() == [1, 2, 399]
+
+
+def test_reusing_the_pair_list_changes_no_result(monkeypatch):
+    """The pair list only saves work: stepping with every step's list thrown away gives the
+    same state to the bit, and lists did serve later steps."""
+    monkeypatch.setattr(neighbors, "LIST_POINTS", 100)  # lists kept, as for large sets
+    spec = scene(**BUSY)
+    model, state = sim.build(spec, rng=np.random.default_rng(4))
+    fresh = state.copy()
+    reused, fresh_rng, served = np.random.default_rng(5), np.random.default_rng(5), []
+    for _ in range(120):
+        state = sim.step(model, state, spec.dt, rng=reused).state
+        served.append(0 if state.pair_list is None else state.pair_list.served)
+        fresh.pair_list = None
+        fresh = sim.step(model, fresh, spec.dt, rng=fresh_rng).state
+    assert sum(s > 0 for s in served) >= 30, served
+    for name in sim.Particles.FIELDS:
+        assert np.array_equal(state.water.live(name), fresh.water.live(name)), name
+    for name in sim.Mist.FIELDS:
+        assert np.array_equal(state.mist.live(name), fresh.mist.live(name)), name
 
 
 @pytest.mark.parametrize("threads", [1, 2])
@@ -357,8 +435,10 @@ def test_the_search_finds_every_drop_a_changed_path_can_touch(monkeypatch, rng, 
     path = rng.normal(0, 0.01, (count, 3)) + np.array([0.02, 0, -0.03])
     radius = rng.uniform(0.002, 0.006, count)
     search = neighbors.PairSearch(threads=threads)
-    search.beside(lambda: None, motion.Flight(start, path / 0.004, np.zeros(count), count), radius, np.zeros(3), 0.004)
-    search.candidates(start, path, radius)
+    ids = np.arange(count)
+    flight = motion.Flight(start, path / 0.004, np.zeros(count), count)
+    search.beside(lambda: None, flight, radius, ids, np.zeros(3), 0.004)
+    search.candidates(start, path, radius, ids)
     # 60 drops continue on new paths from fractions of the step, in new directions.
     changed = rng.choice(count, 60, replace=False)
     begin = rng.uniform(0, 1, 60)
@@ -543,15 +623,27 @@ def brute_triangle_hits(group, start, path, radius):
     return np.flatnonzero(np.isfinite(earliest)), earliest[np.isfinite(earliest)]
 
 
-@pytest.mark.parametrize("kind", ["box", "heightfield"])
+def _mixed_mesh():
+    """A fine rough grid (800 small triangles) and two cliff faces a hundred times larger."""
+    heights = np.sin(np.arange(21 * 21).reshape(21, 21)).round(3) * 0.05
+    vertices, triangles = geometry.heightfield_mesh(np.array([-1.0, -1.0, 0.0]), np.array([0.1, 0.1]), heights)
+    cliff = np.array([[-1.2, 1.1, -1.0], [1.2, 1.1, -1.0], [1.2, 1.1, 1.2], [-1.2, 1.1, 1.2]])
+    faces = np.array([[0, 1, 2], [0, 2, 3]]) + len(vertices)
+    return {"vertices": np.vstack([vertices, cliff]).tolist(), "triangles": np.vstack([triangles, faces]).tolist()}
+
+
+@pytest.mark.parametrize("kind", ["box", "heightfield", "mixed"])
 def test_triangle_culling_and_kernels_find_every_earliest_hit(kind):
     # Against brute force over every triangle: the same drops hit, at the same fraction (to
-    # rounding), for a small solid (boxes, tested in full) and a large one (culled by a tree).
+    # rounding), for a small solid (boxes, tested in full) and large ones (culled by trees of
+    # triangle centroids, one per size class: a few large faces among small ones).
     solid = (
         {"kind": "mesh", **_box_mesh()}
         if kind == "box"
         else {"kind": "heightfield", "origin": [-1, -1, 0], "cell": [0.1, 0.1],
               "heights": np.sin(np.arange(21 * 21).reshape(21, 21)).round(3).tolist()}
+        if kind == "heightfield"
+        else {"kind": "mesh", **_mixed_mesh()}
     )  # fmt: skip
     model, _ = sim.build(quiet(solids=[solid]), rng=np.random.default_rng(0))
     rng = np.random.default_rng(3)
@@ -559,10 +651,20 @@ def test_triangle_culling_and_kernels_find_every_earliest_hit(kind):
     path, radius = rng.normal(0, 0.2, (3000, 3)), rng.uniform(1e-4, 5e-3, 3000)
     found = sim.solids.first_hits(model.solids, start, path, radius)
     (group,) = model.solids.triangle_groups
-    assert (group.tree is None) == (kind == "box")
+    assert (not group.trees) == (kind == "box")
+    if kind == "mixed":
+        assert len(group.trees) >= 2  # the cliff faces have their own tree
     rows, fraction = brute_triangle_hits(group, start, path, radius)
     assert len(rows) > 100 and np.array_equal(found.rows, rows)
     assert np.allclose(found.fraction, fraction, rtol=0, atol=1e-12)
+    # Points near a face (|height| < reach along its normal, foot inside) by brute force.
+    reach = rng.uniform(0.0, 0.05, 3000)
+    offset = start[:, None, :] - group.a[None]
+    height = np.einsum("ptk,tk->pt", offset, group.normal)
+    foot = offset - height[..., None] * group.normal[None]
+    u, v = np.einsum("ptk,tk->pt", foot, group.dual1), np.einsum("ptk,tk->pt", foot, group.dual2)
+    near = ((np.abs(height) < reach[:, None]) & (u >= 0) & (v >= 0) & (u + v <= 1)).any(axis=1)
+    assert near.sum() > 50 and np.array_equal(sim.solids.near_surface(model.solids, start, reach), near)
 
 
 def _box_mesh():

@@ -55,6 +55,12 @@ MARKER_RADIUS = -3.0
 COLUMN_BATCH = 200
 
 
+def recording_name(context: RunContext) -> str:
+    """``scene seed N [overrides]``: what the viewer's recording list shows for a run."""
+    overrides = " ".join(context.run.overrides)
+    return f"{context.run.scene.name} seed {context.seed}" + (f" {overrides}" if overrides else "")
+
+
 class RerunSink:
     name = "rerun"
     file_name = "recording.rrd"
@@ -68,6 +74,9 @@ class RerunSink:
         self.rec = rr.RecordingStream("falls", recording_id=context.recording_id)
         self.rec.set_log_time_enabled(False)  # only simulation timelines: reproducible files
         self.rec.save(context.partial_path(self.file_name), default_blueprint=self._blueprint())
+        # The viewer's recording list tells runs apart by name; the properties say what ran.
+        self.rec.send_recording_name(recording_name(context))
+        self.rec.send_property("falls", rr.AnyValues(**context.metadata))
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self._log_solids()
         self.group = {name: group for group, names in SERIES.items() for name in names}

@@ -1,0 +1,200 @@
+"""Point caches for DCC tools: an OpenUSD stage and PLY files per frame.
+
+``recording.usdc`` holds ``/World/Water`` and ``/World/Mist`` as ``UsdGeomPoints`` whose
+positions, velocities, widths (2 x radius), ids and the primvars ``state`` and ``particle_id``
+are sampled at the recorded frames, and ``/World/Solids`` as meshes and spheres. Time codes are
+the water's frame numbers (``timeCodesPerSecond`` = ``recording.fps``): the frame recorded at
+the step ending nearest simulated time k / fps has time code k (mist frames, at their lower
+rate, land on the same axis); recording every step (fps >= 1 / dt) samples at t fps instead.
+Z is up and the unit is the metre, as in the simulation.
+
+``ply/water_00042.ply`` (and ``mist_``) hold one recorded frame each: binary little-endian
+PLY vertices with x, y, z, vx, vy, vz, radius, state and id, the lowest common denominator of
+point-cloud readers.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.frames import Drawn
+from pipeline.sinks.base import PARTIAL, POOL_COLOR, SOLID_COLOR, RunContext, StepFrame, solid_drawables
+
+#: Water and mist colours in the stage (display colours, linear 0-1).
+WATER_COLOR = (0.16, 0.43, 1.0)
+MIST_COLOR = (0.88, 0.92, 0.96)
+
+
+def time_code(time: float, fps: float, dt: float) -> float:
+    """The stage time code of a frame recorded at simulated ``time`` s (see the module docstring)."""
+    code = time * fps
+    return float(round(code)) if fps * dt < 1.0 else code
+
+
+class UsdSink:
+    """Writes ``recording.usdc`` (see the module docstring); the stage is saved at close."""
+
+    name = "usd"
+
+    def open(self, context: RunContext) -> None:
+        from pxr import Sdf, Usd, UsdGeom
+
+        self.context = context
+        # USD picks the file format by extension, so the partial file keeps ".usdc" last.
+        self.path = context.out_dir / f"recording{PARTIAL}.usdc"
+        context.files["recording.usdc"] = self.path
+        self.path.unlink(missing_ok=True)
+        self.stage = Usd.Stage.CreateNew(str(self.path))
+        stage, fps = self.stage, context.run.recording.fps
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+        UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+        stage.SetTimeCodesPerSecond(fps)
+        stage.SetFramesPerSecond(fps)
+        stage.SetStartTimeCode(0.0)
+        stage.SetEndTimeCode(context.duration * fps)
+        world = UsdGeom.Xform.Define(stage, "/World")
+        stage.SetDefaultPrim(world.GetPrim())
+        layer = stage.GetRootLayer()
+        layer.documentation = f"falls run {context.run_id}: scene {context.run.scene.name}, seed {context.seed}"
+        layer.customLayerData = {key: str(value) for key, value in context.metadata.items()}
+        self.points = {}
+        for name, color in (("Water", WATER_COLOR), ("Mist", MIST_COLOR)):
+            points = UsdGeom.Points.Define(stage, f"/World/{name}")
+            points.CreateDisplayColorAttr([color])
+            api = UsdGeom.PrimvarsAPI(points)
+            primvars = (
+                api.CreatePrimvar("state", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.vertex),
+                api.CreatePrimvar("particle_id", Sdf.ValueTypeNames.Int64Array, UsdGeom.Tokens.vertex),
+            )
+            self.points[name] = (points, *primvars)
+        self._define_solids()
+        self.frames = 0
+
+    def _define_solids(self) -> None:
+        from pxr import Gf, UsdGeom
+
+        UsdGeom.Scope.Define(self.stage, "/World/Solids")
+        used = set()
+        for item in solid_drawables(self.context.model):
+            name = _prim_name(item["name"], used)
+            color = tuple(float(c) / 255 for c in (POOL_COLOR if item["absorb"] else SOLID_COLOR)[:3])
+            path = f"/World/Solids/{name}"
+            if "radius" in item:
+                sphere = UsdGeom.Sphere.Define(self.stage, path)
+                sphere.CreateRadiusAttr(item["radius"])
+                UsdGeom.XformCommonAPI(sphere).SetTranslate(Gf.Vec3d(*map(float, item["center"])))
+                radius = item["radius"]
+                sphere.CreateExtentAttr([(-radius, -radius, -radius), (radius, radius, radius)])
+                sphere.CreateDisplayColorAttr([color])
+                continue
+            mesh = UsdGeom.Mesh.Define(self.stage, path)
+            vertices = np.asarray(item["vertices"], dtype=np.float32)
+            triangles = np.asarray(item["triangles"], dtype=np.int32)
+            mesh.CreatePointsAttr(vertices)
+            mesh.CreateFaceVertexCountsAttr(np.full(len(triangles), 3, dtype=np.int32))
+            mesh.CreateFaceVertexIndicesAttr(triangles.ravel())
+            mesh.CreateExtentAttr([tuple(map(float, vertices.min(axis=0))), tuple(map(float, vertices.max(axis=0)))])
+            mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+            mesh.CreateDoubleSidedAttr(True)
+            mesh.CreateDisplayColorAttr([color])
+
+    def write(self, frame: StepFrame) -> None:
+        if frame.drawing is None:
+            return
+        code = time_code(frame.time, self.context.run.recording.fps, self.context.run.scene.dt)
+        for name, drawn in (("Water", frame.drawing.water), ("Mist", frame.drawing.mist)):
+            if drawn is not None:
+                self._sample(name, drawn, code)
+        self.frames += 1
+
+    def _sample(self, name: str, drawn: Drawn, code: float) -> None:
+        from pxr import Vt
+
+        points, state, particle_id = self.points[name]
+        position = np.ascontiguousarray(drawn.position, dtype=np.float32)
+        points.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(position), code)
+        points.GetVelocitiesAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(drawn.velocity)), code)
+        points.GetWidthsAttr().Set(Vt.FloatArray.FromNumpy(2.0 * drawn.radius.astype(np.float32)), code)
+        points.GetIdsAttr().Set(Vt.Int64Array.FromNumpy(drawn.id.astype(np.int64)), code)
+        state.Set(Vt.IntArray.FromNumpy(drawn.state.astype(np.int32)), code)
+        particle_id.Set(Vt.Int64Array.FromNumpy(drawn.id.astype(np.int64)), code)
+        if len(position):
+            low, high = position.min(axis=0), position.max(axis=0)
+            pad = float(drawn.radius.max())
+            points.GetExtentAttr().Set([tuple(map(float, low - pad)), tuple(map(float, high + pad))], code)
+        else:
+            points.GetExtentAttr().Set([(0.0, 0.0, 0.0), (0.0, 0.0, 0.0)], code)
+
+    def close(self, status: str) -> None:
+        self.stage.GetRootLayer().customLayerData = {
+            **self.stage.GetRootLayer().customLayerData,
+            "status": status,
+        }
+        self.stage.Save()
+        self.stage = None
+
+
+class PlySink:
+    """Writes ``ply/<class>_<frame>.ply`` per recorded frame (see the module docstring); the
+    folder is ``ply.partial`` until the run completes."""
+
+    name = "ply"
+
+    def open(self, context: RunContext) -> None:
+        self.folder = context.out_dir / f"ply{PARTIAL}"
+        context.files["ply"] = self.folder
+        if self.folder.exists():
+            shutil.rmtree(self.folder)
+        self.folder.mkdir(parents=True)
+        self.counts = {"water": 0, "mist": 0}
+        self.fps = context.run.recording.fps
+
+    def write(self, frame: StepFrame) -> None:
+        if frame.drawing is None:
+            return
+        number = round(frame.time * self.fps)  # the frame number, as the stage's time code
+        for name, drawn in (("water", frame.drawing.water), ("mist", frame.drawing.mist)):
+            if drawn is not None:
+                write_ply(self.folder / f"{name}_{number:05d}.ply", drawn, frame.time)
+                self.counts[name] += 1
+
+    def close(self, status: str) -> None:
+        pass
+
+
+PLY_DTYPE = np.dtype(
+    [(name, "<f4") for name in ("x", "y", "z", "vx", "vy", "vz", "radius")] + [("state", "u1"), ("id", "<u4")]
+)
+
+
+def write_ply(path: Path, drawn: Drawn, time: float) -> None:
+    """One frame's particles as a binary little-endian PLY file (plyfile)."""
+    from plyfile import PlyData, PlyElement
+
+    records = np.empty(len(drawn), dtype=PLY_DTYPE)
+    for k, axis in enumerate("xyz"):
+        records[axis] = drawn.position[:, k]
+        records[f"v{axis}"] = drawn.velocity[:, k] if len(drawn.velocity) else 0.0
+    if len(drawn) and int(drawn.id.max()) >= 2**32:  # PLY has no 64-bit integers
+        raise ValueError("particle ids beyond 2^32 do not fit a PLY uint property; use the usd sink")
+    records["radius"], records["state"], records["id"] = drawn.radius, drawn.state, drawn.id
+    element = PlyElement.describe(records, "vertex")
+    PlyData([element], text=False, byte_order="<", comments=[f"falls frame at t = {time:.6f} s, Z up, metres"]).write(
+        str(path)
+    )
+
+
+def _prim_name(name: str, used: set[str]) -> str:
+    """A valid, unique USD prim name for a solid's name."""
+    clean = "".join(c if c.isalnum() or c == "_" else "_" for c in name) or "solid"
+    if clean[0].isdigit():
+        clean = f"_{clean}"
+    unique, k = clean, 1
+    while unique in used:
+        k += 1
+        unique = f"{clean}_{k}"
+    used.add(unique)
+    return unique
