@@ -112,7 +112,9 @@ def run_command(
     out: Annotated[Path | None, typer.Option(help="Run folder (default: `outputs/SCENE/TIME-seedSEED`).")] = None,
     sink: Annotated[
         list[SinkName] | None,
-        typer.Option(help="Recorder to write (repeatable; default all). stats.json is always written."),
+        typer.Option(
+            help="Recorder to write (repeatable; default rerun, mcap, audio; also usd, ply). stats.json always."
+        ),
     ] = None,
     fps: Annotated[
         float | None,
@@ -129,8 +131,24 @@ def run_command(
             help="Threads for the step (default: the cores available); results are identical for any count.",
         ),
     ] = None,
+    spawn: Annotated[bool, typer.Option("--spawn", help="Also stream to a native Rerun viewer started now.")] = False,
+    connect: Annotated[
+        str | None,
+        typer.Option(
+            "--connect",
+            help="Also stream to a running Rerun viewer or server (`rerun+http://HOST:PORT/proxy`, or `default`).",
+        ),
+    ] = None,
+    serve: Annotated[
+        bool, typer.Option("--serve", help="Also serve the run live to a browser (Rerun web viewer on --web-port).")
+    ] = False,
+    web_port: Annotated[int, typer.Option(min=1, max=65535, help="Web viewer port for --serve.")] = 9090,
+    grpc_port: Annotated[int, typer.Option(min=1, max=65535, help="gRPC port for --serve and --spawn.")] = 9876,
 ) -> None:
     """Simulate one scene and record it: `recording.rrd`, `recording.mcap`, `impacts.wav`, `stats.json`.
+
+    `--spawn`, `--connect` and `--serve` stream the run to a viewer while it goes, as well as
+    writing the files.
 
     Examples:
 
@@ -139,7 +157,10 @@ def run_command(
         falls run scenes/horseshoe.toml --set winds.0.speed=6 --seed 3 --out outputs/windy
 
         falls run scenes/veil.toml --sink rerun --fps 250
+
+        falls run scenes/horseshoe.toml --serve
     """
+    live = live_view(spawn, connect, serve, web_port, grpc_port)
     overrides = list(set_ or [])
     if fps is not None:
         overrides.append(f"recording.fps={fps}")
@@ -147,6 +168,8 @@ def run_command(
     seed = run_spec.scene.seed if seed is None else seed
     out_dir = out if out is not None else runner.default_run_dir(run_spec, seed)
     chosen = [s.value for s in sink] if sink else list(runner.DEFAULT_SINKS)
+    if live is not None and "rerun" not in chosen:
+        raise fail("--spawn, --connect and --serve stream the Rerun recording: keep the rerun sink")
     largest = frames.largest_recording(run_spec.recording, run_spec.scene, tuple(chosen))
     if largest > LARGE_RECORDING:
         typer.echo(
@@ -156,7 +179,9 @@ def run_command(
         )
     try:
         threads = runner.available_cores() if threads is None else threads
-        result = runner.run(run_spec, out_dir, seed=seed, sinks=chosen, progress=interactive(), threads=threads)
+        result = runner.run(
+            run_spec, out_dir, seed=seed, sinks=chosen, progress=interactive(), threads=threads, live=live
+        )
     except OSError as error:  # the output folder cannot be made or written
         raise fail(f"{out_dir}: cannot write the run there: {error.strerror or error}") from None
     totals = result.stats["totals"]
@@ -170,6 +195,34 @@ def run_command(
         raise fail("interrupted; partial files kept as *.partial", 130)
     if result.status == "failed":
         raise fail(f"run failed: {result.error}", 1)
+
+
+def live_view(spawn: bool, connect: str | None, serve: bool, web_port: int, grpc_port: int):
+    """The live view asked for on the command line (at most one), or None."""
+    from pipeline.sinks.rerun import DEFAULT_GRPC, Live, LiveMode
+
+    asked = [name for name, on in (("--spawn", spawn), ("--connect", connect is not None), ("--serve", serve)) if on]
+    if len(asked) > 1:
+        raise fail(f"choose one of {', '.join(asked)}")
+    if spawn:
+        if not has_display():
+            raise fail("--spawn needs a display; use --serve (a browser) or --connect (a viewer elsewhere)")
+        return Live(LiveMode.SPAWN, grpc_port=grpc_port)
+    if connect is not None:
+        address = DEFAULT_GRPC if connect == "default" else connect
+        parsed = urllib.parse.urlsplit(address)
+        try:
+            port = parsed.port
+        except ValueError:
+            port = None
+        if parsed.scheme not in ("rerun", "rerun+http", "rerun+https") or not parsed.hostname or port is None:
+            raise fail(f"--connect: expected rerun+http://HOST:PORT/proxy (or `default`), got {connect!r}")
+        return Live(LiveMode.CONNECT, address=address)
+    if serve:
+        if web_port == grpc_port:
+            raise fail("--web-port and --grpc-port must differ")
+        return Live(LiveMode.SERVE, grpc_port=grpc_port, web_port=web_port)
+    return None
 
 
 # --- batch and sweep ---------------------------------------------------------------------------

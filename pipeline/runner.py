@@ -122,6 +122,7 @@ def run(
     extra_sinks: Sequence[Sink] = (),
     progress: bool = False,
     threads: int = 1,
+    live=None,
 ) -> RunResult:
     """Simulate ``run_spec`` to its duration, recording with ``sinks`` into ``out_dir``; the
     step runs on ``threads`` threads (the results do not depend on it)."""
@@ -180,7 +181,7 @@ def run(
     }
     metadata_strings["overrides"] = " ".join(run_spec.overrides)
     metadata_strings["falls"] = manifest["versions"]["falls"]
-    context = RunContext(run_spec, model, seed, out_dir, out_dir.name, rid, metadata_strings)
+    context = RunContext(run_spec, model, seed, out_dir, out_dir.name, rid, metadata_strings, live=live)
     stats_sink = StatsSink()
     chosen: list[Sink] = [stats_sink, *(SINKS[name]() for name in SINKS if name in sinks), *extra_sinks]
     status, error, steps_done = "completed", None, 0

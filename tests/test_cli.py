@@ -502,3 +502,91 @@ def test_the_recording_carries_a_name_and_the_run_properties(tmp_path):
     block = printed[at : printed.index("Chunk(", at)]  # that chunk's table
     assert all(key in block for key in ("run_id", "scene_sha256", "seed", "overrides", "falls"))
     assert "duration=0.2" in block
+
+
+def wait_for_port(port: int, timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as probe:
+            if probe.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise AssertionError(f"nothing listens on port {port}")
+
+
+def rerun_binary() -> str:
+    return str(Path(sys.executable).with_name("rerun"))
+
+
+def test_connect_streams_the_run_to_a_running_viewer_server(tmp_path):
+    """`--connect URL` streams to a Rerun server (here `rerun --save`, Rerun's own CLI, which
+    writes what it receives) while the run still writes its own complete .rrd."""
+    port = free_port()
+    server = subprocess.Popen([rerun_binary(), "--port", str(port), "--save", str(tmp_path / "live.rrd")])
+    try:
+        wait_for_port(port)
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
+        args = [
+            "run",
+            str(SCENES / "fountain.toml"),
+            *TINY,
+            "--sink",
+            "rerun",
+            "--connect",
+            url,
+            "--out",
+            str(tmp_path / "r"),
+        ]
+        result = falls(*args)
+        assert result.exit_code == 0, result.output
+    finally:
+        time.sleep(1.0)
+        server.terminate()
+        server.wait(timeout=30)
+    live = readers.rrd_summary(tmp_path / "live.rrd")  # a stream saved by the server: no footer
+    assert live["/world/water"]["rows"] == readers.rrd_summary(tmp_path / "r" / "recording.rrd")["/world/water"]["rows"]
+    assert readers.verify_rrd(tmp_path / "r" / "recording.rrd")[0]
+
+
+def test_serve_streams_a_run_that_viewers_can_watch_while_it_goes(tmp_path):
+    """`--serve` hosts a gRPC server and the web viewer: the page loads, and a viewer client
+    (Rerun's CLI, connected while the run goes) receives the recording."""
+    web, grpc = free_port(), free_port()
+    command = [sys.executable, "-m", "pipeline.cli", "run", str(SCENES / "fountain.toml"), "--set", "duration=1.5"]
+    command += [
+        "--sink",
+        "rerun",
+        "--serve",
+        "--web-port",
+        str(web),
+        "--grpc-port",
+        str(grpc),
+        "--out",
+        str(tmp_path / "r"),
+    ]
+    run = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for_port(grpc, 60)
+        wait_for_port(web, 60)
+        page = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10).read().decode()
+        assert "<html" in page.lower()
+        client = subprocess.run(
+            [rerun_binary(), f"rerun+http://127.0.0.1:{grpc}/proxy", "--save", str(tmp_path / "watched.rrd")],
+            timeout=120,
+            capture_output=True,
+        )
+        assert client.returncode == 0, client.stderr[-2000:]
+        _, err = run.communicate(timeout=120)
+    finally:
+        run.kill()
+    assert run.returncode == 0, err
+    assert f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy" in err
+    watched = readers.rrd_summary(tmp_path / "watched.rrd")
+    assert watched["/world/water"]["rows"] > 10
+
+
+def test_live_view_errors_are_one_line():
+    scene = str(SCENES / "fountain.toml")
+    assert "choose one of" in one_line_error(falls("run", scene, "--serve", "--connect", "default"))
+    assert "--connect: expected" in one_line_error(falls("run", scene, "--connect", "http://x"))
+    assert "keep the rerun sink" in one_line_error(falls("run", scene, "--serve", "--sink", "mcap"))

@@ -1,8 +1,10 @@
 """A screenshot of a run in the real Rerun web viewer, for the README.
 
     python tools/screenshot.py RUN_FOLDER OUT.png [--wait 90] [--size 1600x900]
+    python tools/screenshot.py SCENE.toml OUT.png --live [--set duration=2]
 
-Serves the run with ``falls view --web`` (the same command a user runs), opens the viewer in
+Serves the run with ``falls view --web`` (the same command a user runs), or with ``--live``
+runs the scene with ``falls run --serve`` and watches it while it runs, opens the viewer in
 headless Chromium (Debian's ``chromium``, driven by Playwright; WebGL through SwiftShader, so
 no GPU is needed), waits until the recording has streamed in, and saves the page as a PNG.
 Needs ``apt-get install chromium`` and ``pip install -e ".[screenshots]"`` (no browser download: the
@@ -43,20 +45,30 @@ def main() -> int:
     parser.add_argument("out", type=Path)
     parser.add_argument("--wait", type=float, default=90.0, help="s to let the recording stream in")
     parser.add_argument("--size", default="1600x900")
+    parser.add_argument("--live", action="store_true", help="RUN is a scene: run it with --serve and watch it live")
+    parser.add_argument("--set", action="append", default=[], help="scene override for --live (repeatable)")
     args = parser.parse_args()
     from playwright.sync_api import sync_playwright
 
     width, height = (int(v) for v in args.size.split("x"))
     port, grpc = free_port(), free_port()
-    command = [sys.executable, "-m", "pipeline.cli", "view", str(args.run), "--web"]
+    if args.live:
+        overrides = [item for value in args.set for item in ("--set", value)]
+        command = [sys.executable, "-m", "pipeline.cli", "run", str(args.run), *overrides, "--serve"]
+        command += ["--out", str(args.out.with_suffix("")) + "-run", "--web-port", str(port), "--grpc-port", str(grpc)]
+    else:
+        command = [sys.executable, "-m", "pipeline.cli", "view", str(args.run), "--web"]
+        command += ["--port", str(port), "--grpc-port", str(grpc)]
     viewer = subprocess.Popen(
-        [*command, "--port", str(port), "--grpc-port", str(grpc)],
+        command,
         stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE if args.live else None,
         text=True,
         cwd=Path(__file__).resolve().parents[1],
     )
     try:
-        address = viewer.stdout.readline().split()[2]
+        # `falls view --web` prints "serving ... URL"; `falls run --serve` "falls: watch the run live at URL".
+        address = (viewer.stderr if args.live else viewer.stdout).readline().split()[-1 if args.live else 2]
         with sync_playwright() as playwright:
             browser = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
             page = browser.new_page(viewport={"width": width, "height": height})

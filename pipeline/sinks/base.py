@@ -47,6 +47,8 @@ class RunContext:
     recording_id: str
     metadata: dict[str, str]
     files: dict[str, Path] = field(default_factory=dict)
+    #: Stream the Rerun recording to a viewer too (see :class:`pipeline.sinks.rerun.Live`).
+    live: object | None = None
 
     def partial_path(self, name: str) -> Path:
         """Where a sink writes ``name`` until the run completes."""

@@ -16,6 +16,11 @@ Entities:
 
 from __future__ import annotations
 
+import enum
+import sys
+import urllib.parse
+from dataclasses import dataclass
+
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
@@ -55,6 +60,48 @@ MARKER_RADIUS = -3.0
 COLUMN_BATCH = 200
 
 
+class LiveMode(enum.StrEnum):
+    """Where a run streams besides its file: a viewer it starts, one it connects to, or a gRPC
+    server with the web viewer that a browser opens."""
+
+    SPAWN = "spawn"
+    CONNECT = "connect"
+    SERVE = "serve"
+
+
+#: Rerun's default gRPC address (a native viewer started with `rerun` listens there).
+DEFAULT_GRPC = "rerun+http://127.0.0.1:9876/proxy"
+
+
+@dataclass(frozen=True)
+class Live:
+    """Live viewing of a run, as Rerun's own examples offer it: ``spawn`` starts a native viewer
+    on ``grpc_port`` and streams to it; ``connect`` streams to the viewer or server at
+    ``address``; ``serve`` hosts a gRPC server on ``grpc_port`` and the web viewer on
+    ``web_port`` (127.0.0.1), whose ``url`` a browser opens. The .rrd file is written as usual."""
+
+    mode: LiveMode
+    address: str = DEFAULT_GRPC
+    grpc_port: int = 9876
+    web_port: int = 9090
+
+    def sink(self):
+        """The Rerun sink that streams there (starting the viewer or the servers it needs)."""
+        if self.mode is LiveMode.CONNECT:
+            return rr.GrpcSink(self.address)
+        if self.mode is LiveMode.SPAWN:
+            rr.spawn(port=self.grpc_port, connect=False)
+            return rr.GrpcSink(f"rerun+http://127.0.0.1:{self.grpc_port}/proxy")
+        server = rr.GrpcServerSink("127.0.0.1", self.grpc_port)
+        rr.serve_web_viewer(web_port=self.web_port, open_browser=False, connect_to=server.uri)
+        print(f"falls: watch the run live at {self.url(server.uri)}", file=sys.stderr, flush=True)
+        return server
+
+    def url(self, grpc: str | None = None) -> str:
+        grpc = grpc or f"rerun+http://127.0.0.1:{self.grpc_port}/proxy"
+        return f"http://127.0.0.1:{self.web_port}/?url={urllib.parse.quote(grpc, safe='')}"
+
+
 def recording_name(context: RunContext) -> str:
     """``scene seed N [overrides]``: what the viewer's recording list shows for a run."""
     overrides = " ".join(context.run.overrides)
@@ -73,7 +120,10 @@ class RerunSink:
         self.mist_base = context.model.mist.radius
         self.rec = rr.RecordingStream("falls", recording_id=context.recording_id)
         self.rec.set_log_time_enabled(False)  # only simulation timelines: reproducible files
-        self.rec.save(context.partial_path(self.file_name), default_blueprint=self._blueprint())
+        sinks = [rr.FileSink(str(context.partial_path(self.file_name)))]
+        if context.live is not None:
+            sinks.append(context.live.sink())
+        self.rec.set_sinks(*sinks, default_blueprint=self._blueprint())
         # The viewer's recording list tells runs apart by name; the properties say what ran.
         self.rec.send_recording_name(recording_name(context))
         self.rec.send_property("falls", rr.AnyValues(**context.metadata))
