@@ -12,6 +12,7 @@ import csv
 import dataclasses
 import json
 import multiprocessing
+import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -190,6 +191,8 @@ def _execute_dask(members: Sequence[Member], jobs: int, scheduler: str, finish) 
             except (OSError, TimeoutError) as error:
                 raise SchedulerError(f"cannot reach the Dask scheduler at {scheduler}: {error}") from None
         with client:
+            if client.dashboard_link:
+                print(f"falls: Dask dashboard at {client.dashboard_link}", file=sys.stderr, flush=True)
             futures = client.map(run_member, list(members), pure=False)
             index = {future.key: k for k, future in enumerate(futures)}
             for future in dask_completed(futures):

@@ -228,6 +228,10 @@ def live_view(spawn: bool, connect: str | None, serve: bool, web_port: int, grpc
 # --- batch and sweep ---------------------------------------------------------------------------
 
 JobsOption = Annotated[int, typer.Option("--jobs", "-j", min=1, help="Parallel worker processes.")]
+ThreadsOption = Annotated[
+    int | None,
+    typer.Option(min=1, max=1024, help="Step threads per member (default: the cores shared out among the members)."),
+]
 STATUS_STYLE = {"completed": "green", "interrupted": "yellow", "failed": "red", "invalid": "red"}
 
 
@@ -317,6 +321,7 @@ def batch_command(
     set_: SetOption = None,
     sink: SinkOption = None,
     stats_only: StatsOnlyOption = False,
+    threads: ThreadsOption = None,
 ) -> None:
     """Run every scene given (or every scene in a folder) in parallel, one folder each, and
     print a summary table (also written as `summary.csv` and `summary.json`).
@@ -335,7 +340,8 @@ def batch_command(
     out = out or stamped("batch")
     sinks = chosen_sinks(sink, stats_only)
     members = [
-        batch.Member(path.stem, str(path), str(out / path.stem), tuple(set_ or ()), None, sinks) for path in files
+        batch.Member(path.stem, str(path), str(out / path.stem), tuple(set_ or ()), None, sinks, threads=threads)
+        for path in files
     ]
     rows = run_members(members, jobs, None, "batch")
     csv_path, _ = batch.write_summary(rows, out)
@@ -360,6 +366,10 @@ def sweep_command(
     ] = None,
     sink: SinkOption = None,
     stats_only: StatsOnlyOption = False,
+    threads: ThreadsOption = None,
+    member: Annotated[
+        int | None, typer.Option(min=0, help="Run only this member (its number in the folder names).")
+    ] = None,
 ) -> None:
     """Run the Cartesian product of parameter values (times seeds) in parallel, one folder per
     member; print and save a summary table and a plot of the main statistics against each
@@ -379,20 +389,29 @@ def sweep_command(
     try:
         axes = sweep.parse_axes(set_)
         out = out or stamped(f"{scenes.load(scene).scene.name}-sweep")
-        members = sweep.expand(scene, axes, seeds, out, chosen_sinks(sink, stats_only))
+        members = sweep.expand(scene, axes, seeds, out, chosen_sinks(sink, stats_only), threads)
     except scenes.SceneError as error:
         raise fail(str(error)) from None
-    done = {member.label: row for member in members if (row := batch.completed_row(member)) is not None}
-    todo = [member for member in members if member.label not in done]
+    if member is not None:
+        if member >= len(members):
+            raise fail(f"--member {member}: the sweep has members 0 to {len(members) - 1}")
+        chosen = members[member]
+        typer.echo(f"member {member} of {len(members)}: {chosen.label}")
+        (row,) = run_members([chosen], 1, None, "sweep")
+        report_failures([row])
+        typer.echo(f"  -> {chosen.out_dir}")
+        return
+    done = {m.label: row for m in members if (row := batch.completed_row(m)) is not None}
+    todo = [m for m in members if m.label not in done]
     if done:
         typer.echo(f"resuming: {len(done)} of {len(members)} members already completed")
     fresh = {row["label"]: row for row in run_members(todo, jobs, scheduler, "sweep")}
-    rows = [done.get(member.label) or fresh[member.label] for member in members]
+    rows = [done.get(m.label) or fresh[m.label] for m in members]
     csv_path, _ = batch.write_summary(rows, out)
-    png = sweep.plot(rows, axes, out / "sweep.png")
+    png = sweep.plot(rows, sweep.swept(axes)[1], out / "sweep.png")
     columns = [
         "label",
-        *(path for path, _ in axes),
+        *(path for path, _ in sweep.swept(axes)[1]),
         "seed",
         "impacts",
         "splits",

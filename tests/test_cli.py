@@ -218,7 +218,7 @@ def test_sweeping_the_seed_runs_each_seed(tmp_path):
     assert result.exit_code == 0, result.output
     assert sorted(r["seed"] for r in sweep_rows(out)) == [1, 2]
     totals = [
-        json.loads((out / f"seed={s}_duration=0.08_seed{s}" / "stats.json").read_text())["totals"] for s in (1, 2)
+        json.loads((out / f"00{k}_seed={s}_seed{s}" / "stats.json").read_text())["totals"] for k, s in enumerate((1, 2))
     ]
     assert totals[0] != totals[1]
 
@@ -226,7 +226,7 @@ def test_sweeping_the_seed_runs_each_seed(tmp_path):
 def test_a_failing_member_is_reported_and_the_others_finish(tmp_path):
     out = tmp_path / "partly"
     out.mkdir()
-    (out / "collision.bounce_speed=3_duration=0.2_seed7").write_text("a file where the member's folder should go")
+    (out / "001_collision.bounce_speed=3_seed7").write_text("a file where the member's folder should go")
     result = falls(
         "sweep", SCENES / "fountain.toml", "--set", "collision.bounce_speed=0.5,3", *TINY, "--stats-only", "--out", out
     )
@@ -234,7 +234,57 @@ def test_a_failing_member_is_reported_and_the_others_finish(tmp_path):
     rows = {r["collision.bounce_speed"]: r for r in sweep_rows(out)}
     assert rows[0.5]["status"] == "completed"
     assert rows[3]["status"] == "failed" and "FileExistsError" in rows[3]["error"]
-    assert "collision.bounce_speed=3_duration=0.2_seed7: failed" in result.stderr
+    assert "001_collision.bounce_speed=3_seed7: failed" in result.stderr
+
+
+def test_sweep_ranges_fixed_overrides_numbered_folders_and_one_member(tmp_path):
+    """`a:b:s` is a range (stop included); a one-value --set is fixed, not an axis (not in the
+    folder names or the summary's columns); folders are numbered; --member runs one of them."""
+    out = tmp_path / "ranged"
+    args = ["sweep", SCENES / "fountain.toml", "--set", "collision.bounce_speed=1:3:1", "--set", "duration=0.08"]
+    result = falls(*args, "--stats-only", "--out", out, "--member", 1, "--threads", 1)
+    assert result.exit_code == 0, result.output
+    assert [p.name for p in out.iterdir()] == ["001_collision.bounce_speed=2_seed7"]
+    manifest = json.loads((out / "001_collision.bounce_speed=2_seed7" / "manifest.json").read_text())
+    assert manifest["overrides"] == ["duration=0.08", "collision.bounce_speed=2"] and manifest["threads"] == 1
+    result = falls(*args, "--stats-only", "--out", out)
+    assert result.exit_code == 0 and "resuming: 1 of 3" in result.output
+    names = sorted(p.name for p in out.iterdir() if p.is_dir())
+    assert names == [f"00{k}_collision.bounce_speed={k + 1}_seed7" for k in range(3)]
+    rows = sweep_rows(out)
+    assert [r["collision.bounce_speed"] for r in rows] == [1, 2, 3] and "duration" not in rows[0]
+    assert "--member 5: the sweep has members 0 to 2" in one_line_error(falls(*args, "--out", out, "--member", 5))
+    assert "at most 1000" in one_line_error(falls("sweep", SCENES / "fountain.toml", "--set", "duration=0:1:0.0001"))
+
+
+def test_the_sweep_plot_colours_by_the_second_parameter_and_skips_constant_statistics(tmp_path):
+    from pipeline import sweep as sweeps
+
+    rows = [
+        {"scene": "s", "status": "completed", "a": a, "b": b, "impacts": a * (1 + (b == "y")), "splits": 0,
+         "coalescences": a, "mist": 10 + (b == "y"), "final_water": 1}
+        for a in (1, 2, 3) for b in ("x", "y")
+    ]  # fmt: skip
+    figure_path = sweeps.plot(rows, [("a", ["1", "2", "3"]), ("b", ["x", "y"])], tmp_path / "p.png")
+    assert figure_path.stat().st_size > 5000
+    import matplotlib.pyplot as plt
+
+    captured = {}
+    real = plt.subplots
+
+    def spy(rows_, columns, **kwargs):
+        captured["shape"] = (rows_, columns)
+        captured["result"] = real(rows_, columns, **kwargs)
+        return captured["result"]
+
+    plt.subplots = spy
+    try:
+        sweeps.plot(rows, [("a", ["1", "2", "3"]), ("b", ["x", "y"])], tmp_path / "q.png")
+    finally:
+        plt.subplots = real
+    assert captured["shape"] == (2, 3)  # splits and final_water never change: left out
+    legend = captured["result"][1][0][-1].get_legend()
+    assert [t.get_text() for t in legend.get_texts()] == ["b = x", "b = y"]
 
 
 def test_sweep_input_errors():
@@ -476,9 +526,10 @@ def test_version_completion_and_help_defaults_that_print():
     assert result.exit_code == 0 and result.output.strip() == f"falls {version('falls')}"
     top = runner.invoke(app, ["--help"]).output
     assert "--install-completion" in top and "--show-completion" in top
-    # Defaults with placeholders print (markdown ate "<scene>" before: "outputs//-seed").
-    assert "outputs/SCENE/TIME-seedSEED" in " ".join(runner.invoke(app, ["run", "--help"]).output.split())
-    assert "outputs//-seed" not in runner.invoke(app, ["run", "--help"]).output
+    # Defaults with placeholders print (markdown ate "<scene>" before: "outputs//-seed"); a wide
+    # terminal, so that rich does not cut the path short.
+    help_text = runner.invoke(app, ["run", "--help"], env={"COLUMNS": "200"}).output
+    assert "outputs/SCENE/TIME-seedSEED" in help_text and "outputs//-seed" not in help_text
 
 
 @pytest.mark.parametrize("address", ["lcoal", "bogus://x", "127.0.0.1", "tcp://:8786", "tcp://host:port"])
