@@ -559,8 +559,14 @@ def check_command(
     """
     documents = {}
 
+    def baseline_of(name: str) -> dict | None:
+        try:
+            return regress.load_baseline(baseline, name)
+        except regress.BaselineError as error:
+            raise fail(str(error)) from None
+
     def seeds_of(spec: scenes.RunSpec) -> list[int]:
-        document = regress.load_baseline(baseline, spec.scene.name)
+        document = baseline_of(spec.scene.name)
         if document is None:
             raise fail(
                 f"{baseline / (spec.scene.name + '.json')}: no baseline for {spec.scene.name!r}; run falls baseline"
@@ -571,7 +577,7 @@ def check_command(
     measured = measure(paths, set_, seeds_of, jobs)
     differences = []
     for name, (_, runs, identity) in measured.items():
-        document = documents.get(name) or regress.load_baseline(baseline, name)
+        document = documents.get(name) or baseline_of(name)
         if document is None:
             raise fail(f"{baseline / (name + '.json')}: no baseline for scene {name!r}; run falls baseline")
         refused = regress.mismatch(document, *identity)
@@ -887,16 +893,19 @@ def info_command(run: Annotated[Path, typer.Argument(help="A run folder.")]) -> 
         typer.echo(f"  {file}  {size / 1e6:.1f} MB{per_frame}")
     stats_path = next((run / n for n in ("stats.json", "stats.json.partial") if (run / n).exists()), None)
     if stats_path is not None:
-        stats = json.loads(stats_path.read_text())
+        try:
+            stats = json.loads(stats_path.read_text())
+            totals, rates, ledger = stats["totals"], stats["rates"], stats["mass_ledger"]
+        except (OSError, ValueError, KeyError, TypeError) as error:
+            raise fail(f"{stats_path}: damaged ({type(error).__name__}: {error})") from None
         table = Table(title="event totals")
         table.add_column("statistic")
         table.add_column("total", justify="right")
         table.add_column("per second", justify="right")
-        for name, total in stats["totals"].items():
+        for name, total in totals.items():
             if total:
-                table.add_row(name, str(total), f"{stats['rates'][name]:.1f}")
+                table.add_row(name, str(total), f"{rates.get(name, 0.0):.1f}")
         console().print(table)
-        ledger = stats["mass_ledger"]
         typer.echo(
             f"  mass: water {ledger['water']:.6g} + mist {ledger['mist']:.3g} + removed {ledger['removed']:.6g} kg"
             f" = emitted {ledger['emitted']:.6g} kg (error {ledger['error']:.2g})"

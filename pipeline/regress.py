@@ -107,9 +107,33 @@ def json_report(differences: list[Difference]) -> str:
     return json.dumps({"regressions": sum(d.failed for d in differences), "comparisons": rows}, indent=2)
 
 
+class BaselineError(ValueError):
+    """A baseline file cannot be used; ``str()`` names the file and what is wrong."""
+
+
+#: Keys every baseline document has.
+BASELINE_KEYS = ("scene", "scene_sha256", "duration", "platform", "seeds", "runs", "aggregate")
+
+
 def load_baseline(folder: Path, scene: str) -> dict | None:
+    """The baseline of ``scene`` in ``folder``, None if there is none; raises
+    :class:`BaselineError` for a file that is damaged (truncated, empty, binary, not an object,
+    or missing keys)."""
     path = folder / f"{scene}.json"
-    return json.loads(path.read_text()) if path.exists() else None
+    if not path.exists():
+        return None
+    try:
+        document = json.loads(path.read_bytes().decode("utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as error:
+        raise BaselineError(f"{path}: damaged baseline ({type(error).__name__}: {error})") from None
+    if not isinstance(document, dict):
+        raise BaselineError(f"{path}: damaged baseline (a {type(document).__name__}, not an object)")
+    missing = [key for key in BASELINE_KEYS if key not in document]
+    if missing:
+        raise BaselineError(f"{path}: damaged baseline (no {', '.join(missing)}); run falls baseline again")
+    if not isinstance(document["runs"], dict) or not isinstance(document["seeds"], list):
+        raise BaselineError(f"{path}: damaged baseline (runs must be an object, seeds a list)")
+    return document
 
 
 def write_baseline(folder: Path, baseline: dict) -> Path:

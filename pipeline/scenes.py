@@ -10,6 +10,7 @@ import copy
 import enum
 import hashlib
 import math
+import stat
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -168,9 +169,11 @@ def load_text(text: str, source: str = "<scene>", overrides: tuple[str, ...] = (
     folder ``base`` (the working folder if None); raises :class:`SceneError`."""
     try:
         data = tomllib.loads(text)
+        raw = copy.deepcopy(data)
     except tomllib.TOMLDecodeError as error:
         raise SceneError(source, "", f"not valid TOML: {error}") from None
-    raw = copy.deepcopy(data)
+    except (RecursionError, MemoryError):
+        raise SceneError(source, "", "nested too deeply (arrays, tables or dotted keys) to read") from None
     set_paths = {}
     for item in overrides:
         path, value = split_override(item)
@@ -201,17 +204,33 @@ def load_text(text: str, source: str = "<scene>", overrides: tuple[str, ...] = (
     return RunSpec(scene, recording, audio, source, text, tuple(overrides), assets)
 
 
+#: Largest scene file read, bytes (meshes and grids belong in their own files).
+MAX_SCENE_BYTES = 4 * 1024 * 1024
+
+
 def load(path: str | Path, overrides: tuple[str, ...] = ()) -> RunSpec:
-    """Read and validate the scene file at ``path``; raises :class:`SceneError`."""
+    """Read and validate the scene file at ``path``: a regular file of at most
+    :data:`MAX_SCENE_BYTES` (a FIFO or a device is refused before it is opened); raises
+    :class:`SceneError`."""
     path = Path(path)
     if path.is_dir():
         raise SceneError(str(path), "", "is a folder, expected a .toml scene file")
     try:
-        text = path.read_text(encoding="utf-8")
+        info = path.stat()
+        if not stat.S_ISREG(info.st_mode):
+            raise SceneError(
+                str(path), "", "not a regular file (a pipe, device or socket); expected a .toml scene file"
+            )
+        if info.st_size > MAX_SCENE_BYTES:
+            raise SceneError(str(path), "", f"{info.st_size} bytes; a scene file may hold at most {MAX_SCENE_BYTES}")
+        with path.open("rb") as stream:
+            text = stream.read(MAX_SCENE_BYTES + 1).decode("utf-8")
     except FileNotFoundError:
         raise SceneError(str(path), "", "no such file") from None
-    except (OSError, UnicodeDecodeError) as error:
+    except (OSError, UnicodeDecodeError, ValueError) as error:
         raise SceneError(str(path), "", f"cannot read: {error}") from None
+    if len(text) > MAX_SCENE_BYTES:  # it grew while being read
+        raise SceneError(str(path), "", f"more than {MAX_SCENE_BYTES} bytes")
     return load_text(text, str(path), overrides, base=path.parent)
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -730,7 +731,18 @@ _CHECKS = {
 }
 
 
+#: A scene name becomes folder and file names (outputs/<name>/, baselines/<name>.json): letters,
+#: digits, '_', '.', '-', starting with a letter or digit, at most 64 characters.
+SCENE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+
+
 def _check_scene(spec: SceneSpec) -> None:
+    if not SCENE_NAME.fullmatch(spec.name):
+        raise SpecError(
+            "name",
+            f"{spec.name[:80]!r} cannot name files: use letters, digits, '_', '.' and '-', "
+            "starting with a letter or digit, at most 64 characters",
+        )
     names = {name for name, _ in spec.materials} | {"default"}
     for i, solid in enumerate(spec.solids):
         if solid.material not in names:
