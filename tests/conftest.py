@@ -67,3 +67,12 @@ def spawn(spec: sim.SceneSpec, position, velocity, radius, seed: int = 0) -> tup
     """The model of ``spec`` and a state holding water drops at ``position``, ``velocity``, ``radius``."""
     model, state = sim.build(spec, rng=np.random.default_rng(seed))
     return model, sim.spawn_water(model, state, position, velocity, radius)
+
+
+def one_line_error(result, code: int = 2) -> str:
+    """The single stderr line of a CLI ``result`` that exited with ``code`` and no traceback."""
+    assert result.exit_code == code, result.output
+    assert "Traceback" not in result.output
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, result.stderr
+    return lines[0]

@@ -13,7 +13,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, SCENES
+from conftest import ROOT, SCENES, one_line_error
 from typer.testing import CliRunner
 
 from pipeline import batch, cli, frames, readers, scenes
@@ -30,14 +30,6 @@ COMMANDS = ("run", "batch", "sweep", "baseline", "check", "view", "scenes", "inf
 
 def falls(*args: str):
     return runner.invoke(app, [str(a) for a in args])
-
-
-def one_line_error(result, code: int = 2) -> str:
-    assert result.exit_code == code, result.output
-    assert "Traceback" not in result.output
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1, result.stderr
-    return lines[0]
 
 
 @pytest.fixture

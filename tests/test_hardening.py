@@ -7,7 +7,7 @@ import os
 import threading
 
 import pytest
-from conftest import SCENES
+from conftest import SCENES, one_line_error
 from typer.testing import CliRunner
 
 from pipeline import scenes
@@ -15,14 +15,6 @@ from pipeline.cli import app
 
 runner = CliRunner()
 FOUNTAIN = (SCENES / "fountain.toml").read_text()
-
-
-def one_line(result, code: int = 2) -> str:
-    assert result.exit_code == code, result.output
-    assert "Traceback" not in result.output
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1, result.stderr
-    return lines[0]
 
 
 @pytest.mark.parametrize("name", ["../../escape", "/tmp/abs", "a b", "x\\u0000y", "", ".hidden", "a" * 65])
@@ -33,7 +25,7 @@ def test_a_scene_name_that_cannot_name_files_is_refused_and_nothing_is_written(t
     scene.write_text(FOUNTAIN.replace('name = "fountain"', f'name = "{name}"', 1))
     before = sorted(p for p in tmp_path.rglob("*"))
     for command in (["run", str(scene)], ["baseline", str(scene), "--baseline", str(tmp_path / "b")]):
-        line = one_line(runner.invoke(app, command))
+        line = one_line_error(runner.invoke(app, command))
         assert ": name:" in line and "cannot name files" in line
     assert sorted(p for p in tmp_path.rglob("*")) == before
 
@@ -65,7 +57,7 @@ def test_a_fifo_a_device_and_an_oversized_file_are_refused_before_reading(tmp_pa
 def test_deeply_nested_toml_is_one_line(tmp_path, text):
     scene = tmp_path / "deep.toml"
     scene.write_text(text)
-    line = one_line(runner.invoke(app, ["run", str(scene), "--out", str(tmp_path / "out")]))
+    line = one_line_error(runner.invoke(app, ["run", str(scene), "--out", str(tmp_path / "out")]))
     assert str(scene) in line and ("nested too deeply" in line or "not valid TOML" in line)
 
 
@@ -82,7 +74,7 @@ def test_deeply_nested_toml_is_one_line(tmp_path, text):
 )
 def test_a_damaged_baseline_names_the_file(tmp_path, content, message):
     (tmp_path / "fountain.json").write_bytes(content)
-    line = one_line(runner.invoke(app, ["check", str(SCENES / "fountain.toml"), "--baseline", str(tmp_path)]))
+    line = one_line_error(runner.invoke(app, ["check", str(SCENES / "fountain.toml"), "--baseline", str(tmp_path)]))
     assert str(tmp_path / "fountain.json") in line and message in line
 
 
@@ -103,5 +95,5 @@ def test_a_damaged_run_folder_names_the_damaged_file(tmp_path, file, content, me
     assert result.exit_code == 0, result.output
     (run / file).write_text(content)
     for command in (["info", str(run)], ["check", str(run), "--baseline", str(SCENES.parent / "baselines")]):
-        line = one_line(runner.invoke(app, command))
+        line = one_line_error(runner.invoke(app, command))
         assert message in line, command
