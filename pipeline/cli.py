@@ -210,11 +210,7 @@ def live_view(spawn: bool, connect: str | None, serve: bool, web_port: int, grpc
         return Live(LiveMode.SPAWN, grpc_port=grpc_port)
     if connect is not None:
         address = DEFAULT_GRPC if connect == "default" else connect
-        parsed = urllib.parse.urlsplit(address)
-        try:
-            port = parsed.port
-        except ValueError:
-            port = None
+        parsed, port = address_port(address)
         if parsed.scheme not in ("rerun", "rerun+http", "rerun+https") or not parsed.hostname or port is None:
             raise fail(f"--connect: expected rerun+http://HOST:PORT/proxy (or `default`), got {connect!r}")
         return Live(LiveMode.CONNECT, address=address)
@@ -256,15 +252,20 @@ def show_table(rows: list[dict], title: str, columns: list[str]) -> None:
     console().print(table)
 
 
+def address_port(address: str) -> tuple[urllib.parse.SplitResult, int | None]:
+    """``address`` split into its parts, and its port (None if missing or not a number)."""
+    parsed = urllib.parse.urlsplit(address)
+    try:
+        return parsed, parsed.port
+    except ValueError:
+        return parsed, None
+
+
 def scheduler_address(value: str | None) -> str | None:
     """``--scheduler``: None, ``local`` or ``tcp://HOST:PORT`` (checked; else exit 2)."""
     if value is None or value == "local":
         return value
-    parsed = urllib.parse.urlsplit(value)
-    try:
-        port = parsed.port
-    except ValueError:
-        port = None
+    parsed, port = address_port(value)
     if parsed.scheme != "tcp" or not parsed.hostname or port is None or parsed.path not in ("", "/"):
         raise fail(f"--scheduler: expected `local` or `tcp://HOST:PORT` (a Dask scheduler), got {value!r}")
     return value
@@ -810,9 +811,11 @@ def read_manifest(run: Path) -> dict:
         manifest = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise fail(f"{path}: damaged ({type(error).__name__}: {error})") from None
+    if not isinstance(manifest, dict):
+        raise fail(f"{path}: damaged (a {type(manifest).__name__}, not an object)")
     missing = [key for key in ("scene", "scene_file", "scene_sha256", "seed", "status") if key not in manifest]
-    if not isinstance(manifest, dict) or missing:
-        raise fail(f"{path}: damaged (no {', '.join(missing) or 'object'})")
+    if missing:
+        raise fail(f"{path}: damaged (no {', '.join(missing)})")
     return manifest
 
 

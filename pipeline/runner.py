@@ -185,7 +185,7 @@ def run(
     stats_sink = StatsSink()
     chosen: list[Sink] = [stats_sink, *(SINKS[name]() for name in SINKS if name in sinks), *extra_sinks]
     status, error, steps_done = "completed", None, 0
-    drawn = bool(extra_sinks) or any(name in sinks for name in ("rerun", "mcap", "usd", "ply"))  # audio draws none
+    drawn = any(getattr(sink, "draws", True) for sink in chosen)
     began = time.perf_counter()
     opened: list[Sink] = []
     bar = None

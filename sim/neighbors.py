@@ -397,6 +397,17 @@ class PairSearch:
         self._view: ListView | None = None
         self._common = np.zeros(3)
 
+    def _build(self, points: np.ndarray, reach: np.ndarray, ids: np.ndarray, beside=None) -> PairList:
+        """A new list over ``points`` (N, 3) m with ``reach`` (N,) m of the drops ``ids`` (N,),
+        its tree work run on the threads beside the task ``beside`` (the motion), if given."""
+        ids = ids.copy()
+        skin, idle = self._skin(len(ids))
+        tasks, half = PairList.tasks(points, reach, ids, self.threads, skin)
+        found = parallel.run_all(tasks if beside is None else [beside, *tasks], self.threads)
+        self.listed = PairList.of(found if beside is None else found[1:], points, ids, half, skin, idle)
+        self._retired = False
+        return self.listed
+
     def _skin(self, count: int) -> tuple[float, int]:
         """Skin and idle count of a new list over ``count`` drops (see :meth:`PairList.next_skin`)."""
         if count < LIST_POINTS:
@@ -433,12 +444,7 @@ class PairSearch:
             origin = start.copy()
             origin[late] -= begin[late, None] * rate[late]
         points, reach, _ = search_points(origin, rate, radius[:count])
-        ids = ids[:count].copy()
-        skin, idle = self._skin(count)
-        tasks, half = PairList.tasks(points, reach, ids, self.threads, skin)
-        found = parallel.run_all([motion, *tasks], self.threads)[1:]
-        self.listed = PairList.of(found, points, ids, half, skin, idle)
-        self._retired = False
+        self._build(points, reach, ids[:count], beside=motion)
 
     def candidates(self, origin: np.ndarray, rate: np.ndarray, radius: np.ndarray, ids: np.ndarray) -> np.ndarray:
         """(P, 2) pairs (i < j, sorted) of drops whose spheres can touch on the actual paths
@@ -449,11 +455,8 @@ class PairSearch:
         points, reach, self._common = search_points(origin, rate, radius)
         view = None if self.listed is None or self._retired else self.listed.view(points, reach, ids)
         if view is None:
-            ids = ids.copy()
-            skin, idle = self._skin(len(ids))
-            tasks, half = PairList.tasks(points, reach, ids, self.threads, skin)
-            self.listed = PairList.of(parallel.run_all(tasks, self.threads), points, ids, half, skin, idle)
-            view = self.listed.view(points, reach, ids, limit=1.0)
+            listed = self._build(points, reach, ids)
+            view = listed.view(points, reach, listed.ids, limit=1.0)
         self._view = view
         return view.pairs()
 

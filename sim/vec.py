@@ -45,19 +45,6 @@ def unit(a: np.ndarray) -> np.ndarray:
     return a / np.maximum(norm(a), 1e-300)[:, None]
 
 
-def largest_distance(a: np.ndarray, b: np.ndarray) -> float:
-    """max |a_i - b_i| over the rows of (N, 3) arrays (0 if N is 0), in cache-sized blocks."""
-    worst = 0.0
-
-    def block(rows: slice) -> None:
-        nonlocal worst
-        gap = a[rows] - b[rows]
-        worst = max(worst, float(dot(gap, gap).max()))
-
-    blockwise(len(a), block)
-    return float(np.sqrt(worst))
-
-
 def column_min(a: np.ndarray) -> np.ndarray:
     return np.array([a[:, k].min() for k in range(a.shape[1])])
 

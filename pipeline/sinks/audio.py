@@ -88,6 +88,7 @@ def synthesize(
 
 class AudioSink:
     name = "audio"
+    draws = False
     file_name = "impacts.wav"
 
     def open(self, context: RunContext) -> None:

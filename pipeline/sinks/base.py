@@ -93,9 +93,11 @@ class StepFrame:
 
 class Sink(Protocol):
     """A recorder. ``open`` once, ``write`` every step, ``close`` once with the run's status
-    (``completed``, ``interrupted`` or ``failed``). A sink never changes the simulation."""
+    (``completed``, ``interrupted`` or ``failed``). A sink never changes the simulation.
+    ``draws``: it needs the frames' particle drawings (else the runner draws none)."""
 
     name: str
+    draws: bool
 
     def open(self, context: RunContext) -> None: ...
 

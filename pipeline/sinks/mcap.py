@@ -151,6 +151,7 @@ def mist_records(mist: Drawn) -> np.ndarray:
 
 class McapSink:
     name = "mcap"
+    draws = True
     file_name = "recording.mcap"
 
     def open(self, context: RunContext) -> None:

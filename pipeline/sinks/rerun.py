@@ -110,6 +110,7 @@ def recording_name(context: RunContext) -> str:
 
 class RerunSink:
     name = "rerun"
+    draws = True
     file_name = "recording.rrd"
 
     def open(self, context: RunContext) -> None:

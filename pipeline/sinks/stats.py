@@ -17,6 +17,7 @@ from pipeline.sinks.base import RunContext, StepFrame
 
 class StatsSink:
     name = "stats"
+    draws = False
     file_name = "stats.json"
 
     def open(self, context: RunContext) -> None:

@@ -38,6 +38,7 @@ class UsdSink:
     """Writes ``recording.usdc`` (see the module docstring); the stage is saved at close."""
 
     name = "usd"
+    draws = True
 
     def open(self, context: RunContext) -> None:
         from pxr import Sdf, Usd, UsdGeom
@@ -142,6 +143,7 @@ class PlySink:
     folder is ``ply.partial`` until the run completes."""
 
     name = "ply"
+    draws = True
 
     def open(self, context: RunContext) -> None:
         self.folder = context.out_dir / f"ply{PARTIAL}"
