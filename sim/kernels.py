@@ -13,7 +13,10 @@ after an install compiles.
 
 from __future__ import annotations
 
+import math
+
 import numba
+import numpy as np
 
 #: Barycentric tolerance of the inside-the-triangle test.
 EDGE_TOLERANCE = 1e-9
@@ -125,28 +128,33 @@ def near_faces(points, reach, margin, a, normal, dual1, dual2, low, high, near) 
 
 
 @numba.njit(cache=True, nogil=True)
-def settle(listed_row, points, listed_points, reach, common, half, growth, row_of, stray):
+def settle(listed_row, points, listed_points, reach, height, value, widen, half, growth, ahead, row_of, stray):
     """Sort this step's drops into settled and strays against a Verlet list (see
     :class:`sim.neighbors.PairList`): drop r, listed as row ``listed_row[r]`` (-1 if new), is
-    settled if reach_r + drift_r <= ``half``, drift_r = |points_r - listed_points_row - common|;
+    settled if reach_r widen + drift_r <= ``half``, drift_r = |points_r - listed_points_row -
+    C(z_r)| with C the drift since the list (knots ``height``, ``value``) at the drop's height;
     then ``row_of[row] = r``, else ``stray[r]`` is set. Returns the number of strays now, and
-    the number there would be with every drift ``growth`` times longer."""
-    strays = later = 0
+    the numbers there would be with every drift ``growth`` and ``ahead`` times longer."""
+    strays = later = further = 0
     for r in range(len(listed_row)):
         row = listed_row[r]
         if row >= 0:
-            d0 = points[r, 0] - listed_points[row, 0] - common[0]
-            d1 = points[r, 1] - listed_points[row, 1] - common[1]
-            d2 = points[r, 2] - listed_points[row, 2] - common[2]
+            j, f = _knot(points[r, 2], height)
+            d0 = points[r, 0] - listed_points[row, 0] - _drift(j, f, value, 0)
+            d1 = points[r, 1] - listed_points[row, 1] - _drift(j, f, value, 1)
+            d2 = points[r, 2] - listed_points[row, 2] - _drift(j, f, value, 2)
             drift = (d0 * d0 + d1 * d1 + d2 * d2) ** 0.5
-            if reach[r] + drift <= half:
+            own = reach[r] * widen
+            if own + drift <= half:
                 row_of[row] = r
-                if reach[r] + growth * drift > half:
+                if own + growth * drift > half:
                     later += 1
+                if own + ahead * drift > half:
+                    further += 1
                 continue
         stray[r] = True
         strays += 1
-    return strays, strays + later
+    return strays, strays + later, strays + further
 
 
 @numba.njit(cache=True, nogil=True)
@@ -176,3 +184,114 @@ def lookup(ids, low, table, out) -> None:
     for r in range(len(ids)):
         k = ids[r] - low
         out[r] = table[k] if 0 <= k < size else -1
+
+
+@numba.njit(cache=True, nogil=True)
+def cell_means(query, points, values, size, origin, shape, out) -> None:
+    """``out[q]`` = the mean of ``values`` (N, 3) over the ``points`` (N, 3) in query q's cell of
+    a grid ``size`` m wide, zero if none: cells numbered over the box of ``shape`` (3,) cells
+    from cell ``origin`` (3,), which holds every query; points beyond it are skipped. Sums run
+    in point order, as numpy's bincount adds them."""
+    table = np.full(shape[0] * shape[1] * shape[2], -1, dtype=np.int64)
+    slot = np.empty(len(query), dtype=np.int64)
+    slots = 0
+    for q in range(len(query)):
+        linear = 0
+        for k in range(3):
+            linear = linear * shape[k] + (math.floor(query[q, k] / size) - origin[k])
+        if table[linear] < 0:
+            table[linear] = slots
+            slots += 1
+        slot[q] = table[linear]
+    counts = np.zeros(slots)
+    sums = np.zeros((slots, 3))
+    for i in range(len(points)):
+        linear = 0
+        for k in range(3):
+            c = math.floor(points[i, k] / size) - origin[k]
+            if c < 0 or c >= shape[k]:
+                linear = -1
+                break
+            linear = linear * shape[k] + c
+        if linear < 0 or table[linear] < 0:
+            continue
+        s = table[linear]
+        counts[s] += 1.0
+        for k in range(3):
+            sums[s, k] += values[i, k]
+    for q in range(len(query)):
+        s = slot[q]
+        for k in range(3):
+            out[q, k] = sums[s, k] / max(counts[s], 1.0)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _knot(z, height):
+    """(j, f): the piecewise-linear drift (see :class:`sim.neighbors.Drift`) at height z is
+    value[j - 1] + f (value[j] - value[j - 1]); constant beyond the knots ``height`` (K,)."""
+    last = len(height) - 1
+    if last == 0 or z <= height[0]:
+        return 1, 0.0 if last > 0 else 1.0
+    if z >= height[last]:
+        return last, 1.0
+    j = np.searchsorted(height, z)  # height[j - 1] < z <= height[j]
+    return j, (z - height[j - 1]) / (height[j] - height[j - 1])
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _drift(j, f, value, k):
+    """Component k of the drift at the knot place (j, f) of :func:`_knot`."""
+    if len(value) == 1:
+        return value[0, k]
+    return value[j - 1, k] + f * (value[j, k] - value[j - 1, k])
+
+
+@numba.njit(cache=True, nogil=True)
+def drift_at(z, height, value, out) -> None:
+    """``out[i]`` (N, 3) = the drift at heights ``z`` (N,)."""
+    for i in range(len(z)):
+        j, f = _knot(z[i], height)
+        for k in range(3):
+            out[i, k] = _drift(j, f, value, k)
+
+
+@numba.njit(cache=True, nogil=True)
+def search_points(origin, rate, radius, height, value, widen, midpoint, reach) -> None:
+    """Midpoints m = origin + rate / 2 (N, 3) and reaches (r + |rate - c(m_z)| / 2) widen (N,)
+    of straight paths, c the drift with knots ``height``, ``value``."""
+    for i in range(len(radius)):
+        m2 = origin[i, 2] + 0.5 * rate[i, 2]
+        midpoint[i, 0] = origin[i, 0] + 0.5 * rate[i, 0]
+        midpoint[i, 1] = origin[i, 1] + 0.5 * rate[i, 1]
+        midpoint[i, 2] = m2
+        j, f = _knot(m2, height)
+        d0 = rate[i, 0] - _drift(j, f, value, 0)
+        d1 = rate[i, 1] - _drift(j, f, value, 1)
+        d2 = rate[i, 2] - _drift(j, f, value, 2)
+        reach[i] = (radius[i] + 0.5 * (d0 * d0 + d1 * d1 + d2 * d2) ** 0.5) * widen
+
+
+@numba.njit(cache=True, nogil=True)
+def cell_counts(a, b, c, out) -> None:
+    """``out[i]`` = the other points sharing point i's cell of the unit grid over coordinate
+    columns ``a``, ``b``, ``c`` (N,) given in cell units: cells (floor a, floor b, floor c) are
+    counted in an open-addressing hash table, O(N) however far apart the points lie."""
+    n = len(a)
+    size = 1
+    while size < 2 * n:
+        size *= 2
+    mask = size - 1
+    keys = np.empty((size, 3), dtype=np.int64)
+    counts = np.zeros(size, dtype=np.int64)
+    slot = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        c0, c1, c2 = math.floor(a[i]), math.floor(b[i]), math.floor(c[i])
+        h = ((c0 * 73856093) ^ (c1 * 19349663) ^ (c2 * 83492791)) & mask
+        while counts[h] > 0 and not (keys[h, 0] == c0 and keys[h, 1] == c1 and keys[h, 2] == c2):
+            h = (h + 1) & mask
+        if counts[h] == 0:
+            keys[h, 0], keys[h, 1], keys[h, 2] = c0, c1, c2
+        counts[h] += 1
+        slot[i] = h
+    for i in range(n):
+        out[i] = counts[slot[i]] - 1

@@ -1,9 +1,11 @@
 """Neighbour searches behind small functions and one class, so a faster structure can replace them.
 
 Pairs come from ``scipy.spatial.cKDTree``; density counts and local means use a uniform grid
-(a bincount over cell indices), which is O(N) and exact for its cells. All the performance
-machinery of the pair search (prediction, slabs, threads, per-point reaches) lives here, in
-:class:`PairSearch`; the physics asks it only for candidate pairs and for the drops near a path.
+(a hash table or a table over the occupied box, in :mod:`sim.kernels`), which is O(N) and
+exact for its cells. All the performance machinery of the pair search (prediction, slabs,
+threads, per-point reaches, the drift that follows a fall's acceleration, lists built in the
+background) lives here, in :class:`PairSearch`; the physics asks it only for candidate pairs
+and for the drops near a path.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import dataclasses
 import functools
 import itertools
 from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -49,6 +52,19 @@ PROBE_INTERVAL = 32
 #: Fewer drops than this search afresh every step, on a list with no skin: their search is
 #: cheap, and keeping a list costs more than it saves (measured on the bundled fountain).
 LIST_POINTS = 20_000
+#: Steps ahead of the water that a successor list is built for, in the background beside the
+#: steps of the list it succeeds: it is started LEAD steps before the step it is built for
+#: and takes over one step before that one, so it serves steps on either side of its own.
+LEAD = 4
+#: Neighbours a ball search asks of the nearest-neighbour query first (see :func:`within`).
+BALL_NEIGHBOURS = 8
+#: Centres that first try that query: where a quarter of them find that many, all ask for lists.
+BALL_PROBE = 64
+#: Samples per height slab of a :class:`Drift` (its knots are their medians), the most slabs,
+#: and the steepest slope |dc/dz| kept (steeper: scattered water, one common shift serves).
+DRIFT_SAMPLES = 128
+DRIFT_SLABS = 64
+DRIFT_SLOPE = 0.5
 #: Largest span of particle ids, per listed drop, that a list indexes with a table (beyond it,
 #: with a binary search): drops stranded for long among young water make the span wide.
 ID_TABLE_SPAN = 16
@@ -129,6 +145,32 @@ def pair_tasks(points: np.ndarray, reach: np.ndarray | float, threads: int = 1) 
     return [lambda low=low, high=high: slab(low, high) for low, high in itertools.pairwise(cuts)]
 
 
+def within(tree: cKDTree, centre: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(query, point) index pairs: the points of ``tree`` within ``radius`` (K,) m of each
+    ``centre`` (K, 3) m, and possibly a few at most a relative 1e-9 beyond (the callers test
+    their candidates exactly). Where water is sparse around the centres, a nearest-neighbour
+    query for :data:`BALL_NEIGHBOURS` points within the longest radius answers almost every
+    centre, and those with that many found are asked again for all their points (the query's
+    arrays cost less than a Python list per centre); where a probe of :data:`BALL_PROBE`
+    centres finds it crowded, every centre asks for its list at once."""
+    if len(centre) == 0:
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+    widest = float(radius.max()) * (1.0 + 1e-9)
+    probe = tree.query(centre[:BALL_PROBE], k=BALL_NEIGHBOURS, distance_upper_bound=widest)[0]
+    if len(centre) > BALL_PROBE and np.isfinite(probe[:, -1]).mean() > 0.25:  # crowded: lists pay
+        return _flatten(np.arange(len(centre)), tree.query_ball_point(centre, radius, return_sorted=False))
+    distance, point = tree.query(centre, k=BALL_NEIGHBOURS, distance_upper_bound=widest)
+    full = np.flatnonzero(np.isfinite(distance[:, -1]))
+    inside = distance <= (radius * (1.0 + 1e-9))[:, None]
+    inside[full] = False
+    k, j = np.nonzero(inside)
+    found = point[k, j]
+    if len(full):
+        more_k, more = _flatten(full, tree.query_ball_point(centre[full], radius[full], return_sorted=False))
+        k, found = np.concatenate([k, more_k]), np.concatenate([found, more])
+    return k, found
+
+
 def _flatten(queries: np.ndarray, balls) -> tuple[np.ndarray, np.ndarray]:
     """(query, found) index pairs from ``query_ball_point`` lists, one list per query."""
     sizes = np.fromiter(map(len, balls), dtype=np.intp, count=len(balls))
@@ -160,31 +202,77 @@ def candidate_pairs(points: np.ndarray, reach: np.ndarray | float, threads: int 
     return merge_pairs(parallel.run_all(pair_tasks(points, reach, threads), threads))
 
 
-def search_points(
-    origin: np.ndarray, rate: np.ndarray, radius: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Midpoints (N, 3) m, reaches (N,) m and the common displacement c (3,) m for a search
-    of the straight paths x(t) = origin + t rate, t in [0, 1], such that two spheres of
-    ``radius`` can touch on them only if their midpoints are closer than the sum of reaches.
+@dataclass(frozen=True)
+class Drift:
+    """A displacement c(z) common to the water at each height z.
+
+    Falling water accelerates: in a tall fall the drops near the crest move a few millimetres
+    in a step and those near the pool several centimetres, while neighbours move nearly alike.
+    One shift for all would count that spread as every drop's own motion and widen every
+    search by it; a shift that follows the height takes out the fall's own acceleration.
+    c is piecewise linear between knots (medians of equal-count height slabs of a sample of
+    the drops) and constant beyond them. All a search needs of it is ``slope``, a bound with
+    |c(z1) - c(z2)| <= slope |z1 - z2|: a drift that fits the water badly costs work, never a pair.
+    """
+
+    height: np.ndarray
+    value: np.ndarray
+    slope: float
+
+    @classmethod
+    def constant(cls, value) -> Drift:
+        return cls(np.zeros(1), np.asarray(value, dtype=float).reshape(1, 3), 0.0)
+
+    @classmethod
+    def of(cls, z: np.ndarray, shift: np.ndarray) -> Drift:
+        """The drift of drops at heights ``z`` (S,) m that moved by ``shift`` (S, 3) m."""
+        count = len(z)
+        if count == 0:
+            return cls.constant(np.zeros(3))
+        slabs = min(DRIFT_SLABS, count // DRIFT_SAMPLES)
+        if slabs < 2:
+            return cls.constant(np.median(shift, axis=0))
+        per = count // slabs
+        order = np.argsort(z, kind="stable")[: slabs * per]
+        height = np.median(z[order].reshape(slabs, per), axis=1)
+        value = np.median(shift[order].reshape(slabs, per, 3), axis=1)
+        rising = np.r_[True, np.diff(height) > 0]  # water at one height (a flat sheet) has one knot
+        height, value = height[rising], value[rising]
+        if len(height) < 2:
+            return cls.constant(np.median(shift, axis=0))
+        slope = float(np.max(vec.norm(np.diff(value, axis=0)) / np.diff(height))) * (1.0 + 1e-9)
+        if not slope <= DRIFT_SLOPE:
+            return cls.constant(np.median(shift, axis=0))
+        return cls(np.ascontiguousarray(height), np.ascontiguousarray(value), slope)
+
+    def at(self, z: np.ndarray) -> np.ndarray:
+        """(N, 3) m: c at heights ``z`` (N,) m."""
+        out = np.empty((len(z), 3))
+        kernels.drift_at(z, self.height, self.value, out)
+        return out
+
+
+def search_points(origin: np.ndarray, rate: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray, Drift]:
+    """Midpoints (N, 3) m, reaches (N,) m and the common displacement c(z) (a :class:`Drift`)
+    for a search of the straight paths x(t) = origin + t rate, t in [0, 1], such that two
+    spheres of ``radius`` can touch on them only if their midpoints are closer than the sum of
+    reaches.
 
     Paths i, j touch only if |m_i - m_j| < r_i + r_j + |d_i - d_j| / 2 (midpoints
-    m = origin + rate / 2), and |d_i - d_j| <= |d_i - c| + |d_j - c| for any common c:
-    reach = r + |d - c| / 2 with c the median displacement, so that only motion relative to
-    the bulk of the water widens the search.
+    m = origin + rate / 2), and |d_i - d_j| <= |d_i - c_i| + |d_j - c_j| + |c_i - c_j| with
+    c_i = c(z of m_i) and |c_i - c_j| <= s |m_i - m_j| (s the drift's slope): so
+    reach = (r + |d - c| / 2) / (1 - s / 2), and only motion relative to the water around a
+    drop (at its height) widens its search.
     """
     count = len(radius)
     midpoint, reach = vec.empty_rows(count), np.empty(count)
     if count == 0:
-        return midpoint, reach, np.zeros(3)
-    common = np.median(rate[::16], axis=0)
-
-    def block(rows: slice) -> None:
-        step = rate[rows]
-        midpoint[rows] = origin[rows] + 0.5 * step
-        reach[rows] = radius[rows] + 0.5 * vec.norm(step - common)
-
-    vec.blockwise(count, block)
-    return midpoint, reach, common
+        return midpoint, reach, Drift.constant(np.zeros(3))
+    sample = rate[::16]
+    drift = Drift.of(origin[::16, 2] + 0.5 * sample[:, 2], sample)
+    widen = 1.0 / (1.0 - 0.5 * drift.slope)
+    kernels.search_points(origin, rate, radius, drift.height, drift.value, widen, midpoint, reach)
+    return midpoint, reach, drift
 
 
 @dataclass(frozen=True)
@@ -193,10 +281,12 @@ class PairList:
     one step that lie within 2 ``half`` of each other, kept so that later steps can reuse it.
 
     A later step's drops are matched to the list's rows by particle id. A drop i whose search
-    point m_i lies within drift_i of its listed point p_i once the water's common shift is taken
-    out, and whose reach a_i satisfies a_i + drift_i <= ``half``, is *settled*: two settled drops
-    within reach (|m_i - m_j| <= a_i + a_j) have |p_i - p_j| <= a_i + drift_i + a_j + drift_j
-    <= 2 half, so the list holds their pair. The rest (strays, and drops born since) search the
+    point m_i lies within drift_i of its listed point p_i once the water's shift since the list,
+    C(z) at its height (a :class:`Drift` of slope s), is taken out, and whose reach a_i
+    satisfies a_i (1 + s) + drift_i <= ``half``, is *settled*: two settled drops within reach
+    (|m_i - m_j| <= a_i + a_j, so their heights differ by at most that) have
+    |p_i - p_j| <= |m_i - m_j| (1 + s) + drift_i + drift_j <= 2 half, so the list holds their
+    pair. The rest (strays, and drops born since) search the
     list's trees for their own neighbourhoods. The list's skin is what its half exceeds the
     reach shared by nearly all drops by; it adapts to how long lists serve and how many pairs
     they hold, which changes the work but never the pairs found.
@@ -211,11 +301,19 @@ class PairList:
             ids span at most :data:`ID_TABLE_SPAN` times the rows; else ``rank``, the rows
             sorted by id, serves a binary search.
         skin: the skin, as a multiple of the shared reach.
-        served: steps the list has served (0 on the step that built it).
+        served: steps the list has served (0 on the step that built it or took it over).
+        age: steps since the step whose search points it holds (negative before it: a
+            successor takes over ahead of its own step).
         retired: the list is not to serve again (so many drops would stray that the next step
             builds a new one beside the motion); it still passes on its skin.
         idle: steps in a row searched with no skin (lists that never served); after
             :data:`PROBE_INTERVAL` of them a list with a skin is tried again.
+        end: the last age the list is expected to serve at, as the list before it did.
+        prepare: the next step starts building a successor, to take over :data:`LEAD` - 1
+            steps on: the list will have reached its ``end`` then, or so many drops would
+            stray that it could not serve.
+        successor: the list being built in the background to take over when this one wears
+            out, or when it reaches its own step; ``launched`` steps ago.
     """
 
     points: np.ndarray
@@ -230,6 +328,11 @@ class PairList:
     served: int = 0
     retired: bool = False
     idle: int = 0
+    age: int = 0
+    end: int = 1 << 30
+    prepare: bool = False
+    successor: Future | None = None
+    launched: int = 0
 
     @staticmethod
     def tasks(points: np.ndarray, reach: np.ndarray, ids: np.ndarray, threads: int, skin: float):
@@ -245,15 +348,18 @@ class PairList:
         pairs = np.concatenate([part.pairs for part in parts]) if parts else np.zeros((0, 2), dtype=np.intp)
         return cls(points, half, pairs, parts, ids, low, table, rank, skin, idle=idle)
 
-    def next_skin(self) -> float:
+    def next_skin(self, early: bool = False) -> float:
         """The skin of the list that replaces this one: thinner if this one held many pairs per
         drop (dense water) or served at most one step after its own (its drops strayed faster
         than any skin pays for: tall falls, impacts, splits, new drops), down to none (every
         step searches afresh, as a skin would cost more than it saves) until a probe after
-        :data:`PROBE_INTERVAL` steps; thicker if it served :data:`LONG_SERVICE` steps or more."""
+        :data:`PROBE_INTERVAL` steps; thicker if it served :data:`LONG_SERVICE` steps or more.
+        Neither a successor started ``early``, while this list still serves, nor one that took
+        over before its own step is judged by the shortness of service."""
         if self.skin == 0:
             return SKIN if self.idle >= PROBE_INTERVAL else 0.0
-        if len(self.pairs) > LIST_PAIRS_PER_POINT * len(self.points) or self.served < 2:
+        short = self.served < 2 and self.age >= self.served and not early  # not a successor taken over early
+        if len(self.pairs) > LIST_PAIRS_PER_POINT * len(self.points) or short:
             return 0.0 if self.skin <= SKIN_RANGE[0] else max(SKIN_RANGE[0], 0.5 * self.skin)
         if self.served >= LONG_SERVICE:
             return min(SKIN_RANGE[1], 1.5 * self.skin)
@@ -279,20 +385,34 @@ class PairList:
         count = len(ids)
         listed_row = self.rows(ids)
         sample = np.flatnonzero(listed_row[::16] >= 0) * 16
-        shift = points[sample] - self.points[listed_row[sample]]
-        common = np.median(shift, axis=0) if len(sample) else np.zeros(3)
+        drift = Drift.of(points[sample, 2], points[sample] - self.points[listed_row[sample]])
         row_of = np.full(len(self.points), -1, dtype=np.intp)
         stray = np.zeros(count, dtype=bool)
-        # Drifts, and the drops born or knocked off course since the list, grow about linearly
-        # with the steps served: one step more makes them (s + 1) / s as many.
-        growth = (self.served + 1) / max(self.served, 1)
-        strays, crossing = kernels.settle(
-            listed_row, points, self.points, reach, common, self.half, growth, row_of, stray
+        # Drifts, and the drops born or knocked off course since the list's own step, grow
+        # about linearly with the steps between that step and this one, |a| (a: the age):
+        # k steps more make them |a + k| / |a| as many (before its own step they shrink).
+        age = self.age
+        growth = abs(age + 1) / max(abs(age), 1)
+        ahead = abs(age + LEAD) / max(abs(age), 1)
+        strays, crossing, further = kernels.settle(
+            listed_row,
+            points,
+            self.points,
+            reach,
+            drift.height,
+            drift.value,
+            1.0 + drift.slope,
+            self.half,
+            growth,
+            ahead,
+            row_of,
+            stray,
         )
         if strays > limit * count:
             return None
         later = round(growth * strays) + crossing - strays
-        return ListView(self, points, reach, common, row_of, np.flatnonzero(stray), later)
+        coming = round(ahead * strays) + further - strays
+        return ListView(self, points, reach, drift, row_of, np.flatnonzero(stray), later, coming)
 
 
 def _id_index(ids: np.ndarray) -> tuple[int, np.ndarray | None, np.ndarray | None]:
@@ -311,30 +431,38 @@ def _id_index(ids: np.ndarray) -> tuple[int, np.ndarray | None, np.ndarray | Non
 class ListView:
     """One step's use of a :class:`PairList`: the settled drops' rows (``row_of``, (M,) the
     step's row of each list row, -1 if not settled), the ``strays`` (S,) rows, and the step's
-    search ``points`` and ``reach``; ``common`` (3,) m is the water's shift since the list;
-    ``later`` the strays expected on the next step, as drifts grow."""
+    search ``points`` and ``reach``; ``drift`` is the water's shift since the list, C(z) at
+    each drop's height now;
+    ``later`` and ``coming`` the strays expected on the next step and :data:`LEAD` steps on,
+    as drifts grow."""
 
     listed: PairList
     points: np.ndarray
     reach: np.ndarray
-    common: np.ndarray
+    drift: Drift
     row_of: np.ndarray
     strays: np.ndarray
     later: int = 0
+    coming: int = 0
 
     @functools.cached_property
     def stray_tree(self) -> cKDTree:
         """A tree over the strays' search points (built at the first :meth:`near`)."""
         return build_tree(self.points[self.strays])
 
-    def balls(self, centre: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(query, row) of the settled drops whose listed points lie within ``radius`` (K,) m
-        of ``centre`` (K, 3) m minus the common shift."""
+    def balls(self, centre: np.ndarray, reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(query, row): a superset of the settled drops j whose search points lie within
+        ``reach`` (K,) m plus their own reach a_j of ``centre`` (K, 3) m.
+
+        A settled j has m_j = p_j + C(z_j) + e_j with |e_j| = drift_j and a_j (1 + s) +
+        drift_j <= half (s: the drift's slope), so |m_j - x| <= rho + a_j puts its listed point
+        p_j within rho (1 + s) + half of x - C(z_x): those are asked of the list's trees."""
         queries, rows = [np.zeros(0, dtype=np.intp)], [np.zeros(0, dtype=np.intp)]
+        drift = self.drift
+        shifted = centre - (drift.at(centre[:, 2]) if drift.slope > 0 else drift.value[0])
+        radius = reach * (1.0 + drift.slope) + self.listed.half
         for part in self.listed.parts:
-            k, local = _flatten(
-                np.arange(len(centre)), part.tree.query_ball_point(centre - self.common, radius, return_sorted=False)
-            )
+            k, local = within(part.tree, shifted, radius)
             found = self.row_of[local if part.rows is None else part.rows[local]]
             queries.append(k[found >= 0])
             rows.append(found[found >= 0])
@@ -347,7 +475,7 @@ class ListView:
         found = [listed[: kernels.listed_within(self.listed.pairs, self.row_of, self.points, self.reach, listed)]]
         strays = self.strays
         if len(strays):
-            k, rows = self.balls(self.points[strays], self.reach[strays] + self.listed.half)
+            k, rows = self.balls(self.points[strays], self.reach[strays])
             pairs = np.column_stack([strays[k], rows])
             gap = self.points[pairs[:, 0]] - self.points[pairs[:, 1]]
             span = np.take(self.reach, pairs[:, 0]) + np.take(self.reach, pairs[:, 1])
@@ -358,16 +486,12 @@ class ListView:
 
     def near(self, points: np.ndarray, reach: np.ndarray) -> np.ndarray:
         """(Q, 2) (k, row): drops whose search point lies within ``reach`` (K,) m plus their
-        own reach of ``points`` (K, 3) m. A settled drop j does only if its listed point lies
-        within reach + a_j + drift_j <= reach + half of the point less the common shift."""
-        k, rows = self.balls(points, reach + self.listed.half)
+        own reach of ``points`` (K, 3) m (see :meth:`balls`)."""
+        k, rows = self.balls(points, reach)
         found = [np.column_stack([k, rows])]
         strays = self.strays
         if len(strays):
-            ball = self.stray_tree.query_ball_point(
-                points, reach + float(self.reach[strays].max()), return_sorted=False
-            )
-            q, local = _flatten(np.arange(len(points)), ball)
+            q, local = within(self.stray_tree, points, reach + float(self.reach[strays].max()))
             found.append(np.column_stack([q, strays[local]]))
         found = np.concatenate(found)
         if len(found) == 0:
@@ -382,39 +506,70 @@ class PairSearch:
 
     The list of the previous step serves while few drops stray from it. A new list is built
     on the step's actual paths, or, for a large search on several threads, on the drops'
-    *predicted* (drag-free) paths while the water actually moves (:meth:`beside`): the actual
-    paths then differ from the listed ones by a small drift, as on any later step.
-    :meth:`candidates` returns the candidate pairs; later contact rounds ask which drops lie
-    near a path that changed (:meth:`near`). Results do not depend on the thread count, on
-    whether a list was reused or predicted, or on its skin.
+    *predicted* (drag-free) paths: while the water actually moves (:meth:`beside`), or, before
+    the serving list wears out, for a step :data:`LEAD` steps ahead, in the background while
+    the steps between go on. The actual paths then differ from the listed ones by a small
+    drift, as on any later step. :meth:`candidates` returns the candidate pairs; later contact
+    rounds ask which drops lie near a path that changed (:meth:`near`). Results do not depend
+    on the thread count, on whether a list was reused, predicted or built in the background,
+    or on its skin.
     """
 
     def __init__(self, enabled: bool = True, *, threads: int = 1, listed: PairList | None = None):
         self.enabled = enabled
         self.threads = threads
-        self.listed = listed if enabled else None
+        listed = listed if enabled else None
+        self._successor, self._launched = (None, 0) if listed is None else (listed.successor, listed.launched)
+        self.listed = listed
+        # A successor takes over at its own step, or a step before it once the list is
+        # expected to wear out; one still younger lets the list serve on until its strays are
+        # too many (see candidates).
         self._retired = listed is not None and listed.retired
         self._view: ListView | None = None
-        self._common = np.zeros(3)
+        self._view_failed = self._taken_over = False
+        self._drift = Drift.constant(np.zeros(3))
+        if self._successor is not None:
+            if self._launched >= LEAD - (1 if self._retired else 0):
+                self._take_over()
+            else:
+                self._retired = False
+
+    def _take_over(self) -> PairList:
+        """The successor list (waited for) becomes the list; it holds the search points of the
+        step :data:`LEAD` steps after the one that launched it."""
+        end = self._end()
+        self.listed = dataclasses.replace(self._successor.result(), age=self._launched - LEAD, end=end)
+        self._successor, self._retired, self._taken_over = None, False, True
+        return self.listed
+
+    def _end(self) -> int:
+        """The last age a list taking over now is expected to serve at: the age this list
+        served to (the last before now if it is worn out, else at least now)."""
+        listed = self.listed
+        if listed is None:
+            return PairList.end
+        return listed.age - 1 if self._retired or self._view_failed else max(listed.age, listed.end)
 
     def _build(self, points: np.ndarray, reach: np.ndarray, ids: np.ndarray, beside=None) -> PairList:
         """A new list over ``points`` (N, 3) m with ``reach`` (N,) m of the drops ``ids`` (N,),
         its tree work run on the threads beside the task ``beside`` (the motion), if given."""
         ids = ids.copy()
         skin, idle = self._skin(len(ids))
+        end = self.listed.end if self._taken_over else self._end()  # a successor that failed knows the end
         tasks, half = PairList.tasks(points, reach, ids, self.threads, skin)
         found = parallel.run_all(tasks if beside is None else [beside, *tasks], self.threads)
-        self.listed = PairList.of(found if beside is None else found[1:], points, ids, half, skin, idle)
-        self._retired = False
+        listed = PairList.of(found if beside is None else found[1:], points, ids, half, skin, idle)
+        self.listed = dataclasses.replace(listed, end=end)
+        self._retired = False  # a successor on its way stays: it succeeds this list
         return self.listed
 
-    def _skin(self, count: int) -> tuple[float, int]:
+    def _skin(self, count: int, early: bool = False) -> tuple[float, int]:
         """Skin and idle count of a new list over ``count`` drops (see :meth:`PairList.next_skin`)."""
         if count < LIST_POINTS:
             return 0.0, 0
         if self.listed is None:
             return SKIN, 0
-        skin = self.listed.next_skin()
+        skin = self.listed.next_skin(early)
         return skin, (self.listed.idle + 1 if skin == 0 else 0)
 
     def beside(
@@ -426,34 +581,54 @@ class PairSearch:
         gravity: np.ndarray,
         dt: float,
     ):
-        """Run ``motion``. With no list to reuse, a large search on several threads meanwhile
-        builds one on the drag-free paths of the ``flight`` (its drops start at ``flight.start``
-        with ``flight.velocity`` from step fraction ``flight.begin``), of ``radius`` (C,) m and
-        ``ids`` (C,): their rates are v dt + g dt^2 (1 - begin) / 2, extended back to t = 0."""
+        """Run ``motion``. A large search on several threads meanwhile builds a list on the
+        drag-free paths of the ``flight`` (its drops start at ``flight.start`` with
+        ``flight.velocity`` from step fraction ``flight.begin``), of ``radius`` (C,) m and
+        ``ids`` (C,): for this step if there is no list to reuse, or, if the list is wearing
+        out, in the background for the step :data:`LEAD` steps on."""
         count = flight.count
-        if not self.enabled or (self.listed is not None and not self._retired) or not in_slabs(count, self.threads):
+        if not self.enabled or not in_slabs(count, self.threads):
             motion()
             return
-        start, begin = flight.start[:count], flight.begin[:count]
-        rate = flight.velocity[:count] * dt
-        rate += (0.5 * dt * dt) * gravity
-        origin = start
-        late = np.flatnonzero(begin)  # drops launched during the step: a shorter fall, extended back
-        if len(late):
-            rate[late] -= (0.5 * dt * dt) * begin[late, None] * gravity
-            origin = start.copy()
-            origin[late] -= begin[late, None] * rate[late]
-        points, reach, _ = search_points(origin, rate, radius[:count])
+        if self.listed is not None and self.listed.prepare and self._successor is None:
+            # Lists live short here: the one built now gets its successor on its way at once.
+            self._successor, self._launched = self._launch(flight, radius[:count], ids[:count], gravity, dt), 0
+        if self.listed is not None and not self._retired:
+            motion()
+            return
+        points, reach = _predicted(flight, radius[:count], gravity, dt, 0)
         self._build(points, reach, ids[:count], beside=motion)
+
+    def _launch(self, flight: Flight, radius: np.ndarray, ids: np.ndarray, gravity: np.ndarray, dt: float) -> Future:
+        """Start building, in the background, a list on the drops' search points :data:`LEAD`
+        steps on, as their drag-free paths predict them."""
+        # Nothing writes a flight's launch values after emission; the step compacts the rest.
+        ids, radius = ids.copy(), radius.copy()
+        skin, idle = self._skin(len(ids), early=True)
+
+        def build() -> PairList:
+            points, reach = _predicted(flight, radius, gravity, dt, LEAD)
+            # The step's own tasks keep the other threads; the background thread searches alone.
+            tasks, half = PairList.tasks(points, reach, ids, max(self.threads - 1, 1), skin)
+            return PairList.of([task() for task in tasks], points, ids, half, skin, idle)
+
+        return parallel.background(build)
 
     def candidates(self, origin: np.ndarray, rate: np.ndarray, radius: np.ndarray, ids: np.ndarray) -> np.ndarray:
         """(P, 2) pairs (i < j, sorted) of drops whose spheres can touch on the actual paths
         ``origin`` + t ``rate`` (both (N, 3) m), t in [0, 1]; ``radius`` (N,) m, ``ids`` (N,)."""
         if not self.enabled or len(radius) < 2:
-            self.listed, self._view = None, None
+            self.listed, self._view, self._successor = None, None, None
             return np.zeros((0, 2), dtype=np.intp)
-        points, reach, self._common = search_points(origin, rate, radius)
-        view = None if self.listed is None or self._retired else self.listed.view(points, reach, ids)
+        points, reach, self._drift = search_points(origin, rate, radius)
+        # A successor that has just taken over serves whatever its strays: it is the newest list.
+        limit = 1.0 if self._taken_over else STRAY_SHARE
+        view = None if self.listed is None or self._retired else self.listed.view(points, reach, ids, limit)
+        self._view_failed = view is None
+        if view is None and self._successor is not None and self._launched >= LEAD - 2:
+            # A successor at most two steps from its own step serves if few enough stray (a
+            # younger one would have its drops' motion of more steps ahead to make up).
+            view = self._take_over().view(points, reach, ids, limit=2 * STRAY_SHARE)
         if view is None:
             listed = self._build(points, reach, ids)
             view = listed.view(points, reach, listed.ids, limit=1.0)
@@ -463,12 +638,20 @@ class PairSearch:
     def kept(self) -> PairList | None:
         """The list for the next step: this one, one step older, unless so many drops are
         expected to stray that the next step would rebuild it anyway (it then builds one
-        beside the motion)."""
+        beside the motion, or takes over the successor being built)."""
         view = self._view
         if view is None or len(view.reach) < LIST_POINTS:
             return None
-        retired = self.listed.skin == 0 or view.later > STRAY_SHARE * len(view.reach)
-        return dataclasses.replace(self.listed, served=self.listed.served + 1, retired=retired)
+        listed, limit = self.listed, STRAY_SHARE * len(view.reach)
+        return dataclasses.replace(
+            listed,
+            served=listed.served + 1,
+            age=listed.age + 1,
+            retired=listed.skin == 0 or view.later > limit,
+            prepare=listed.skin > 0 and (listed.age + LEAD - 1 >= listed.end or view.coming > limit),
+            successor=self._successor,
+            launched=self._launched + 1,
+        )
 
     def near(self, points: np.ndarray, reach: np.ndarray) -> np.ndarray:
         """(Q, 2) (k, row): drops ``row`` of the search whose path can come within ``reach``
@@ -482,32 +665,46 @@ class PairSearch:
         """Centres (K, 3) m and reaches (K,) m of the path parts origin + t rate, t in
         [begin, 1], in the search's frame: the search points are path midpoints and every
         drop's path stays within its reach of its midpoint once the common motion is taken
-        out. Two parts can touch only if their centres are closer than the sum of reaches."""
-        middle = 0.5 * (1.0 + begin)
-        centre = origin + middle[:, None] * rate - (0.5 * begin)[:, None] * self._common
-        reach = radius + 0.5 * (1.0 - begin) * vec.norm(rate - self._common)
+        out. Two parts can touch only if their centres are closer than the sum of reaches.
+
+        With c = c(z of the part's own midpoint s) and the drift's slope s_c, the part in the
+        search's frame, x(t) - (t - 1/2) c, runs within (1 - begin) / 2 |rate - c| of
+        centre = s - begin c / 2; taking c for the other drop's c_j costs at most
+        s_c (|centre - m_j| + begin |c| / 2) / 2, hence the reach
+        (r + (1 - begin) |rate - c| / 2 + s_c begin |c| / 4) / (1 - s_c / 2)."""
+        drift = self._drift
+        own = origin + (0.5 * (1.0 + begin))[:, None] * rate
+        common = drift.at(own[:, 2]) if drift.slope > 0 else drift.value[0]
+        centre = own - (0.5 * begin)[:, None] * common
+        reach = radius + 0.5 * (1.0 - begin) * vec.norm(rate - common)
+        if drift.slope > 0:
+            reach += (0.25 * drift.slope) * begin * vec.norm(common)
+            reach /= 1.0 - 0.5 * drift.slope
         return centre, reach
 
 
-def cell_index(columns: list[np.ndarray]) -> tuple[np.ndarray, int]:
-    """Compact cell numbers of points given as three (N,) coordinate columns in cell units,
-    and the number of cells; dense numbering when the occupied box is small, else sorted."""
-    cells = [np.floor(c).astype(np.int64) for c in columns]
-    if len(cells[0]) == 0:
-        return np.zeros(0, dtype=np.int64), 0
-    linear = np.zeros(len(cells[0]), dtype=np.int64)
-    total = 1
-    for c in cells:
-        low = c.min()
-        size = int(c.max() - low) + 1
-        linear *= size
-        linear += c
-        linear -= low
-        total *= size
-    if total <= max(4 * len(linear), 1 << 20):
-        return linear, total
-    unique, inverse = np.unique(linear, return_inverse=True)
-    return inverse.ravel(), len(unique)
+def _predicted(flight: Flight, radius: np.ndarray, gravity: np.ndarray, dt: float, ahead: int):
+    """Search points (C, 3) m and reaches (C,) m of the step ``ahead`` steps on (0: this one)
+    as the drag-free paths of the ``flight`` predict them: its drops start at ``flight.start``
+    with ``flight.velocity`` from step fraction ``flight.begin`` and fall x0 + v s + g s^2 / 2
+    (s counted from their start). Paths are straight over the step's fraction t in [0, 1]:
+    this step's, for drops launched during it, is its chord extended back to t = 0."""
+    count = flight.count
+    start, begin, velocity = flight.start[:count], flight.begin[:count], flight.velocity[:count]
+    if ahead:
+        lag = (ahead - begin) * dt  # from each drop's start to the start of that step
+        rate = velocity * dt + (dt * (lag + 0.5 * dt))[:, None] * gravity
+        origin = start + velocity * lag[:, None] + (0.5 * lag * lag)[:, None] * gravity
+        return search_points(origin, rate, radius)[:2]
+    rate = velocity * dt
+    rate += (0.5 * dt * dt) * gravity
+    origin = start
+    late = np.flatnonzero(begin)  # a shorter fall: v dt + g dt^2 (1 - begin) / 2 per step
+    if len(late):
+        rate[late] -= (0.5 * dt * dt) * begin[late, None] * gravity
+        origin = start.copy()
+        origin[late] -= begin[late, None] * rate[late]
+    return search_points(origin, rate, radius)[:2]
 
 
 def count_in_wind_cells(points: np.ndarray, direction: np.ndarray, width: float, depth: float) -> np.ndarray:
@@ -520,8 +717,9 @@ def count_in_wind_cells(points: np.ndarray, direction: np.ndarray, width: float,
     u = np.cross(direction, helper)
     u /= np.linalg.norm(u)
     v = np.cross(direction, u)
-    index, total = cell_index([points @ (direction / depth), points @ (u / width), points @ (v / width)])
-    return np.bincount(index, minlength=total)[index] - 1
+    counts = np.empty(len(points), dtype=np.int64)
+    kernels.cell_counts(points @ (direction / depth), points @ (u / width), points @ (v / width), counts)
+    return counts
 
 
 def cell_mean(query: np.ndarray, points: np.ndarray, values: np.ndarray, size: float) -> np.ndarray:
@@ -537,6 +735,10 @@ def cell_mean(query: np.ndarray, points: np.ndarray, values: np.ndarray, size: f
         return np.zeros((len(query), values.shape[1]))
     origin = np.floor(vec.column_min(query) / size)
     shape = (np.floor(vec.column_max(query) / size) - origin + 1).astype(np.int64)
+    if values.shape[1] == 3 and float(np.prod(shape.astype(float))) <= max(8 * len(points), 1 << 22):
+        mean = np.empty((len(query), 3))
+        kernels.cell_means(query, points, values, size, origin.astype(np.int64), shape, mean)
+        return mean
     low, high = origin * size, (origin + shape) * size
     inside = ~vec.outside_box(points, low, high)
     if np.count_nonzero(inside) < len(points) // 4:  # else gathering them costs more than it saves

@@ -11,6 +11,21 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+
+_background: ThreadPoolExecutor | None = None
+_background_lock = threading.Lock()
+
+
+def background(task: Callable[[], object]) -> Future:
+    """Start ``task`` on the one background thread (tasks queue in order behind each other);
+    its result, or its error, comes from the returned future. Work that a later step needs,
+    started while this step goes on, keeps a second core busy between the step's own tasks."""
+    global _background
+    with _background_lock:
+        if _background is None:
+            _background = ThreadPoolExecutor(max_workers=1, thread_name_prefix="falls-background")
+        return _background.submit(task)
 
 
 def run_all(tasks: Sequence[Callable[[], object]], threads: int = 1) -> list:

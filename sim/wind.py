@@ -72,8 +72,11 @@ def wind_velocity(wind: Wind, positions: np.ndarray, time: float) -> np.ndarray:
     if wind.kind is not WindKind.REGION:
         return np.broadcast_to(base, positions.shape)
     if wind.falloff > 0:
-        inside = np.minimum(positions - wind.region_min, wind.region_max - positions) / wind.falloff
-        weight = np.prod(np.clip(inside, 0.0, 1.0), axis=1)
+        inside = np.minimum(positions - wind.region_min, wind.region_max - positions)
+        inside /= wind.falloff
+        np.clip(inside, 0.0, 1.0, out=inside)
+        weight = inside[:, 0] * inside[:, 1]
+        weight *= inside[:, 2]
     else:
         weight = np.all((positions >= wind.region_min) & (positions <= wind.region_max), axis=1).astype(float)
     return weight[:, None] * base

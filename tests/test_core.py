@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 
 import numpy as np
@@ -441,6 +442,188 @@ def test_reusing_the_pair_list_changes_no_result(monkeypatch):
         assert np.array_equal(state.water.live(name), fresh.water.live(name)), name
     for name in sim.Mist.FIELDS:
         assert np.array_equal(state.mist.live(name), fresh.mist.live(name)), name
+
+
+def tall_fall(count, rng, dt=0.004, height=6.0, splash=0.1):
+    """Paths (start, path, radius) of drops in a curtain ``height`` m tall that fell from rest at
+    its top: speed sqrt(2 g (top - z)), plus a spread of 0.3 m/s, a share ``splash`` of them
+    splashing."""
+    z = rng.uniform(0, height, count)
+    start = np.column_stack([rng.uniform(0, 0.4, count), rng.normal(0, 0.01, count), z])
+    velocity = np.column_stack([np.zeros(count), np.zeros(count), -np.sqrt(2 * 9.81 * (height + 0.05 - z))])
+    velocity += rng.normal(0, 0.3, (count, 3))
+    splash = rng.uniform(size=count) < splash
+    velocity[splash] = rng.normal(0, 3.0, (int(splash.sum()), 3))
+    return start, velocity * dt, rng.uniform(0.002, 0.006, count)
+
+
+def test_the_drift_follows_a_fall_and_bounds_its_own_slope(rng):
+    """In a tall fall the common shift follows the height (drops near the crest move less than
+    those near the pool), and |c(z1) - c(z2)| <= slope |z1 - z2| for any two heights, the one
+    property the searches rely on; water at one height, or too little, gets one shift."""
+    start, path, radius = tall_fall(30000, rng)
+    midpoint, reach, drift = neighbors.search_points(start, path, radius)
+    assert len(drift.height) > 8 and 0 < drift.slope <= neighbors.DRIFT_SLOPE
+    assert drift.at(np.array([5.9]))[0, 2] > 0.5 * drift.at(np.array([0.5]))[0, 2]  # slower high up
+    z = rng.uniform(-1, 7, (2, 20000))
+    change = vec.norm(drift.at(z[0]) - drift.at(z[1]))
+    assert (change <= drift.slope * np.abs(z[0] - z[1]) * (1 + 1e-12) + 1e-18).all()
+    # r + |d - c(z)| / 2, widened by 1 / (1 - slope / 2): the motion relative to the height's.
+    own = radius + 0.5 * vec.norm(path - drift.at(midpoint[:, 2]))
+    np.testing.assert_allclose(reach, own / (1 - 0.5 * drift.slope), rtol=1e-12)
+    assert np.median(reach) < np.median(radius + 0.5 * vec.norm(path - np.median(path, axis=0)))
+    flat = neighbors.Drift.of(np.zeros(5000), rng.normal(0, 1, (5000, 3)))
+    assert flat.slope == 0 and len(flat.height) == 1
+    assert neighbors.Drift.of(np.arange(100.0), rng.normal(0, 1, (100, 3))).slope == 0
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_a_tall_fall_finds_exactly_the_touching_pairs_step_after_step(monkeypatch, rng, threads):
+    """With the drift following the fall's acceleration, the search, its list over later
+    steps and the drops near changed paths still give every pair that touches (brute force)."""
+    monkeypatch.setattr(neighbors, "PARALLEL_POINTS", 100)
+    monkeypatch.setattr(neighbors, "LIST_POINTS", 100)
+    monkeypatch.setattr(neighbors, "DRIFT_SAMPLES", 16)  # a drift of several slabs for few drops
+    count, dt = 2500, 0.004
+    start, path, radius = tall_fall(count, rng, dt, height=1.5, splash=0.002)
+    start[:, 0] *= 0.1  # dense: about 500 touching pairs
+    ids = np.arange(count)
+    listed, served = None, []
+    for _ in range(4):
+        search = neighbors.PairSearch(threads=threads, listed=listed)
+        found = touching(search.candidates(start, path, radius, ids), start, path, radius)
+        assert search._drift.slope > 0
+        expected = brute_touching(start, path, radius)
+        assert len(expected) > 20
+        assert found == expected
+        changed = rng.choice(count, 40, replace=False)
+        begin = rng.uniform(0, 1, 40)
+        rate = rng.normal(0, 0.03, (40, 3))
+        origin = start[changed] + begin[:, None] * path[changed] - begin[:, None] * rate
+        near = {
+            (int(changed[k]), int(row)) for k, row in search.near(*search.frame(origin, rate, begin, radius[changed]))
+        }
+        lines_origin, lines_rate, lines_begin = start.copy(), path.copy(), np.zeros(count)
+        lines_origin[changed], lines_rate[changed], lines_begin[changed] = origin, rate, begin
+        for row in changed:
+            others = np.column_stack([np.full(count, row), np.arange(count)])[np.arange(count) != row]
+            hit = pairs.first_touch(others, lines_origin, lines_origin + lines_rate, lines_begin, radius)
+            unchanged = ~np.isin(hit.j, changed)
+            assert {(int(row), int(j)) for j in hit.j[unchanged]} <= near
+        listed = search.kept()
+        served.append(0 if listed is None else listed.served)
+        start = start + path  # on to the next step, each drop accelerating a little
+        path = path + np.array([0.0, 0.0, -9.81 * dt * dt])
+        knocked = rng.choice(count, 60, replace=False)  # and some knocked off course: strays
+        path[knocked] += rng.normal(0, 0.01, (60, 3))
+    assert max(served) >= 2, served  # the list did serve later steps
+
+
+def falling_sheet(count: int, rng: np.random.Generator, height: float = 0.3):
+    """A model and state of ``count`` drops ~1 cm apart in a vertical sheet ``height`` m tall,
+    falling at 4 m/s with a little spread, above an absorbing pool, in a crosswind."""
+    width = count * 1e-4 / height
+    spec = scene(
+        duration=1.0,
+        max_particles=int(count * 1.2),
+        collision={"bounce_speed": 1.0},
+        materials={"pool": {"absorb": True}},
+        solids=[{"kind": "plane", "point": [0, 0, 0], "normal": [0, 0, 1], "material": "pool"}],
+        winds=[{"kind": "uniform", "direction": [0, 1, 0], "speed": 3.0}],
+        bounds={"min": [-1, -1, -0.5], "max": [width + 1, 1, height + 2]},
+    )
+    model, state = sim.build(spec, rng=rng)
+    position = np.column_stack(
+        [rng.uniform(0, width, count), rng.normal(0, 0.01, count), 0.5 + rng.uniform(0, height, count)]
+    )
+    velocity = np.column_stack([np.zeros(count), rng.normal(0, 0.05, count), rng.normal(-4.0, 0.3, count)])
+    radius = np.clip(rng.lognormal(np.log(1.5e-3), 0.2, count), 4e-4, 4e-3)
+    return spec, model, sim.spawn_water(model, state, position, velocity, radius)
+
+
+@pytest.mark.parametrize("height", [0.3, 3.0])
+def test_successors_built_in_the_background_change_no_result(monkeypatch, height):
+    """On several threads a list that will wear out has a successor built in the background
+    for a step LEAD steps on, which takes over before that step. Stepping a falling sheet so
+    (a short one, and one tall enough for its drift to follow the height) gives the same state
+    to the bit as stepping with every step's list thrown away, and successors did take over."""
+    monkeypatch.setattr(neighbors, "PARALLEL_POINTS", 100)  # background lists for small sets
+    monkeypatch.setattr(neighbors, "LIST_POINTS", 100)
+    taken, take_over = [], neighbors.PairSearch._take_over
+    monkeypatch.setattr(neighbors.PairSearch, "_take_over", lambda self: taken.append(1) or take_over(self))
+    spec, model, state = falling_sheet(4000, np.random.default_rng(4), height)
+    fresh = state.copy()
+    stepped, fresh_rng = np.random.default_rng(5), np.random.default_rng(5)
+    for _ in range(40):
+        state = sim.step(model, state, spec.dt, rng=stepped, threads=2).state
+        fresh.pair_list = None
+        fresh = sim.step(model, fresh, spec.dt, rng=fresh_rng).state
+    assert len(taken) >= 5, len(taken)
+    for name in sim.Particles.FIELDS:
+        assert np.array_equal(state.water.live(name), fresh.water.live(name)), name
+    for name in sim.Mist.FIELDS:
+        assert np.array_equal(state.mist.live(name), fresh.mist.live(name)), name
+
+
+@pytest.mark.parametrize("ahead", [0, 1, 4])
+def test_predicted_search_points_follow_the_drag_free_paths(rng, ahead):
+    """A list built ahead holds each drop's search point of the step ``ahead`` steps on: the
+    midpoint of its path x0 + v s + g s^2 / 2 over that step (s from its launch at a fraction
+    ``begin`` of this step), and a reach covering that path: r + |d - c| / 2 with d the step's
+    displacement and c their common part (this step's path of a late drop is its chord,
+    extended back to the step's start)."""
+    count, dt, gravity = 400, 0.004, np.array([0.0, 0.0, -9.81])
+    start, velocity = rng.uniform(0, 1, (count, 3)), rng.normal(0, 3, (count, 3))
+    begin = np.where(rng.uniform(size=count) < 0.3, rng.uniform(0, 1, count), 0.0)
+    radius = rng.uniform(0.001, 0.003, count)
+    flight = motion.Flight(start, velocity, begin, count=count)
+    points, reach = neighbors._predicted(flight, radius, gravity, dt, ahead)
+
+    def at(fraction):  # where each drop is at a fraction of this step (extended back: its chord)
+        s = (np.maximum(fraction, begin) - begin) * dt
+        x = start + velocity * s[:, None] + 0.5 * gravity * (s * s)[:, None]
+        if ahead == 0:  # this step: straight chords through the launch point
+            end = start + velocity * ((1 - begin) * dt)[:, None] + 0.5 * gravity * (((1 - begin) * dt) ** 2)[:, None]
+            chord = (end - start) / (1 - begin)[:, None]
+            return start + (fraction - begin)[:, None] * chord
+        return x
+
+    first, last = at(np.full(count, float(ahead))), at(np.full(count, ahead + 1.0))
+    rounding = 1e-12 * (1 + ahead)
+    np.testing.assert_allclose(points, 0.5 * (first + last), atol=rounding)
+    step = last - first
+    _, expected, _ = neighbors.search_points(first, step, radius)
+    np.testing.assert_allclose(reach, expected, atol=1e-9)
+
+
+def test_a_successor_that_predicted_badly_still_finds_exactly_the_touching_pairs(monkeypatch, rng):
+    """Built on predictions that all went wrong (the drops were thrown elsewhere), a successor
+    that takes over serves with most drops searching for themselves: the candidates still hold
+    every pair that touches, as brute force finds them."""
+    monkeypatch.setattr(neighbors, "PARALLEL_POINTS", 100)
+    monkeypatch.setattr(neighbors, "LIST_POINTS", 100)
+    count, dt, gravity = 1500, 0.004, np.array([0.0, 0.0, -9.81])
+    start = rng.uniform(0, 0.3, (count, 3))
+    velocity = rng.normal(0, 1.0, (count, 3))
+    radius = rng.uniform(0.002, 0.006, count)
+    ids = np.arange(count)
+    first = neighbors.PairSearch(threads=2)
+    first.candidates(start, velocity * dt, radius, ids)
+    listed = dataclasses.replace(first.kept(), prepare=True)
+    second = neighbors.PairSearch(threads=2, listed=listed)
+    wrong = motion.Flight(start, -velocity + rng.normal(0, 5.0, (count, 3)), np.zeros(count), count=count)
+    second.beside(lambda: None, wrong, radius, ids, gravity, dt)  # launches the successor
+    assert second._successor is not None
+    second.candidates(start, velocity * dt, radius, ids)
+    third = neighbors.PairSearch(threads=2, listed=dataclasses.replace(second.kept(), launched=neighbors.LEAD))
+    assert third._taken_over and third.listed is not listed
+    start3 = start + velocity * dt
+    path3 = velocity * dt
+    found = touching(third.candidates(start3, path3, radius, ids), start3, path3, radius)
+    assert len(third._view.strays) > count // 2
+    expected = brute_touching(start3, path3, radius)
+    assert len(expected) > 20
+    assert found == expected
 
 
 @pytest.mark.parametrize("threads", [1, 2])
