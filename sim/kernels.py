@@ -228,13 +228,14 @@ def cell_means(query, points, values, size, origin, shape, out) -> None:
 @numba.njit(cache=True, nogil=True, inline="always")
 def _knot(z, height):
     """(j, f): the piecewise-linear drift (see :class:`sim.neighbors.Drift`) at height z is
-    value[j - 1] + f (value[j] - value[j - 1]); constant beyond the knots ``height`` (K,)."""
+    value[j - 1] + f (value[j] - value[j - 1]); constant beyond the evenly spaced knots
+    ``height`` (K,). (Rounding may put z a hair beyond its segment, which it then extends.)"""
     last = len(height) - 1
     if last == 0 or z <= height[0]:
         return 1, 0.0 if last > 0 else 1.0
     if z >= height[last]:
         return last, 1.0
-    j = np.searchsorted(height, z)  # height[j - 1] < z <= height[j]
+    j = min(int((z - height[0]) / (height[1] - height[0])) + 1, last)  # evenly spaced knots
     return j, (z - height[j - 1]) / (height[j] - height[j - 1])
 
 
@@ -295,3 +296,67 @@ def cell_counts(a, b, c, out) -> None:
         slot[i] = h
     for i in range(n):
         out[i] = counts[slot[i]] - 1
+
+
+@numba.njit(cache=True, nogil=True)
+def add_wind(total, positions, base, low, high, falloff, region, shield) -> None:
+    """``total`` (N, 3) += one wind's air velocity at ``positions`` (N, 3): ``base`` (3,) m/s,
+    weighted inside a ``region`` box [``low``, ``high``] (by the product over the axes of
+    clip(depth inside / ``falloff``, 0, 1), or 1 inside and 0 outside if ``falloff`` is 0), and
+    scaled by the ``shield`` factor of each point (an empty array: none). The arithmetic is
+    numpy's elementwise expression of :func:`sim.wind.wind_velocity`, in its order."""
+    shielded = len(shield) > 0
+    for i in range(len(positions)):
+        weight = 1.0
+        if region:
+            if falloff > 0:
+                for k in range(3):
+                    inside = min(positions[i, k] - low[k], high[k] - positions[i, k]) / falloff
+                    inside = min(max(inside, 0.0), 1.0)
+                    weight = inside if k == 0 else weight * inside
+            else:
+                for k in range(3):
+                    if not (positions[i, k] >= low[k] and positions[i, k] <= high[k]):
+                        weight = 0.0
+        for k in range(3):
+            velocity = weight * base[k] if region else base[k]
+            total[i, k] += velocity * shield[i] if shielded else velocity
+
+
+@numba.njit(cache=True, nogil=True)
+def near_sphere(start, path, radius, center, sphere_radius, out) -> int:
+    """Writes to ``out`` the rows whose move from ``start`` by ``path`` (N, 3) may bring a drop
+    of ``radius`` (N,) within reach of the sphere at ``center`` (3,): |start - center| -
+    |path| < sphere_radius + radius, with a relative slack of 1e-9 (the caller tests exactly).
+    Returns how many."""
+    found = 0
+    for i in range(len(radius)):
+        r0, r1, r2 = start[i, 0] - center[0], start[i, 1] - center[1], start[i, 2] - center[2]
+        distance = (r0 * r0 + r1 * r1 + r2 * r2) ** 0.5
+        length = (path[i, 0] * path[i, 0] + path[i, 1] * path[i, 1] + path[i, 2] * path[i, 2]) ** 0.5
+        reach = sphere_radius + radius[i]
+        if distance - length < reach + 1e-9 * (distance + length + reach):
+            out[found] = i
+            found += 1
+    return found
+
+
+@numba.njit(cache=True, nogil=True)
+def near_box(start, path, margin, low, high, active, out) -> int:
+    """Writes to ``out`` the ``active`` rows whose swept box, min(start, start + path) -
+    ``margin`` .. max(...) + ``margin``, overlaps the box [``low``, ``high``] (3,); returns how
+    many. The same comparisons as numpy's on the same numbers."""
+    found = 0
+    for i in range(len(start)):
+        if not active[i]:
+            continue
+        overlaps = True
+        for k in range(3):
+            end = start[i, k] + path[i, k]
+            if max(start[i, k], end) + margin < low[k] or min(start[i, k], end) - margin > high[k]:
+                overlaps = False
+                break
+        if overlaps:
+            out[found] = i
+            found += 1
+    return found

@@ -210,8 +210,8 @@ class Drift:
     in a step and those near the pool several centimetres, while neighbours move nearly alike.
     One shift for all would count that spread as every drop's own motion and widen every
     search by it; a shift that follows the height takes out the fall's own acceleration.
-    c is piecewise linear between knots (medians of equal-count height slabs of a sample of
-    the drops) and constant beyond them. All a search needs of it is ``slope``, a bound with
+    c is piecewise linear between evenly spaced knots (through the medians of equal-count
+    height slabs of a sample of the drops) and constant beyond them. All a search needs of it is ``slope``, a bound with
     |c(z1) - c(z2)| <= slope |z1 - z2|: a drift that fits the water badly costs work, never a pair.
     """
 
@@ -236,10 +236,12 @@ class Drift:
         order = np.argsort(z, kind="stable")[: slabs * per]
         height = np.median(z[order].reshape(slabs, per), axis=1)
         value = np.median(shift[order].reshape(slabs, per, 3), axis=1)
-        rising = np.r_[True, np.diff(height) > 0]  # water at one height (a flat sheet) has one knot
-        height, value = height[rising], value[rising]
-        if len(height) < 2:
+        if not height[-1] > height[0]:  # water at one height (a flat sheet): one shift
             return cls.constant(np.median(shift, axis=0))
+        # Knots evenly spaced over the slabs' heights, so that a drop finds its own at once.
+        even = np.linspace(height[0], height[-1], slabs)
+        value = np.column_stack([np.interp(even, height, value[:, k]) for k in range(3)])
+        height = even
         slope = float(np.max(vec.norm(np.diff(value, axis=0)) / np.diff(height))) * (1.0 + 1e-9)
         if not slope <= DRIFT_SLOPE:
             return cls.constant(np.median(shift, axis=0))

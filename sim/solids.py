@@ -217,15 +217,19 @@ class _Candidates:
 
 
 def _spheres(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, hits: _Candidates) -> None:
-    path_length = np.sqrt(np.einsum("ij,ij->i", path, path))
+    rows = np.empty(len(start), dtype=np.intp)
     for center, sphere_radius, solid in zip(solids.sphere_center, solids.sphere_radius, solids.sphere_solid):
-        reach = sphere_radius + radius
-        relative = start - center
+        # A compiled pass finds the few drops that may come near; numpy tests them exactly.
+        rows_near = rows[: kernels.near_sphere(start, path, radius, center, float(sphere_radius), rows)]
+        reach = sphere_radius + radius[rows_near]
+        relative = start[rows_near] - center
         distance = np.sqrt(np.einsum("ij,ij->i", relative, relative))
-        near = np.flatnonzero(distance - path_length < reach)
+        path_length = np.sqrt(np.einsum("ij,ij->i", path[rows_near], path[rows_near]))
+        close = np.flatnonzero(distance - path_length < reach)
+        near = rows_near[close]
         if len(near) == 0:
             continue
-        rel, d, r_total = relative[near], path[near], reach[near]
+        rel, d, r_total = relative[close], path[near], reach[close]
         a = np.einsum("ij,ij->i", d, d)
         b = np.einsum("ij,ij->i", rel, d)
         c = np.einsum("ij,ij->i", rel, rel) - r_total**2
@@ -253,14 +257,11 @@ def _planes(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndar
         hits.offer(hit, fraction, np.broadcast_to(normal, (len(hit), 3)).copy(), solid, contact)
 
 
-def _near_group(group: TriangleGroup, low: np.ndarray, high: np.ndarray, active: np.ndarray) -> np.ndarray:
-    """Rows whose box [low, high] (N, 3) overlaps the group's bounding box, among ``active``."""
-    group_low, group_high = group.low.min(axis=0), group.high.max(axis=0)
-    return np.flatnonzero(
-        ~vec.outside_box(high, group_low, np.full(3, np.inf))
-        & ~vec.outside_box(low, np.full(3, -np.inf), group_high)
-        & active
-    )
+def _near_group(group: TriangleGroup, start: np.ndarray, path: np.ndarray, margin: float, active) -> np.ndarray:
+    """Rows among ``active`` whose swept box (``start`` to ``start`` + ``path``, (N, 3) m, grown
+    by ``margin`` m) overlaps the group's bounding box."""
+    rows = np.empty(len(start), dtype=np.intp)
+    return rows[: kernels.near_box(start, path, margin, group.low.min(axis=0), group.high.max(axis=0), active, rows)]
 
 
 def _tree_candidates(group: TriangleGroup, centre: np.ndarray, rows: np.ndarray, extra: float):
@@ -278,13 +279,11 @@ def _tree_candidates(group: TriangleGroup, centre: np.ndarray, rows: np.ndarray,
 def _triangles(solids: Solids, start, path, radius, hits: _Candidates, active) -> None:
     """Each drop's earliest hit on each solid made of triangles (see :func:`sim.kernels.sweep_boxes`)."""
     n = len(start)
-    margin = radius.max(initial=0.0)
-    end = start + path
-    low, high = np.minimum(start, end) - margin, np.maximum(start, end) + margin
+    margin = float(radius.max(initial=0.0))
     best = np.full(n, np.inf)
     normal, contact = np.empty((n, 3)), np.empty((n, 3))
     for group in solids.triangle_groups:
-        near = _near_group(group, low, high, active)
+        near = _near_group(group, start, path, margin, active)
         if len(near) == 0:
             continue
         geometry = (group.a, group.normal, group.dual1, group.dual2)
@@ -292,8 +291,9 @@ def _triangles(solids: Solids, start, path, radius, hits: _Candidates, active) -
             boxes = (group.low, group.high)
             kernels.sweep_boxes(near, start, path, radius, margin, *geometry, *boxes, best, normal, contact)
         else:
-            middle = 0.5 * (start[near] + end[near])
-            half = 0.5 * vec.norm(end[near] - start[near]).max()
+            end = start[near] + path[near]
+            middle = 0.5 * (start[near] + end)
+            half = 0.5 * vec.norm(end - start[near]).max()
             drops, triangles = _tree_candidates(group, middle, near, half + margin)
             kernels.sweep_pairs(drops, triangles, start, path, radius, *geometry, best, normal, contact)
         hit = near[np.isfinite(best[near])]
@@ -346,10 +346,10 @@ def near_surface(solids: Solids, points: np.ndarray, reach: np.ndarray) -> np.nd
         near |= vec.norm(gap) < sphere_radius + reach
     for point, normal in zip(solids.plane_point, solids.plane_normal):
         near |= (points - point) @ normal < reach
-    margin = reach.max()
-    low, high = points - margin, points + margin
+    margin = float(reach.max())
+    still = np.zeros_like(points)
     for group in solids.triangle_groups:
-        rows = _near_group(group, low, high, ~near)
+        rows = _near_group(group, points, still, margin, ~near)
         if len(rows) == 0:
             continue
         if group.trees:

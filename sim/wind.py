@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim import neighbors
+from sim import kernels, neighbors
 from sim.spec import ShieldLaw, WindKind, WindSpec
 
 
@@ -93,13 +93,12 @@ def shield_factor(wind: Wind, positions: np.ndarray) -> np.ndarray:
 
 
 def air_velocity(winds: tuple[Wind, ...], positions: np.ndarray, time: float, *, shielded: bool) -> np.ndarray:
-    """(N, 3) m/s sum of the winds at ``positions``, damped by water density if ``shielded``."""
+    """(N, 3) m/s sum of the winds at ``positions``, damped by water density if ``shielded``
+    (one pass over the points per wind, in :func:`sim.kernels.add_wind`)."""
     total = np.zeros_like(positions)
     for wind in winds:
-        if wind.kind is WindKind.REGION:
-            velocity = wind_velocity(wind, positions, time)
-            total += velocity * shield_factor(wind, positions)[:, None] if shielded else velocity
-        else:  # uniform: one vector scaled per particle ((3, N) transposed: column-major, like total)
-            base = wind.direction * (wind.speed * gust_factor(wind, time))
-            total += np.outer(base, shield_factor(wind, positions)).T if shielded else base
+        base = wind.direction * (wind.speed * gust_factor(wind, time))
+        shield = shield_factor(wind, positions) if shielded else np.zeros(0)
+        region = wind.kind is WindKind.REGION
+        kernels.add_wind(total, positions, base, wind.region_min, wind.region_max, wind.falloff, region, shield)
     return total
