@@ -275,19 +275,44 @@ def search_points(origin, rate, radius, height, value, widen, midpoint, reach) -
 @numba.njit(cache=True, nogil=True)
 def cell_counts(a, b, c, out) -> None:
     """``out[i]`` = the other points sharing point i's cell of the unit grid over coordinate
-    columns ``a``, ``b``, ``c`` (N,) given in cell units: cells (floor a, floor b, floor c) are
-    counted in an open-addressing hash table, O(N) however far apart the points lie."""
+    columns ``a``, ``b``, ``c`` (N,) given in cell units (cells: floor a, floor b, floor c).
+    Counted in a table over the occupied box when it has at most 4 N + 2^20 cells, else in an
+    open-addressing hash table: O(N) however far apart the points lie."""
     n = len(a)
-    size = 1
-    while size < 2 * n:
-        size *= 2
+    if n == 0:
+        return
+    cells = np.empty((n, 3), dtype=np.int64)
+    low = np.empty(3, dtype=np.int64)
+    high = np.empty(3, dtype=np.int64)
+    for i in range(n):
+        cells[i, 0], cells[i, 1], cells[i, 2] = math.floor(a[i]), math.floor(b[i]), math.floor(c[i])
+        for k in range(3):
+            if i == 0 or cells[i, k] < low[k]:
+                low[k] = cells[i, k]
+            if i == 0 or cells[i, k] > high[k]:
+                high[k] = cells[i, k]
+    limit = 4 * n + (1 << 20)
+    s0, s1, s2 = high[0] - low[0] + 1, high[1] - low[1] + 1, high[2] - low[2] + 1
+    if s0 <= limit and s1 <= limit and s2 <= limit and s0 * s1 <= limit and s0 * s1 * s2 <= limit:
+        table = np.zeros(s0 * s1 * s2, dtype=np.int32)
+        for i in range(n):
+            table[((cells[i, 0] - low[0]) * s1 + cells[i, 1] - low[1]) * s2 + cells[i, 2] - low[2]] += 1
+        for i in range(n):
+            out[i] = table[((cells[i, 0] - low[0]) * s1 + cells[i, 1] - low[1]) * s2 + cells[i, 2] - low[2]] - 1
+        return
+    bits = 1
+    while (1 << bits) < 2 * n:
+        bits += 1
+    size = 1 << bits
     mask = size - 1
     keys = np.empty((size, 3), dtype=np.int64)
     counts = np.zeros(size, dtype=np.int64)
     slot = np.empty(n, dtype=np.int64)
     for i in range(n):
-        c0, c1, c2 = math.floor(a[i]), math.floor(b[i]), math.floor(c[i])
-        h = ((c0 * 73856093) ^ (c1 * 19349663) ^ (c2 * 83492791)) & mask
+        c0, c1, c2 = cells[i, 0], cells[i, 1], cells[i, 2]
+        # Fibonacci hashing of the cell's mixed coordinates: the top bits of the product.
+        mixed = np.uint64(c0 * 73856093 + c1 * 19349663 + c2 * 83492791)
+        h = np.int64((mixed * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(64 - bits))
         while counts[h] > 0 and not (keys[h, 0] == c0 and keys[h, 1] == c1 and keys[h, 2] == c2):
             h = (h + 1) & mask
         if counts[h] == 0:

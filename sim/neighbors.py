@@ -270,8 +270,15 @@ def search_points(origin: np.ndarray, rate: np.ndarray, radius: np.ndarray) -> t
     midpoint, reach = vec.empty_rows(count), np.empty(count)
     if count == 0:
         return midpoint, reach, Drift.constant(np.zeros(3))
-    sample = rate[::16]
-    drift = Drift.of(origin[::16, 2] + 0.5 * sample[:, 2], sample)
+    sample, height = rate[::16], origin[::16, 2] + 0.5 * rate[::16, 2]
+    drift = Drift.of(height, sample)
+    if drift.slope > 0:  # keep it only where it narrows the reach that sets the search radius
+        common, own = np.median(sample, axis=0), radius[::16]
+        local = own + 0.5 * vec.norm(sample - drift.at(height)) / (1.0 - 0.5 * drift.slope)
+        if np.quantile(own + 0.5 * vec.norm(sample - common), SHARED_REACH_QUANTILE) <= np.quantile(
+            local, SHARED_REACH_QUANTILE
+        ):
+            drift = Drift.constant(common)
     widen = 1.0 / (1.0 - 0.5 * drift.slope)
     kernels.search_points(origin, rate, radius, drift.height, drift.value, widen, midpoint, reach)
     return midpoint, reach, drift
@@ -316,6 +323,8 @@ class PairList:
             stray that it could not serve.
         successor: the list being built in the background to take over when this one wears
             out, or when it reaches its own step; ``launched`` steps ago.
+        doubt: steps for which no successor is started, after one whose drops had strayed
+            too far by the time it took over (water whose paths its prediction misses).
     """
 
     points: np.ndarray
@@ -335,6 +344,7 @@ class PairList:
     prepare: bool = False
     successor: Future | None = None
     launched: int = 0
+    doubt: int = 0
 
     @staticmethod
     def tasks(points: np.ndarray, reach: np.ndarray, ids: np.ndarray, threads: int, skin: float):
@@ -524,17 +534,14 @@ class PairSearch:
         self._successor, self._launched = (None, 0) if listed is None else (listed.successor, listed.launched)
         self.listed = listed
         # A successor takes over at its own step, or a step before it once the list is
-        # expected to wear out; one still younger lets the list serve on until its strays are
-        # too many (see candidates).
+        # expected to wear out (a younger one waits while a list is built beside the motion).
         self._retired = listed is not None and listed.retired
         self._view: ListView | None = None
         self._view_failed = self._taken_over = False
         self._drift = Drift.constant(np.zeros(3))
-        if self._successor is not None:
-            if self._launched >= LEAD - (1 if self._retired else 0):
-                self._take_over()
-            else:
-                self._retired = False
+        self._doubt = 0 if listed is None else max(listed.doubt - 1, 0)
+        if self._successor is not None and self._launched >= LEAD - (1 if self._retired else 0):
+            self._take_over()
 
     def _take_over(self) -> PairList:
         """The successor list (waited for) becomes the list; it holds the search points of the
@@ -631,6 +638,7 @@ class PairSearch:
             # A successor at most two steps from its own step serves if few enough stray (a
             # younger one would have its drops' motion of more steps ahead to make up).
             view = self._take_over().view(points, reach, ids, limit=2 * STRAY_SHARE)
+            self._doubt = PROBE_INTERVAL if view is None else 0  # predictions fail here: pause them
         if view is None:
             listed = self._build(points, reach, ids)
             view = listed.view(points, reach, listed.ids, limit=1.0)
@@ -650,7 +658,10 @@ class PairSearch:
             served=listed.served + 1,
             age=listed.age + 1,
             retired=listed.skin == 0 or view.later > limit,
-            prepare=listed.skin > 0 and (listed.age + LEAD - 1 >= listed.end or view.coming > limit),
+            prepare=listed.skin > 0
+            and self._doubt == 0
+            and (listed.age + LEAD - 1 >= listed.end or view.coming > limit),
+            doubt=self._doubt,
             successor=self._successor,
             launched=self._launched + 1,
         )

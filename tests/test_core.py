@@ -460,8 +460,11 @@ def tall_fall(count, rng, dt=0.004, height=6.0, splash=0.1):
 def test_the_drift_follows_a_fall_and_bounds_its_own_slope(rng):
     """In a tall fall the common shift follows the height (drops near the crest move less than
     those near the pool), and |c(z1) - c(z2)| <= slope |z1 - z2| for any two heights, the one
-    property the searches rely on; water at one height, or too little, gets one shift."""
-    start, path, radius = tall_fall(30000, rng)
+    property the searches rely on; water at one height, or too little, gets one shift, and so
+    does water whose farthest reaches it would not narrow (a tenth of it splashing)."""
+    splashing = tall_fall(30000, rng, splash=0.1)
+    assert neighbors.search_points(*splashing)[2].slope == 0
+    start, path, radius = tall_fall(30000, rng, splash=0.002)
     midpoint, reach, drift = neighbors.search_points(start, path, radius)
     assert len(drift.height) > 8 and 0 < drift.slope <= neighbors.DRIFT_SLOPE
     assert drift.at(np.array([5.9]))[0, 2] > 0.5 * drift.at(np.array([0.5]))[0, 2]  # slower high up
