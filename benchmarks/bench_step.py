@@ -1,11 +1,12 @@
 """Time the full step on a dense falling sheet at 10k, 100k and 1M live particles.
 
-    python benchmarks/bench_step.py [--sizes 10000 100000 1000000] [--steps 10] [--threads 2] [--record]
+    python benchmarks/bench_step.py [--sizes 10000 100000 1000000] [--steps 30] [--threads 2] [--record]
 
 Prints particle-steps per second (over all steps: rebuilds of the pair list included), the
 mean and best step, and peak memory per particle. A sheet of 3 mm drops (spacing
 ~1 cm, all physics on: drag, a shielded wind, collisions, a pool, mist) is pre-filled, then
-stepped. With --record the Rerun and MCAP sinks are attached and their cost reported.
+stepped (6 steps untimed first: a run's first pair lists and their successors, as in any run
+of more than a few steps). With --record the Rerun and MCAP sinks are attached and their cost reported.
 --threads 1 runs the step on one thread.
 """
 
@@ -29,6 +30,7 @@ from pipeline.sinks.mcap import McapSink
 from pipeline.sinks.rerun import RerunSink
 
 SPACING = 0.01  # m between neighbouring drops in the face of the sheet
+WARM_UP = 6  # steps before timing (a run's first lists and their successors)
 
 
 def sheet_size(particles: int) -> tuple[float, float]:
@@ -83,7 +85,9 @@ def bench(particles: int, steps: int, threads: int) -> dict:
     spec = sheet_scene(particles)
     model, state = sim.build(spec, rng=rng)
     state = prefill(model, state, particles, rng)
-    state = sim.step(model, state, spec.dt, rng=rng, threads=threads).state  # warm-up
+    # Warm-up: a run's first steps build its first pair lists and start their successors.
+    for _ in range(WARM_UP):
+        state = sim.step(model, state, spec.dt, rng=rng, threads=threads).state
     live, times = [], []
     for _ in range(steps):
         live.append(state.water.count + state.mist.count)
@@ -161,7 +165,7 @@ def bench_recording(particles: int, steps: int, threads: int, rounds: int = 5) -
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000, 1_000_000])
-    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--record", action="store_true", help="also time the .rrd and MCAP sinks")
     parser.add_argument(
         "--default-malloc", action="store_true", help="leave glibc's allocator as it is (falls run tunes it)"

@@ -270,15 +270,8 @@ def search_points(origin: np.ndarray, rate: np.ndarray, radius: np.ndarray) -> t
     midpoint, reach = vec.empty_rows(count), np.empty(count)
     if count == 0:
         return midpoint, reach, Drift.constant(np.zeros(3))
-    sample, height = rate[::16], origin[::16, 2] + 0.5 * rate[::16, 2]
-    drift = Drift.of(height, sample)
-    if drift.slope > 0:  # keep it only where it narrows the reach that sets the search radius
-        common, own = np.median(sample, axis=0), radius[::16]
-        local = own + 0.5 * vec.norm(sample - drift.at(height)) / (1.0 - 0.5 * drift.slope)
-        if np.quantile(own + 0.5 * vec.norm(sample - common), SHARED_REACH_QUANTILE) <= np.quantile(
-            local, SHARED_REACH_QUANTILE
-        ):
-            drift = Drift.constant(common)
+    sample = rate[::16]
+    drift = Drift.of(origin[::16, 2] + 0.5 * sample[:, 2], sample)
     widen = 1.0 / (1.0 - 0.5 * drift.slope)
     kernels.search_points(origin, rate, radius, drift.height, drift.value, widen, midpoint, reach)
     return midpoint, reach, drift
@@ -534,7 +527,9 @@ class PairSearch:
         self._successor, self._launched = (None, 0) if listed is None else (listed.successor, listed.launched)
         self.listed = listed
         # A successor takes over at its own step, or a step before it once the list is
-        # expected to wear out (a younger one waits while a list is built beside the motion).
+        # expected to wear out; one two steps younger lets the worn list serve on until its
+        # strays are too many (see candidates); a still younger one waits while a list is built
+        # beside the motion.
         self._retired = listed is not None and listed.retired
         self._view: ListView | None = None
         self._view_failed = self._taken_over = False
@@ -542,6 +537,8 @@ class PairSearch:
         self._doubt = 0 if listed is None else max(listed.doubt - 1, 0)
         if self._successor is not None and self._launched >= LEAD - (1 if self._retired else 0):
             self._take_over()
+        elif self._successor is not None and self._launched >= LEAD - 2:
+            self._retired = False
 
     def _take_over(self) -> PairList:
         """The successor list (waited for) becomes the list; it holds the search points of the

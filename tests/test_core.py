@@ -11,7 +11,7 @@ from conftest import SCENES, quiet, run, scene
 
 import sim
 from pipeline import scenes
-from sim import geometry, motion, neighbors, pairs, parallel, vec
+from sim import geometry, kernels, motion, neighbors, pairs, parallel, vec
 
 JET = {"kind": "nozzle", "position": [0, 0, 1], "direction": [0.3, 0, 1], "speed": 5.0, "rate": 2000, "spread_deg": 8}
 POOL = {"kind": "plane", "material": "pool"}
@@ -460,10 +460,7 @@ def tall_fall(count, rng, dt=0.004, height=6.0, splash=0.1):
 def test_the_drift_follows_a_fall_and_bounds_its_own_slope(rng):
     """In a tall fall the common shift follows the height (drops near the crest move less than
     those near the pool), and |c(z1) - c(z2)| <= slope |z1 - z2| for any two heights, the one
-    property the searches rely on; water at one height, or too little, gets one shift, and so
-    does water whose farthest reaches it would not narrow (a tenth of it splashing)."""
-    splashing = tall_fall(30000, rng, splash=0.1)
-    assert neighbors.search_points(*splashing)[2].slope == 0
+    property the searches rely on; water at one height, or too little, gets one shift."""
     start, path, radius = tall_fall(30000, rng, splash=0.002)
     midpoint, reach, drift = neighbors.search_points(start, path, radius)
     assert len(drift.height) > 8 and 0 < drift.slope <= neighbors.DRIFT_SLOPE
@@ -719,6 +716,38 @@ def test_cell_means_match_brute_force_over_a_global_grid(rng):
         same = (point_cell == query_cell[q]).all(axis=1)
         expected = values[same].mean(axis=0) if same.any() else np.zeros(3)
         assert np.allclose(mean[q], expected)
+
+
+@pytest.mark.parametrize("spread", [1.0, 1e5])
+def test_cell_counts_match_brute_force_in_a_table_and_in_a_hash(rng, spread):
+    """Points sharing a cell are counted exactly, whether the occupied box is small enough for
+    a table or so wide (clusters 100 km apart) that a hash table counts them."""
+    centres = rng.uniform(-spread, spread, (20, 3))
+    points = centres[rng.integers(0, 20, 4000)] + rng.normal(0, 0.05, (4000, 3))
+    columns = [points[:, 0] / 0.03, points[:, 1] / 0.02, points[:, 2] / 0.05]
+    counts = np.empty(4000, dtype=np.int64)
+    kernels.cell_counts(*columns, counts)
+    _, inverse, sizes = np.unique(np.floor(np.column_stack(columns)), axis=0, return_inverse=True, return_counts=True)
+    assert np.array_equal(counts, sizes[inverse.ravel()] - 1)
+    assert counts.max() > 5
+
+
+@pytest.mark.parametrize("crowd", [0.02, 0.08])
+def test_ball_searches_find_every_point_within_each_radius(rng, crowd):
+    """``within`` returns every (centre, point) pair closer than the centre's radius and none
+    farther than a relative 1e-9 beyond, for centres in sparse water (nearest-neighbour
+    queries, some asked again for more) and in crowded water (lists)."""
+    points = rng.uniform(0, 1, (20000, 3))
+    tree = neighbors.build_tree(points)
+    centre = rng.uniform(0, 1, (500, 3))
+    radius = rng.uniform(0.5, 1.5, 500) * crowd
+    radius[:20] *= 4  # a few reach far: more than 8 neighbours
+    k, j = neighbors.within(tree, centre, radius)
+    distance = vec.norm(centre[k] - points[j])
+    assert (distance <= radius[k] * (1 + 1e-9)).all()
+    gap = np.linalg.norm(centre[:, None, :] - points[None, :, :], axis=2)
+    expected = set(zip(*np.nonzero(gap <= radius[:, None])))
+    assert expected <= set(zip(k.tolist(), j.tolist())) and len(expected) > 100
 
 
 def test_wind_cell_counts_and_cell_means(rng):
