@@ -248,7 +248,9 @@ class Drift:
         return cls(np.ascontiguousarray(height), np.ascontiguousarray(value), slope)
 
     def at(self, z: np.ndarray) -> np.ndarray:
-        """(N, 3) m: c at heights ``z`` (N,) m."""
+        """(N, 3) m: c at heights ``z`` (N,) m (one shift for all, broadcast, if one knot)."""
+        if len(self.height) == 1:
+            return np.broadcast_to(self.value[0], (len(z), 3))
         out = np.empty((len(z), 3))
         kernels.drift_at(z, self.height, self.value, out)
         return out
@@ -464,7 +466,7 @@ class ListView:
         p_j within rho (1 + s) + half of x - C(z_x): those are asked of the list's trees."""
         queries, rows = [np.zeros(0, dtype=np.intp)], [np.zeros(0, dtype=np.intp)]
         drift = self.drift
-        shifted = centre - (drift.at(centre[:, 2]) if drift.slope > 0 else drift.value[0])
+        shifted = centre - drift.at(centre[:, 2])
         radius = reach * (1.0 + drift.slope) + self.listed.half
         for part in self.listed.parts:
             k, local = within(part.tree, shifted, radius)
@@ -684,7 +686,7 @@ class PairSearch:
         (r + (1 - begin) |rate - c| / 2 + s_c begin |c| / 4) / (1 - s_c / 2)."""
         drift = self._drift
         own = origin + (0.5 * (1.0 + begin))[:, None] * rate
-        common = drift.at(own[:, 2]) if drift.slope > 0 else drift.value[0]
+        common = drift.at(own[:, 2])
         centre = own - (0.5 * begin)[:, None] * common
         reach = radius + 0.5 * (1.0 - begin) * vec.norm(rate - common)
         if drift.slope > 0:
