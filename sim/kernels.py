@@ -9,14 +9,56 @@ same as the numpy expressions documented on each function, in the same order, so
 the same hit; loops run in candidate order, so ties go to the first candidate, as the numpy
 version's stable sort did. JIT results are cached on disk (``cache=True``): only the first run
 after an install compiles.
+
+Each kernel is compiled for one signature (:func:`kernel`), with arrays of any layout: the
+water's column-major arrays, the mist's row-major ones and views of either run the same machine
+code, so a fresh install compiles each kernel once rather than once per layout it meets.
 """
 
 from __future__ import annotations
 
+import functools
 import math
+import threading
 
 import numba
 import numpy as np
+from numba import boolean, float64, int64, void
+from numba.types import UniTuple
+
+#: Argument types: arrays of any layout (C, Fortran or strided views) of one and two axes.
+F1, F2 = float64[:], float64[:, :]
+I1, I2 = int64[:], int64[:, :]
+B1 = boolean[:]
+
+_compiling = threading.Lock()
+
+
+def kernel(signature):
+    """``numba.njit`` (cached, releasing the GIL) for exactly one ``signature``, compiled or
+    loaded from the disk cache on the kernel's first call and never again: other argument types
+    are converted to it (C or Fortran arrays to any-layout ones, ints to floats) rather than
+    compiled for, and a type that cannot be converted is a TypeError, not a silent compile."""
+
+    def wrap(function):
+        dispatcher = numba.njit(cache=True, nogil=True)(function)
+        compiled = threading.Event()
+
+        @functools.wraps(function)
+        def call(*args):
+            if not compiled.is_set():
+                with _compiling:  # a background list build may make the first call too
+                    if not compiled.is_set():
+                        dispatcher.compile(signature)
+                        dispatcher.disable_compile()
+                        compiled.set()
+            return dispatcher(*args)
+
+        call.dispatcher = dispatcher
+        return call
+
+    return wrap
+
 
 #: Barycentric tolerance of the inside-the-triangle test.
 EDGE_TOLERANCE = 1e-9
@@ -53,7 +95,7 @@ def _sweep(i, t, start, path, radius, a, normal, dual1, dual2, best, hit_normal,
         hit_contact[i, 2] = start[i, 2] + fraction * d2 - lift * n2
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(void(I1, F2, F2, F1, float64, F2, F2, F2, F2, F2, F2, F1, F2, F2))
 def sweep_boxes(rows, start, path, radius, margin, a, normal, dual1, dual2, low, high, best, hit_normal, hit_contact):
     """Every drop of ``rows`` against every triangle whose box overlaps the drop's swept box
     (min(x0, x0 + path) - margin .. max(...) + margin), triangles in order."""
@@ -74,7 +116,7 @@ def sweep_boxes(rows, start, path, radius, margin, a, normal, dual1, dual2, low,
                 _sweep(i, t, start, path, radius, a, normal, dual1, dual2, best, hit_normal, hit_contact)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(void(I1, I1, F2, F2, F1, F2, F2, F2, F2, F1, F2, F2))
 def sweep_pairs(drops, triangles, start, path, radius, a, normal, dual1, dual2, best, hit_normal, hit_contact):
     """Each candidate pair (``drops[k]``, ``triangles[k]``), in order."""
     for k in range(len(drops)):
@@ -95,7 +137,7 @@ def _on_face(i, t, points, reach, a, normal, dual1, dual2) -> bool:
     return u >= 0 and v >= 0 and u + v <= 1
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(void(I1, I1, F2, F1, F2, F2, F2, F2, B1))
 def near_pairs(rows, triangles, points, reach, a, normal, dual1, dual2, near) -> None:
     """``near[rows[k]]`` |= the point lies within its reach of triangle ``triangles[k]``'s face."""
     for k in range(len(rows)):
@@ -104,7 +146,7 @@ def near_pairs(rows, triangles, points, reach, a, normal, dual1, dual2, near) ->
             near[i] = True
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(void(F2, F1, float64, F2, F2, F2, F2, F2, F2, B1))
 def near_faces(points, reach, margin, a, normal, dual1, dual2, low, high, near) -> None:
     """``near[i]`` |= point i lies within ``reach[i]`` of a triangle's face: |height| < reach
     along the normal, its foot inside the outline (u, v >= 0, u + v <= 1); only triangles whose
@@ -127,7 +169,7 @@ def near_faces(points, reach, margin, a, normal, dual1, dual2, low, high, near) 
                 break
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(UniTuple(int64, 3)(I1, F2, F2, F1, F1, F2, float64, float64, float64, float64, I1, B1))
 def settle(listed_row, points, listed_points, reach, height, value, widen, half, growth, ahead, row_of, stray):
     """Sort this step's drops into settled and strays against a Verlet list (see
     :class:`sim.neighbors.PairList`): drop r, listed as row ``listed_row[r]`` (-1 if new), is
@@ -157,7 +199,7 @@ def settle(listed_row, points, listed_points, reach, height, value, widen, half,
     return strays, strays + later, strays + further
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(int64(I2, I1, F2, F1, I2))
 def listed_within(pairs, row_of, points, reach, out) -> int:
     """The listed ``pairs`` (P, 2) of list rows whose drops are both settled (``row_of`` >= 0)
     and within reach, |m_i - m_j|^2 <= (a_i + a_j)^2, written to ``out`` as this step's rows
@@ -177,7 +219,7 @@ def listed_within(pairs, row_of, points, reach, out) -> int:
     return found
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(void(I1, int64, I1, I1))
 def lookup(ids, low, table, out) -> None:
     """``out[r] = table[ids[r] - low]`` where that lies inside ``table``, else -1."""
     size = len(table)
@@ -186,7 +228,7 @@ def lookup(ids, low, table, out) -> None:
         out[r] = table[k] if 0 <= k < size else -1
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(void(F2, F2, F2, float64, I1, I1, F2))
 def cell_means(query, points, values, size, origin, shape, out) -> None:
     """``out[q]`` = the mean of ``values`` (N, 3) over the ``points`` (N, 3) in query q's cell of
     a grid ``size`` m wide, zero if none: cells numbered over the box of ``shape`` (3,) cells
@@ -247,7 +289,7 @@ def _drift(j, f, value, k):
     return value[j - 1, k] + f * (value[j, k] - value[j - 1, k])
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(void(F1, F1, F2, F2))
 def drift_at(z, height, value, out) -> None:
     """``out[i]`` (N, 3) = the drift at heights ``z`` (N,)."""
     for i in range(len(z)):
@@ -256,7 +298,7 @@ def drift_at(z, height, value, out) -> None:
             out[i, k] = _drift(j, f, value, k)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(void(F2, F2, F1, F1, F2, float64, F2, F1))
 def search_points(origin, rate, radius, height, value, widen, midpoint, reach) -> None:
     """Midpoints m = origin + rate / 2 (N, 3) and reaches (r + |rate - c(m_z)| / 2) widen (N,)
     of straight paths, c the drift with knots ``height``, ``value``."""
@@ -272,58 +314,68 @@ def search_points(origin, rate, radius, height, value, widen, midpoint, reach) -
         reach[i] = (radius[i] + 0.5 * (d0 * d0 + d1 * d1 + d2 * d2) ** 0.5) * widen
 
 
-@numba.njit(cache=True, nogil=True)
 def cell_counts(a, b, c, out) -> None:
     """``out[i]`` = the other points sharing point i's cell of the unit grid over coordinate
     columns ``a``, ``b``, ``c`` (N,) given in cell units (cells: floor a, floor b, floor c).
     Counted in a table over the occupied box when it has at most 4 N + 2^20 cells, else in an
-    open-addressing hash table: O(N) however far apart the points lie."""
+    open-addressing hash table: O(N) however far apart the points lie. (The hash is its own
+    kernel, compiled only by a scene whose water spreads that wide.)"""
+    if len(a) and not _counted_in_a_table(a, b, c, out):
+        _counted_in_a_hash(a, b, c, out)
+
+
+@kernel(boolean(F1, F1, F1, I1))
+def _counted_in_a_table(a, b, c, out) -> bool:
+    """:func:`cell_counts` in a table over the occupied box; False (nothing written) if the box
+    has more than 4 N + 2^20 cells."""
     n = len(a)
-    if n == 0:
-        return
-    cells = np.empty((n, 3), dtype=np.int64)
-    low = np.empty(3, dtype=np.int64)
-    high = np.empty(3, dtype=np.int64)
+    low0 = high0 = math.floor(a[0])
+    low1 = high1 = math.floor(b[0])
+    low2 = high2 = math.floor(c[0])
     for i in range(n):
-        cells[i, 0], cells[i, 1], cells[i, 2] = math.floor(a[i]), math.floor(b[i]), math.floor(c[i])
-        for k in range(3):
-            if i == 0 or cells[i, k] < low[k]:
-                low[k] = cells[i, k]
-            if i == 0 or cells[i, k] > high[k]:
-                high[k] = cells[i, k]
+        c0, c1, c2 = math.floor(a[i]), math.floor(b[i]), math.floor(c[i])
+        low0, high0 = min(low0, c0), max(high0, c0)
+        low1, high1 = min(low1, c1), max(high1, c1)
+        low2, high2 = min(low2, c2), max(high2, c2)
     limit = 4 * n + (1 << 20)
-    s0, s1, s2 = high[0] - low[0] + 1, high[1] - low[1] + 1, high[2] - low[2] + 1
-    if s0 <= limit and s1 <= limit and s2 <= limit and s0 * s1 <= limit and s0 * s1 * s2 <= limit:
-        table = np.zeros(s0 * s1 * s2, dtype=np.int32)
-        for i in range(n):
-            table[((cells[i, 0] - low[0]) * s1 + cells[i, 1] - low[1]) * s2 + cells[i, 2] - low[2]] += 1
-        for i in range(n):
-            out[i] = table[((cells[i, 0] - low[0]) * s1 + cells[i, 1] - low[1]) * s2 + cells[i, 2] - low[2]] - 1
-        return
+    s0, s1, s2 = high0 - low0 + 1, high1 - low1 + 1, high2 - low2 + 1
+    if not (s0 <= limit and s1 <= limit and s2 <= limit and s0 * s1 <= limit and s0 * s1 * s2 <= limit):
+        return False
+    table = np.zeros(s0 * s1 * s2, dtype=np.int32)
+    for i in range(n):
+        out[i] = ((math.floor(a[i]) - low0) * s1 + math.floor(b[i]) - low1) * s2 + math.floor(c[i]) - low2
+        table[out[i]] += 1
+    for i in range(n):
+        out[i] = table[out[i]] - 1
+    return True
+
+
+@kernel(void(F1, F1, F1, I1))
+def _counted_in_a_hash(a, b, c, out) -> None:
+    """:func:`cell_counts` in an open-addressing hash table of at least 2 N slots, probed
+    linearly from the cell's hash (Teschner et al. 2003: the coordinates times three large
+    primes, exclusive-or'ed)."""
+    n = len(a)
     bits = 1
     while (1 << bits) < 2 * n:
         bits += 1
-    size = 1 << bits
-    mask = size - 1
-    keys = np.empty((size, 3), dtype=np.int64)
-    counts = np.zeros(size, dtype=np.int64)
-    slot = np.empty(n, dtype=np.int64)
+    mask = (1 << bits) - 1
+    keys = np.empty((mask + 1, 3), dtype=np.int64)
+    counts = np.zeros(mask + 1, dtype=np.int64)
     for i in range(n):
-        c0, c1, c2 = cells[i, 0], cells[i, 1], cells[i, 2]
-        # Fibonacci hashing of the cell's mixed coordinates: the top bits of the product.
-        mixed = np.uint64(c0 * 73856093 + c1 * 19349663 + c2 * 83492791)
-        h = np.int64((mixed * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(64 - bits))
+        c0, c1, c2 = math.floor(a[i]), math.floor(b[i]), math.floor(c[i])
+        h = ((c0 * 73856093) ^ (c1 * 19349663) ^ (c2 * 83492791)) & mask
         while counts[h] > 0 and not (keys[h, 0] == c0 and keys[h, 1] == c1 and keys[h, 2] == c2):
             h = (h + 1) & mask
         if counts[h] == 0:
             keys[h, 0], keys[h, 1], keys[h, 2] = c0, c1, c2
         counts[h] += 1
-        slot[i] = h
+        out[i] = h
     for i in range(n):
-        out[i] = counts[slot[i]] - 1
+        out[i] = counts[out[i]] - 1
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(void(F2, F2, F1, F1, F1, float64, boolean, F1))
 def add_wind(total, positions, base, low, high, falloff, region, shield) -> None:
     """``total`` (N, 3) += one wind's air velocity at ``positions`` (N, 3): ``base`` (3,) m/s,
     weighted inside a ``region`` box [``low``, ``high``] (by the product over the axes of
@@ -348,7 +400,7 @@ def add_wind(total, positions, base, low, high, falloff, region, shield) -> None
             total[i, k] += velocity * shield[i] if shielded else velocity
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(int64(F2, F2, F1, F1, float64, I1))
 def near_sphere(start, path, radius, center, sphere_radius, out) -> int:
     """Writes to ``out`` the rows whose move from ``start`` by ``path`` (N, 3) may bring a drop
     of ``radius`` (N,) within reach of the sphere at ``center`` (3,): |start - center| -
@@ -366,7 +418,7 @@ def near_sphere(start, path, radius, center, sphere_radius, out) -> int:
     return found
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(int64(F2, F2, float64, F1, F1, B1, I1))
 def near_box(start, path, margin, low, high, active, out) -> int:
     """Writes to ``out`` the ``active`` rows whose swept box, min(start, start + path) -
     ``margin`` .. max(...) + ``margin``, overlaps the box [``low``, ``high``] (3,); returns how

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import numpy as np
 import soundfile
-from scipy import signal
 
 from pipeline.sinks.base import RunContext, StepFrame
 
@@ -31,6 +30,8 @@ def minnaert_frequency(radius: np.ndarray) -> np.ndarray:
 
 def burst_templates(sample_rate: int, duration: float, *, rng: np.random.Generator) -> np.ndarray:
     """(bands, VARIANTS, L) unit-peak noise bursts: band-passed noise, 1 ms attack, decay."""
+    from scipy import signal  # half a second to import: paid when the sound is made, not at start-up
+
     length = max(8, round(duration * sample_rate))
     t = np.arange(length) / sample_rate
     attack = np.minimum(1.0, t / 0.001)
@@ -61,6 +62,8 @@ def synthesize(
 ) -> np.ndarray:
     """(round(duration * sample_rate), 2) float32 stereo of impacts at ``times`` s with
     ``energies`` J, drop ``radii`` m and ``pans`` in [0, 1] (0 left, 1 right)."""
+    from scipy import signal
+
     samples = round(duration * sample_rate)
     out = np.zeros((samples, 2))
     templates = burst_templates(sample_rate, burst_duration, rng=rng)
