@@ -357,17 +357,20 @@ class PairList:
 
     def next_skin(self, early: bool = False) -> float:
         """The skin of the list that replaces this one: thinner if this one held many pairs per
-        drop (dense water) or served at most one step after its own (its drops strayed faster
-        than any skin pays for: tall falls, impacts, splits, new drops), down to none (every
-        step searches afresh, as a skin would cost more than it saves) until a probe after
-        :data:`PROBE_INTERVAL` steps; thicker if it served :data:`LONG_SERVICE` steps or more.
+        drop (dense water), down to the thinnest of :data:`SKIN_RANGE` (reuse pays most where
+        water is dense); thinner down to none if it served at most one step after its own (its
+        drops strayed faster than any skin pays for: tall falls, impacts, splits, new drops;
+        every step then searches afresh) until a probe after :data:`PROBE_INTERVAL` steps;
+        thicker if it served :data:`LONG_SERVICE` steps or more.
         Neither a successor started ``early``, while this list still serves, nor one that took
         over before its own step is judged by the shortness of service."""
         if self.skin == 0:
             return SKIN if self.idle >= PROBE_INTERVAL else 0.0
         short = self.served < 2 and self.age >= self.served and not early  # not a successor taken over early
-        if len(self.pairs) > LIST_PAIRS_PER_POINT * len(self.points) or short:
+        if short:
             return 0.0 if self.skin <= SKIN_RANGE[0] else max(SKIN_RANGE[0], 0.5 * self.skin)
+        if len(self.pairs) > LIST_PAIRS_PER_POINT * len(self.points):
+            return max(SKIN_RANGE[0], 0.5 * self.skin)
         if self.served >= LONG_SERVICE:
             return min(SKIN_RANGE[1], 1.5 * self.skin)
         return self.skin

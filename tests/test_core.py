@@ -596,6 +596,30 @@ def test_predicted_search_points_follow_the_drag_free_paths(rng, ahead):
     np.testing.assert_allclose(reach, expected, atol=1e-9)
 
 
+def test_dense_water_thins_a_serving_list_skin_to_the_thinnest_but_short_service_to_none(rng):
+    """Skin policy (changes the work, never the pairs): a list holding more than
+    LIST_PAIRS_PER_POINT pairs per drop passes on half its skin, down to SKIN_RANGE[0] and no
+    further while it serves (dense water is where reuse pays most: Niagara's pool stepped in
+    about 330 ms on the thinnest skin and 460 ms with none, every step searched afresh); only
+    a list that served at most one step after its own passes on none; a sparse list that
+    served LONG_SERVICE steps passes on half as much again."""
+    points = rng.uniform(0.0, 0.1, (4000, 3))  # dense: thousands of pairs within 2 half
+    ids = np.arange(4000)
+    tasks, half = neighbors.PairList.tasks(points, np.full(4000, 0.004), ids, 1, neighbors.SKIN)
+    dense = neighbors.PairList.of([task() for task in tasks], points, ids, half, neighbors.SKIN)
+    assert len(dense.pairs) > neighbors.LIST_PAIRS_PER_POINT * len(points)
+    thinnest = neighbors.SKIN_RANGE[0]
+    serving = dataclasses.replace(dense, served=3, age=3)
+    assert serving.next_skin() == 0.5 * neighbors.SKIN
+    assert dataclasses.replace(serving, skin=thinnest).next_skin() == thinnest
+    assert dataclasses.replace(serving, skin=1.5 * thinnest).next_skin() == thinnest
+    short = dataclasses.replace(dense, skin=thinnest, served=1, age=1)
+    assert short.next_skin() == 0.0
+    assert short.next_skin(early=True) == thinnest  # a successor started early is not judged
+    sparse = dataclasses.replace(dense, pairs=dense.pairs[:10], served=neighbors.LONG_SERVICE, age=4)
+    assert sparse.next_skin() == 1.5 * neighbors.SKIN
+
+
 def test_a_successor_that_predicted_badly_still_finds_exactly_the_touching_pairs(monkeypatch, rng):
     """Built on predictions that all went wrong (the drops were thrown elsewhere), a successor
     that takes over serves with most drops searching for themselves: the candidates still hold
