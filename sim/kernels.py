@@ -317,9 +317,10 @@ def search_points(origin, rate, radius, height, value, widen, midpoint, reach) -
 def cell_counts(a, b, c, out) -> None:
     """``out[i]`` = the other points sharing point i's cell of the unit grid over coordinate
     columns ``a``, ``b``, ``c`` (N,) given in cell units (cells: floor a, floor b, floor c).
-    Counted in a table over the occupied box when it has at most 4 N + 2^20 cells, else in an
-    open-addressing hash table: O(N) however far apart the points lie. (The hash is its own
-    kernel, compiled only by a scene whose water spreads that wide.)"""
+    Counted in a table over the occupied box when it has at most 24 N + 2^20 cells (4 bytes
+    each; Niagara's 300 000 drops span 5.6 million cells of its wind, counted in 10 ms where
+    a hash took 16), else in an open-addressing hash table: O(N) however far apart the points
+    lie. (The hash is its own kernel, compiled only by a scene whose water spreads that wide.)"""
     if len(a) and not _counted_in_a_table(a, b, c, out):
         _counted_in_a_hash(a, b, c, out)
 
@@ -327,7 +328,7 @@ def cell_counts(a, b, c, out) -> None:
 @kernel(boolean(F1, F1, F1, I1))
 def _counted_in_a_table(a, b, c, out) -> bool:
     """:func:`cell_counts` in a table over the occupied box; False (nothing written) if the box
-    has more than 4 N + 2^20 cells."""
+    has more than 24 N + 2^20 cells."""
     n = len(a)
     low0 = high0 = math.floor(a[0])
     low1 = high1 = math.floor(b[0])
@@ -337,7 +338,7 @@ def _counted_in_a_table(a, b, c, out) -> bool:
         low0, high0 = min(low0, c0), max(high0, c0)
         low1, high1 = min(low1, c1), max(high1, c1)
         low2, high2 = min(low2, c2), max(high2, c2)
-    limit = 4 * n + (1 << 20)
+    limit = 24 * n + (1 << 20)
     s0, s1, s2 = high0 - low0 + 1, high1 - low1 + 1, high2 - low2 + 1
     if not (s0 <= limit and s1 <= limit and s2 <= limit and s0 * s1 <= limit and s0 * s1 * s2 <= limit):
         return False
