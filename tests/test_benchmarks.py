@@ -9,6 +9,7 @@ from conftest import ROOT, SCENES
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+import bench_cold_start
 import bench_scenes
 import bench_step
 
@@ -27,3 +28,19 @@ def test_bench_scenes_measures_a_bundled_scene_with_and_without_recording():
     row = bench_scenes.measure(SCENES / "fountain.toml", threads=1, duration=0.2, profile=3)
     assert row["bare"] > 0 and row["recorded"] > 0 and row["mb"] > 0 and row["kb_frame"] > 0
     assert "function calls" in row["profile"]
+
+
+def test_a_warm_numba_cache_compiles_nothing_where_an_empty_one_compiles_each_kernel_once(tmp_path):
+    """bench_cold_start's probe counts numba's compile events: a first run on an empty cache
+    compiles the kernels its steps use, and a second run on that cache loads every one of them
+    (a kernel not cached on disk would compile again)."""
+    scene = SCENES / "horseshoe.toml"
+    short = ["duration=0.008"]  # two steps: winds, solids' pre-filters, cell counts
+    _, cold = bench_cold_start.falls_run(scene, tmp_path / "cache", tmp_path / "cold", short, probe=True)
+    _, warm = bench_cold_start.falls_run(scene, tmp_path / "cache", tmp_path / "warm", short, probe=True)
+
+    def compiled(log: str) -> int:
+        return int(next(line.split()[2] for line in log.splitlines() if line.startswith("COMPILED")))
+
+    assert compiled(cold) >= 4 and compiled(warm) == 0
+    assert any((tmp_path / "cache").rglob("*.nbi"))

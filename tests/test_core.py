@@ -742,6 +742,25 @@ def test_cell_means_match_brute_force_over_a_global_grid(rng):
         assert np.allclose(mean[q], expected)
 
 
+def test_a_kernel_runs_one_compiled_signature_for_arrays_of_every_layout(rng):
+    """The water's column-major arrays, row-major copies and strided views, and an int where a
+    float is declared, all run the one compiled signature (a fresh install compiles each kernel
+    once) and give the same numbers; a type it cannot convert is an error, not a new compile."""
+    points = rng.normal(0.0, 1.0, (1000, 3))
+    low, high, base = np.array([-1.0, -1.0, -1.0]), np.array([1.0, 1.0, 1.0]), np.array([2.0, 0.0, 1.0])
+    results = []
+    for layout in (np.ascontiguousarray(points), np.asfortranarray(points), np.repeat(points, 2, axis=0)[::2]):
+        total = np.zeros_like(layout)
+        kernels.add_wind(total, layout, base, low, high, 0.5, True, np.zeros(0))
+        results.append(total)
+    total = np.zeros((1000, 3))
+    kernels.add_wind(total, points, base, low, high, 0, True, np.zeros(0))  # falloff given as an int
+    assert all(np.array_equal(results[0], other) for other in results[1:])
+    assert len(kernels.add_wind.dispatcher.signatures) == 1
+    with pytest.raises(TypeError):
+        kernels.add_wind(total, points.astype(np.float32), base, low, high, 0.5, True, np.zeros(0))
+
+
 @pytest.mark.parametrize("spread", [1.0, 1e5])
 def test_cell_counts_match_brute_force_in_a_table_and_in_a_hash(rng, spread):
     """Points sharing a cell are counted exactly, whether the occupied box is small enough for
