@@ -381,8 +381,8 @@ def add_wind(total, positions, base, low, high, falloff, region, shield) -> None
     """``total`` (N, 3) += one wind's air velocity at ``positions`` (N, 3): ``base`` (3,) m/s,
     weighted inside a ``region`` box [``low``, ``high``] (by the product over the axes of
     clip(depth inside / ``falloff``, 0, 1), or 1 inside and 0 outside if ``falloff`` is 0), and
-    scaled by the ``shield`` factor of each point (an empty array: none). The arithmetic is
-    numpy's elementwise expression of :func:`sim.wind.wind_velocity`, in its order."""
+    scaled by the ``shield`` factor of each point (an empty array: none). One pass per wind,
+    where numpy made a temporary of every factor."""
     shielded = len(shield) > 0
     for i in range(len(positions)):
         weight = 1.0

@@ -291,9 +291,10 @@ def _triangles(solids: Solids, start, path, radius, hits: _Candidates, active) -
             boxes = (group.low, group.high)
             kernels.sweep_boxes(near, start, path, radius, margin, *geometry, *boxes, best, normal, contact)
         else:
-            end = start[near] + path[near]
-            middle = 0.5 * (start[near] + end)
-            half = 0.5 * vec.norm(end - start[near]).max()
+            begin = start[near]
+            end = begin + path[near]
+            middle = 0.5 * (begin + end)
+            half = 0.5 * vec.norm(end - begin).max()
             drops, triangles = _tree_candidates(group, middle, near, half + margin)
             kernels.sweep_pairs(drops, triangles, start, path, radius, *geometry, best, normal, contact)
         hit = near[np.isfinite(best[near])]

@@ -14,6 +14,9 @@ import numpy as np
 from sim import kernels, neighbors
 from sim.spec import ShieldLaw, WindKind, WindSpec
 
+#: The shield factor of :func:`sim.kernels.add_wind` for air no water damps.
+NO_SHIELD = np.zeros(0)
+
 
 @dataclass(frozen=True)
 class Wind:
@@ -67,19 +70,18 @@ def gust_factor(wind: Wind, time: float) -> float:
 
 
 def wind_velocity(wind: Wind, positions: np.ndarray, time: float) -> np.ndarray:
-    """(N, 3) m/s air velocity of one wind at ``positions`` (N, 3) and ``time`` s."""
+    """(N, 3) m/s air velocity of one wind at ``positions`` (N, 3) and ``time`` s (see
+    :func:`sim.kernels.add_wind`: the direction times speed times the gust factor, weighted
+    inside a region wind's box)."""
+    velocity = np.zeros_like(positions)
+    _add_wind(velocity, wind, positions, time, NO_SHIELD)
+    return velocity
+
+
+def _add_wind(total: np.ndarray, wind: Wind, positions: np.ndarray, time: float, shield: np.ndarray) -> None:
     base = wind.direction * (wind.speed * gust_factor(wind, time))
-    if wind.kind is not WindKind.REGION:
-        return np.broadcast_to(base, positions.shape)
-    if wind.falloff > 0:
-        inside = np.minimum(positions - wind.region_min, wind.region_max - positions)
-        inside /= wind.falloff
-        np.clip(inside, 0.0, 1.0, out=inside)
-        weight = inside[:, 0] * inside[:, 1]
-        weight *= inside[:, 2]
-    else:
-        weight = np.all((positions >= wind.region_min) & (positions <= wind.region_max), axis=1).astype(float)
-    return weight[:, None] * base
+    region = wind.kind is WindKind.REGION
+    kernels.add_wind(total, positions, base, wind.region_min, wind.region_max, wind.falloff, region, shield)
 
 
 def shield_factor(wind: Wind, positions: np.ndarray) -> np.ndarray:
@@ -97,8 +99,6 @@ def air_velocity(winds: tuple[Wind, ...], positions: np.ndarray, time: float, *,
     (one pass over the points per wind, in :func:`sim.kernels.add_wind`)."""
     total = np.zeros_like(positions)
     for wind in winds:
-        base = wind.direction * (wind.speed * gust_factor(wind, time))
-        shield = shield_factor(wind, positions) if shielded else np.zeros(0)
-        region = wind.kind is WindKind.REGION
-        kernels.add_wind(total, positions, base, wind.region_min, wind.region_max, wind.falloff, region, shield)
+        shielding = shielded and wind.shield_law is not ShieldLaw.NONE
+        _add_wind(total, wind, positions, time, shield_factor(wind, positions) if shielding else NO_SHIELD)
     return total
