@@ -219,6 +219,28 @@ def listed_within(pairs, row_of, points, reach, out) -> int:
     return found
 
 
+@kernel(int64(I2, F2, F1, B1, boolean))
+def keep_pairs(pairs, points, reach, owned, exact) -> int:
+    """Keeps, in place and in their order, the ``pairs`` (P, 2) of ``points`` with at least
+    one point ``owned`` and, if ``exact``, within reach, |p_i - p_j|^2 <= (a_i + a_j)^2 with
+    ``reach`` a; returns how many (the first rows)."""
+    found = 0
+    for k in range(len(pairs)):
+        i, j = pairs[k, 0], pairs[k, 1]
+        if not (owned[i] or owned[j]):
+            continue
+        if exact:
+            g0 = points[i, 0] - points[j, 0]
+            g1 = points[i, 1] - points[j, 1]
+            g2 = points[i, 2] - points[j, 2]
+            span = reach[i] + reach[j]
+            if not g0 * g0 + g1 * g1 + g2 * g2 <= span * span:
+                continue
+        pairs[found, 0], pairs[found, 1] = i, j
+        found += 1
+    return found
+
+
 @kernel(void(I1, int64, I1, I1))
 def lookup(ids, low, table, out) -> None:
     """``out[r] = table[ids[r] - low]`` where that lies inside ``table``, else -1."""

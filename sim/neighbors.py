@@ -98,35 +98,38 @@ def pair_tasks(points: np.ndarray, reach: np.ndarray | float, threads: int = 1) 
     A few long reaches would set the query radius, and so the candidates to check, for all:
     one ``query_pairs`` takes every pair within twice the :data:`SHARED_REACH_QUANTILE` reach,
     and the points reaching farther query their own balls; exact distances then drop the
-    pairs out of reach. Large sets on several threads are cut across their longest axis into
-    slabs of equal count, each widened by twice the longest reach so that every pair lies
-    wholly inside the slab holding its lower point, which alone reports it; each task builds
-    and searches one slab's tree.
+    pairs out of reach (a scalar reach needs none: ``query_pairs`` found exactly those). Large
+    sets on several threads are cut across their longest axis into slabs of equal count, each
+    widened by twice the longest reach so that every pair lies wholly inside the slab holding
+    its lower point, which alone reports it; each task builds and searches one slab's tree.
     """
     count = len(points)
     if count < 2:
         return []
-    reach = np.broadcast_to(np.asarray(reach, dtype=float), (count,))
+    uniform = np.ndim(reach) == 0
+    reach = np.full(count, reach, dtype=float) if uniform else np.asarray(reach, dtype=float)
     longest = float(reach.max())
     shared = min(float(np.quantile(reach[::16], SHARED_REACH_QUANTILE)), longest)
     far = reach > shared
 
-    def search(rows: np.ndarray | None) -> SearchPart:
-        """Pairs within reach among ``rows`` (all points if None), as indices into ``points``."""
-        local = points if rows is None else points[rows]
+    def search(rows: np.ndarray | None, owned: np.ndarray | None = None) -> SearchPart:
+        """Pairs within reach among ``rows`` (all points if None), as indices into ``points``,
+        with at least one point ``owned`` (a bool of each of the rows; None: all are)."""
+        local, local_reach = (points, reach) if rows is None else (points[rows], reach[rows])
         tree = build_tree(local)
         pairs = tree.query_pairs(2.0 * shared, output_type="ndarray")
         seekers = np.flatnonzero(far if rows is None else far[rows])
         if len(seekers):
-            local_reach = reach if rows is None else reach[rows]
             balls = tree.query_ball_point(local[seekers], local_reach[seekers] + longest, return_sorted=False)
             i, j = _flatten(seekers, balls)
             pairs = np.concatenate([pairs, np.column_stack([np.minimum(i, j), np.maximum(i, j)])[i != j]])
-        if rows is not None:
-            pairs = rows[pairs]
-        gap = points[pairs[:, 0]] - points[pairs[:, 1]]
-        span = np.take(reach, pairs[:, 0]) + np.take(reach, pairs[:, 1])
-        return SearchPart(pairs[vec.dot(gap, gap) <= span * span], tree, rows)
+        if owned is not None or not uniform:
+            # One compiled pass over the candidates; the survivors are copied out, so that
+            # the candidates' memory is freed.
+            owned = np.ones(len(local), dtype=bool) if owned is None else owned
+            pairs = pairs[: kernels.keep_pairs(pairs, local, local_reach, owned, not uniform)]
+            pairs = pairs.copy() if rows is None else pairs
+        return SearchPart(pairs if rows is None else rows[pairs], tree, rows)
 
     if not in_slabs(count, threads):
         return [lambda: search(None)]
@@ -138,9 +141,8 @@ def pair_tasks(points: np.ndarray, reach: np.ndarray | float, threads: int = 1) 
     cuts = np.r_[-np.inf, np.quantile(sample[:, axis], np.arange(1, slabs) / slabs), np.inf]
 
     def slab(low: float, high: float) -> SearchPart:
-        part = search(np.flatnonzero((coordinate >= low) & (coordinate < high + 2.0 * longest)))
-        lower = np.minimum(coordinate[part.pairs[:, 0]], coordinate[part.pairs[:, 1]])
-        return SearchPart(part.pairs[lower < high], part.tree, part.rows)
+        rows = np.flatnonzero((coordinate >= low) & (coordinate < high + 2.0 * longest))
+        return search(rows, owned=coordinate[rows] < high)
 
     return [lambda low=low, high=high: slab(low, high) for low, high in itertools.pairwise(cuts)]
 
@@ -352,7 +354,12 @@ class PairList:
     @classmethod
     def of(cls, found: list, points: np.ndarray, ids: np.ndarray, half: float, skin: float, idle: int = 0) -> PairList:
         (low, table, rank), parts = _id_index(ids), tuple(found)
-        pairs = np.concatenate([part.pairs for part in parts]) if parts else np.zeros((0, 2), dtype=np.intp)
+        if len(parts) == 1:  # a search of one task: its pairs as they are (no copy to page in)
+            pairs = parts[0].pairs
+        else:
+            pairs = np.concatenate([part.pairs for part in parts]) if parts else np.zeros((0, 2), dtype=np.intp)
+        # The list keeps the parts' trees; their pairs are in ``pairs``, not held twice.
+        parts = tuple(dataclasses.replace(part, pairs=pairs[:0]) for part in parts)
         return cls(points, half, pairs, parts, ids, low, table, rank, skin, idle=idle)
 
     def next_skin(self, early: bool = False) -> float:

@@ -312,18 +312,37 @@ def brute_pairs(points, reach):
 
 
 @pytest.mark.parametrize("threads", [1, 2, 3])
-@pytest.mark.parametrize("far_share", [0.0, 0.01, 0.5])
+@pytest.mark.parametrize("far_share", [None, 0.0, 0.01, 0.5])
 def test_candidate_pairs_match_brute_force(monkeypatch, rng, threads, far_share):
-    """Pairs within the sum of their reaches, whether a few points reach far (they search
-    their own balls) or many do; one task, or slabs on several threads."""
+    """Pairs within the sum of their reaches, whether one reach serves all (None: a scalar),
+    a few points reach far (they search their own balls) or many do; one task, or slabs on
+    several threads."""
     monkeypatch.setattr(neighbors, "PARALLEL_POINTS", 100)  # slabs whenever there are threads
     points = rng.uniform(0, 1, (1500, 3))
     reach = np.full(1500, 0.025)
-    reach[rng.random(1500) < far_share] = rng.uniform(0.03, 0.1)
-    found = neighbors.candidate_pairs(points, reach, threads=threads)
+    if far_share is not None:
+        reach[rng.random(1500) < far_share] = rng.uniform(0.03, 0.1)
+    found = neighbors.candidate_pairs(points, 0.025 if far_share is None else reach, threads=threads)
     assert len(found) == len({tuple(p) for p in found})  # no duplicates
     assert (found[:, 0] < found[:, 1]).all()
     assert {tuple(p) for p in found} == brute_pairs(points, reach)
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+def test_a_pair_list_holds_each_pair_within_reach_once_however_it_was_cut(monkeypatch, rng, threads):
+    """A list's pairs are the pairs within twice its half reach, each once, in one search or
+    in slabs on several threads (the slab holding a pair's lower point alone reports it); the
+    list keeps its trees and holds its pairs only once."""
+    monkeypatch.setattr(neighbors, "PARALLEL_POINTS", 100)
+    points = rng.uniform(0, 1, (1500, 3))
+    reach, ids = np.full(1500, 0.02), np.arange(1500)
+    tasks, half = neighbors.PairList.tasks(points, reach, ids, threads, 0.25)
+    listed = neighbors.PairList.of(parallel.run_all(tasks, threads), points, ids, half, 0.25)
+    assert len(listed.parts) == (1 if threads == 1 else max(neighbors.SLABS, threads + 1))
+    pairs = {tuple(p) for p in listed.pairs}
+    assert len(pairs) == len(listed.pairs)
+    assert pairs == brute_pairs(points, np.full(1500, half))
+    assert all(len(part.pairs) == 0 and part.tree is not None for part in listed.parts)
 
 
 def brute_touching(start, path, radius):
