@@ -189,7 +189,7 @@ def kinetic_energy(state: State) -> float:
     total = 0.0
     for group in (state.water, state.mist):
         v = group.live("velocity")
-        total += 0.5 * float(np.dot(group.live("mass"), np.einsum("ij,ij->i", v, v)))
+        total += 0.5 * float(np.einsum("i,ij,ij->", group.live("mass"), v, v))
     return total
 
 

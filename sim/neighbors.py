@@ -740,7 +740,8 @@ def count_in_wind_cells(points: np.ndarray, direction: np.ndarray, width: float,
     u /= np.linalg.norm(u)
     v = np.cross(direction, u)
     counts = np.empty(len(points), dtype=np.int64)
-    kernels.cell_counts(points @ (direction / depth), points @ (u / width), points @ (v / width), counts)
+    along = (vec.along(points, axis / size) for axis, size in ((direction, depth), (u, width), (v, width)))
+    kernels.cell_counts(*along, counts)
     return counts
 
 

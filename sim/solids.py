@@ -246,8 +246,8 @@ def _spheres(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.nda
 
 def _planes(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, hits: _Candidates) -> None:
     for point, normal, solid in zip(solids.plane_point, solids.plane_normal, solids.plane_solid):
-        height = (start - point) @ normal - radius
-        rate = path @ normal
+        height = vec.along(start, normal) - (float(point @ normal) + radius)
+        rate = vec.along(path, normal)
         hit = np.flatnonzero((height < 0) | ((rate < 0) & (height + rate < 0)))
         if len(hit) == 0:
             continue
@@ -346,7 +346,7 @@ def near_surface(solids: Solids, points: np.ndarray, reach: np.ndarray) -> np.nd
         gap = points - center
         near |= vec.norm(gap) < sphere_radius + reach
     for point, normal in zip(solids.plane_point, solids.plane_normal):
-        near |= (points - point) @ normal < reach
+        near |= vec.along(points, normal) - float(point @ normal) < reach
     margin = float(reach.max())
     still = np.zeros_like(points)
     for group in solids.triangle_groups:

@@ -7,7 +7,10 @@ broadcasting a per-row scalar or a constant vector costs several times more (fig
 README's performance section).
 
 numpy reduces an (N, 3) array along axis 0, or takes row norms with ``linalg.norm``, several
-times slower than column-wise or ``einsum`` forms; these are the hot-path spellings.
+times slower than column-wise or ``einsum`` forms; these are the hot-path spellings. Products
+with ``@`` (``np.dot``) go to BLAS, whose thread pool then spins on the cores the step's own
+threads need (on this project's 2-core machine, a third of the CPU time of a large step): the
+hot path projects with :func:`along` instead.
 """
 
 from __future__ import annotations
@@ -33,6 +36,15 @@ def zero_rows(count: int) -> np.ndarray:
 def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(N,) row-wise dot products of (N, 3) arrays."""
     return np.einsum("ij,ij->i", a, b)
+
+
+def along(a: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """(N,) components of the rows of ``a`` (N, 3) along ``direction`` (3,): a @ direction,
+    column by column and without BLAS."""
+    out = a[:, 0] * direction[0]
+    out += a[:, 1] * direction[1]
+    out += a[:, 2] * direction[2]
+    return out
 
 
 def norm(a: np.ndarray) -> np.ndarray:
