@@ -219,6 +219,14 @@ def listed_within(pairs, row_of, points, reach, out) -> int:
     return found
 
 
+@kernel(void(F2, F1, F1))
+def along(a, direction, out) -> None:
+    """``out[i]`` = a_i . direction for the rows of ``a`` (N, 3), summed in axis order."""
+    d0, d1, d2 = direction[0], direction[1], direction[2]
+    for i in range(a.shape[0]):
+        out[i] = a[i, 0] * d0 + a[i, 1] * d1 + a[i, 2] * d2
+
+
 @kernel(int64(I2, F2, F1, B1, boolean))
 def keep_pairs(pairs, points, reach, owned, exact) -> int:
     """Keeps, in place and in their order, the ``pairs`` (P, 2) of ``points`` with at least

@@ -19,6 +19,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from sim import kernels
+
 #: Rows per block for chains of elementwise work: a block's temporaries stay in the CPU cache.
 BLOCK_ROWS = 8192
 
@@ -40,10 +42,10 @@ def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def along(a: np.ndarray, direction: np.ndarray) -> np.ndarray:
     """(N,) components of the rows of ``a`` (N, 3) along ``direction`` (3,): a @ direction,
-    column by column and without BLAS."""
-    out = a[:, 0] * direction[0]
-    out += a[:, 1] * direction[1]
-    out += a[:, 2] * direction[2]
+    without BLAS, in one compiled pass over either layout (column by column in numpy, a
+    row-major array would take three strided passes)."""
+    out = np.empty(len(a))
+    kernels.along(a, np.asarray(direction, dtype=float), out)
     return out
 
 

@@ -780,6 +780,16 @@ def test_a_kernel_runs_one_compiled_signature_for_arrays_of_every_layout(rng):
         kernels.add_wind(total, points.astype(np.float32), base, low, high, 0.5, True, np.zeros(0))
 
 
+def test_projections_along_a_direction_are_the_rows_dot_products_in_every_layout(rng):
+    """vec.along(a, d) = a @ d (summed in axis order: exactly a0 d0 + a1 d1 + a2 d2) for the
+    water's column-major arrays, the mist's row-major ones and strided views."""
+    points, direction = rng.normal(0.0, 3.0, (1000, 3)), np.array([0.36, -0.48, 0.8])
+    expected = points[:, 0] * direction[0] + points[:, 1] * direction[1] + points[:, 2] * direction[2]
+    for layout in (np.ascontiguousarray(points), np.asfortranarray(points), np.repeat(points, 2, axis=0)[::2]):
+        assert np.array_equal(vec.along(layout, direction), expected)
+    assert np.allclose(vec.along(points, direction), points @ direction, rtol=1e-14, atol=1e-14)
+
+
 @pytest.mark.parametrize("spread", [1.0, 1e5])
 def test_cell_counts_match_brute_force_in_a_table_and_in_a_hash(rng, spread):
     """Points sharing a cell are counted exactly, whether the occupied box is small enough for
