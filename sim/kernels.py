@@ -199,21 +199,25 @@ def settle(listed_row, points, listed_points, reach, height, value, widen, half,
     return strays, strays + later, strays + further
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _within_reach(points, reach, i, j) -> bool:
+    """Points i and j lie within the sum of their reaches: |p_i - p_j|^2 <= (a_i + a_j)^2."""
+    g0 = points[i, 0] - points[j, 0]
+    g1 = points[i, 1] - points[j, 1]
+    g2 = points[i, 2] - points[j, 2]
+    span = reach[i] + reach[j]
+    return g0 * g0 + g1 * g1 + g2 * g2 <= span * span
+
+
 @kernel(int64(I2, I1, F2, F1, I2))
 def listed_within(pairs, row_of, points, reach, out) -> int:
     """The listed ``pairs`` (P, 2) of list rows whose drops are both settled (``row_of`` >= 0)
-    and within reach, |m_i - m_j|^2 <= (a_i + a_j)^2, written to ``out`` as this step's rows
+    and within reach (:func:`_within_reach`), written to ``out`` as this step's rows
     (i < j) in list order; returns how many."""
     found = 0
     for k in range(len(pairs)):
         i, j = row_of[pairs[k, 0]], row_of[pairs[k, 1]]
-        if i < 0 or j < 0:
-            continue
-        g0 = points[i, 0] - points[j, 0]
-        g1 = points[i, 1] - points[j, 1]
-        g2 = points[i, 2] - points[j, 2]
-        span = reach[i] + reach[j]
-        if g0 * g0 + g1 * g1 + g2 * g2 <= span * span:
+        if i >= 0 and j >= 0 and _within_reach(points, reach, i, j):
             out[found, 0], out[found, 1] = min(i, j), max(i, j)
             found += 1
     return found
@@ -230,22 +234,15 @@ def along(a, direction, out) -> None:
 @kernel(int64(I2, F2, F1, B1, boolean))
 def keep_pairs(pairs, points, reach, owned, exact) -> int:
     """Keeps, in place and in their order, the ``pairs`` (P, 2) of ``points`` with at least
-    one point ``owned`` and, if ``exact``, within reach, |p_i - p_j|^2 <= (a_i + a_j)^2 with
-    ``reach`` a; returns how many (the first rows)."""
+    one point ``owned`` (an empty array: every point is) and, if ``exact``, within reach
+    (:func:`_within_reach`); returns how many (the first rows)."""
+    anyone = len(owned) == 0
     found = 0
     for k in range(len(pairs)):
         i, j = pairs[k, 0], pairs[k, 1]
-        if not (owned[i] or owned[j]):
-            continue
-        if exact:
-            g0 = points[i, 0] - points[j, 0]
-            g1 = points[i, 1] - points[j, 1]
-            g2 = points[i, 2] - points[j, 2]
-            span = reach[i] + reach[j]
-            if not g0 * g0 + g1 * g1 + g2 * g2 <= span * span:
-                continue
-        pairs[found, 0], pairs[found, 1] = i, j
-        found += 1
+        if (anyone or owned[i] or owned[j]) and (not exact or _within_reach(points, reach, i, j)):
+            pairs[found, 0], pairs[found, 1] = i, j
+            found += 1
     return found
 
 

@@ -26,6 +26,9 @@ from sim import kernels, parallel, vec
 if TYPE_CHECKING:
     from sim.motion import Flight
 
+#: ``owned`` of :func:`sim.kernels.keep_pairs` when every point is.
+EVERY = np.zeros(0, dtype=bool)
+
 #: Below this many points a pair search is one task (a thread costs ~50 us).
 PARALLEL_POINTS = 40_000
 #: Slabs a large pair search is cut into (at least; one more than the threads): beside the
@@ -112,9 +115,9 @@ def pair_tasks(points: np.ndarray, reach: np.ndarray | float, threads: int = 1) 
     shared = min(float(np.quantile(reach[::16], SHARED_REACH_QUANTILE)), longest)
     far = reach > shared
 
-    def search(rows: np.ndarray | None, owned: np.ndarray | None = None) -> SearchPart:
+    def search(rows: np.ndarray | None, owned: np.ndarray = EVERY) -> SearchPart:
         """Pairs within reach among ``rows`` (all points if None), as indices into ``points``,
-        with at least one point ``owned`` (a bool of each of the rows; None: all are)."""
+        with at least one point ``owned`` (a bool of each of the rows; empty: all are)."""
         local, local_reach = (points, reach) if rows is None else (points[rows], reach[rows])
         tree = build_tree(local)
         pairs = tree.query_pairs(2.0 * shared, output_type="ndarray")
@@ -123,12 +126,11 @@ def pair_tasks(points: np.ndarray, reach: np.ndarray | float, threads: int = 1) 
             balls = tree.query_ball_point(local[seekers], local_reach[seekers] + longest, return_sorted=False)
             i, j = _flatten(seekers, balls)
             pairs = np.concatenate([pairs, np.column_stack([np.minimum(i, j), np.maximum(i, j)])[i != j]])
-        if owned is not None or not uniform:
-            # One compiled pass over the candidates; the survivors are copied out, so that
-            # the candidates' memory is freed.
-            owned = np.ones(len(local), dtype=bool) if owned is None else owned
+        if len(owned) or not uniform:
+            # One compiled pass over the candidates; the survivors are copied out (by the
+            # gather of their rows, or a copy), so that the candidates' memory is freed.
             pairs = pairs[: kernels.keep_pairs(pairs, local, local_reach, owned, not uniform)]
-            pairs = pairs.copy() if rows is None else pairs
+            return SearchPart(pairs.copy() if rows is None else rows[pairs], tree, rows)
         return SearchPart(pairs if rows is None else rows[pairs], tree, rows)
 
     if not in_slabs(count, threads):
@@ -494,9 +496,7 @@ class ListView:
         if len(strays):
             k, rows = self.balls(self.points[strays], self.reach[strays])
             pairs = np.column_stack([strays[k], rows])
-            gap = self.points[pairs[:, 0]] - self.points[pairs[:, 1]]
-            span = np.take(self.reach, pairs[:, 0]) + np.take(self.reach, pairs[:, 1])
-            found.append(pairs[vec.dot(gap, gap) <= span * span])
+            found.append(pairs[: kernels.keep_pairs(pairs, self.points, self.reach, EVERY, True)])
             if len(strays) > 1:
                 found.append(strays[candidate_pairs(self.points[strays], self.reach[strays])])
         return unique_pairs(np.concatenate(found))
