@@ -7,7 +7,8 @@ mean and best step, and peak memory per particle. A sheet of 3 mm drops (spacing
 ~1 cm, all physics on: drag, a shielded wind, collisions, a pool, mist) is pre-filled, then
 stepped (6 steps untimed first: a run's first pair lists and their successors, as in any run
 of more than a few steps). With --record the Rerun and MCAP sinks are attached and their cost reported.
---threads 1 runs the step on one thread.
+--threads 1 runs the step on one thread. Steps donate their state (``sim.step(..., donate=True)``)
+as ``falls run``'s do; --copy times the step that leaves its input unchanged instead.
 """
 
 from __future__ import annotations
@@ -80,19 +81,19 @@ def state_bytes(state: sim.State) -> int:
     return held
 
 
-def bench(particles: int, steps: int, threads: int) -> dict:
+def bench(particles: int, steps: int, threads: int, donate: bool = True) -> dict:
     rng = np.random.default_rng(1)
     spec = sheet_scene(particles)
     model, state = sim.build(spec, rng=rng)
     state = prefill(model, state, particles, rng)
     # Warm-up: a run's first steps build its first pair lists and start their successors.
     for _ in range(WARM_UP):
-        state = sim.step(model, state, spec.dt, rng=rng, threads=threads).state
+        state = sim.step(model, state, spec.dt, rng=rng, threads=threads, donate=donate).state
     live, times = [], []
     for _ in range(steps):
         live.append(state.water.count + state.mist.count)
         begin = time.perf_counter()
-        state = sim.step(model, state, spec.dt, rng=rng, threads=threads).state
+        state = sim.step(model, state, spec.dt, rng=rng, threads=threads, donate=donate).state
         times.append(time.perf_counter() - begin)
     # All steps count: the pair list is rebuilt every few steps, so a median step would hide
     # the rebuilds (this shared 2-core VM drifts by +-30 %, so compare runs alternately).
@@ -100,7 +101,7 @@ def bench(particles: int, steps: int, threads: int) -> dict:
     # Peak memory of one more step (tracemalloc slows numpy down, so it is not timed).
     tracemalloc.start()
     held = tracemalloc.get_traced_memory()[0]
-    state = sim.step(model, state, spec.dt, rng=rng, threads=threads).state
+    state = sim.step(model, state, spec.dt, rng=rng, threads=threads, donate=donate).state
     peak = tracemalloc.get_traced_memory()[1] - held
     tracemalloc.stop()
     return {
@@ -128,7 +129,9 @@ def bench_recording(particles: int, steps: int, threads: int, rounds: int = 5) -
         framer = Framer(every_step, steps, spec.dt)
         begin = time.perf_counter()
         for index in range(steps):
-            result = sim.step(model, state, spec.dt, rng=step_rng, threads=threads)
+            result = sim.step(
+                model, state, spec.dt, rng=step_rng, threads=threads, donate=index > 0
+            )  # start serves each round
             state = result.state
             live += state.water.count + state.mist.count
             frame = StepFrame.of(index, result, framer.draw(index, state) if sinks else None, seen, model)
@@ -171,6 +174,7 @@ def main() -> None:
         "--default-malloc", action="store_true", help="leave glibc's allocator as it is (falls run tunes it)"
     )
     parser.add_argument("--threads", type=int, default=2, help="threads the step runs on")
+    parser.add_argument("--copy", action="store_true", help="steps copy their input state (no donation)")
     args = parser.parse_args()
     if not args.default_malloc:
         retain_freed_memory()
@@ -186,7 +190,7 @@ def main() -> None:
         return
     print(f"{'particles':>10} {'M p-steps/s':>12} {'mean ms':>10} {'best ms':>8} {'peak B/particle':>16}")
     for size in args.sizes:
-        r = bench(size, args.steps, args.threads)
+        r = bench(size, args.steps, args.threads, donate=not args.copy)
         print(
             f"{r['particles']:>10} {r['rate'] / 1e6:>12.2f} {r['step_ms']:>10.1f} {r['best_ms']:>8.1f}"
             f" {r['bytes_per_particle']:>16.0f}"

@@ -274,7 +274,7 @@ def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, t
         bar = _progress(progress, spec.step_count, spec.name)
         seen: set[str] = set()
         for index in range(spec.step_count):
-            result = sim.step(model, state, spec.dt, rng=rng, threads=threads)
+            result = sim.step(model, state, spec.dt, rng=rng, threads=threads, donate=True)  # no other holder
             state = result.state
             steps_done = index + 1
             frame = StepFrame.of(index, result, framer.draw(index, state) if drawn else None, seen, model)

@@ -109,6 +109,15 @@ class Particles:
             out[name] = dst
         return type(self)(**out, count=self.count)
 
+    def reorder(self, order: np.ndarray, skip: tuple[str, ...] = ()) -> None:
+        """Put live row ``order[k]`` (count,) at row k of every field, in place (one field's
+        live rows of scratch at a time); the live rows of the ``skip`` fields are left as they
+        are, for the caller to rewrite."""
+        for name in self.FIELDS:
+            if name not in skip:
+                array = getattr(self, name)
+                array[: self.count] = array[order]
+
     def remove(self, mask: np.ndarray) -> None:
         """Drop live rows where ``mask`` (count,) is true, filling holes from the tail (O(k))."""
         dead = np.flatnonzero(mask)

@@ -23,8 +23,20 @@ class StepResult:
     events: StepEvents
 
 
-def step(model: Model, state: State, dt: float, *, rng: Streams | np.random.Generator, threads: int = 1) -> StepResult:
-    """Advance ``state`` by ``dt`` seconds; the input state is not modified.
+def step(
+    model: Model,
+    state: State,
+    dt: float,
+    *,
+    rng: Streams | np.random.Generator,
+    threads: int = 1,
+    donate: bool = False,
+) -> StepResult:
+    """Advance ``state`` by ``dt`` seconds. The input state is not modified, unless ``donate``
+    is set: then the step advances that state in place and returns it as the result's state,
+    for a caller that keeps no other reference to it (a run's loop). Donating saves a copy of
+    every particle field, in time and in memory (at 100 000 drops about a quarter of the
+    step's peak); the results are identical either way.
 
     The mechanisms of Howes & Forrest, in order:
 
@@ -46,7 +58,7 @@ def step(model: Model, state: State, dt: float, *, rng: Streams | np.random.Gene
     if not dt > 0:
         raise ValueError(f"dt must be > 0 s, got {dt}")
     streams = Streams.of(rng)
-    out, flight = _begin(state)
+    out, flight = _begin(state, donate)
     overflow = np.zeros(len(Overflow), dtype=np.int64)
     # 1. Emission: new drops fly from their launch moments.
     emitted = emit.launch(model, out, flight, dt, overflow, rng=streams.emission)
@@ -86,8 +98,9 @@ def _move(model: Model, state: State, flight: Flight, dt: float, *, rng) -> None
     mist.move(model, state.mist, state.water, state.time, dt, rng=rng)
 
 
-def _begin(state: State) -> tuple[State, Flight]:
-    """A copy of ``state`` to step, and its water's flights starting where the drops are.
+def _begin(state: State, donate: bool) -> tuple[State, Flight]:
+    """The state to step (a copy of ``state``, or ``state`` itself if it is donated), and its
+    water's flights starting where the drops are.
 
     Every :data:`SORT_INTERVAL` steps the rows are re-sorted spatially on the way. Positions,
     velocities and displacements are left to be written by the step (the motion writes the
@@ -95,10 +108,17 @@ def _begin(state: State) -> tuple[State, Flight]:
     water = state.water
     n = water.count
     order = neighbors.morton_order(water.live("position")) if state.step_index % SORT_INTERVAL == 0 else None
-    moving = water.copy(order, fresh=("position", "velocity", "displacement"))
     flight = Flight.empty(water.capacity)
     flight.start[:n] = water.position[:n] if order is None else water.position[order]
     flight.velocity[:n] = water.velocity[:n] if order is None else water.velocity[order]
     flight.begin[:n] = 0.0
     flight.count = flight.launched = n
-    return state.copy(water=moving), flight
+    if donate:
+        if order is not None:
+            water.reorder(order, skip=FRESH)
+        return state, flight
+    return state.copy(water=water.copy(order, fresh=FRESH)), flight
+
+
+#: Water fields every step rewrites for all its live drops (from the flights' start values).
+FRESH = ("position", "velocity", "displacement")

@@ -12,6 +12,7 @@ from conftest import SCENES, quiet, run, scene
 import sim
 from pipeline import scenes
 from sim import geometry, kernels, motion, neighbors, pairs, parallel, vec
+from sim.step import SORT_INTERVAL
 
 JET = {"kind": "nozzle", "position": [0, 0, 1], "direction": [0.3, 0, 1], "speed": 5.0, "rate": 2000, "spread_deg": 8}
 POOL = {"kind": "plane", "material": "pool"}
@@ -300,6 +301,33 @@ def test_step_does_not_modify_its_input():
     for name in sim.Particles.FIELDS:
         assert np.array_equal(state.water.live(name), snapshot.water.live(name))
     assert state.time == snapshot.time and state.water.count == snapshot.water.count
+
+
+def test_a_donated_step_advances_its_input_in_place_to_the_same_result():
+    """Donating the state, as a run's loop does, changes where the result lives, not what it is:
+    through emission, contacts, splits, mist and the spatial re-sorts of the rows (every
+    SORT_INTERVAL steps), every field and event count equals the pure step's, bit for bit."""
+    spec = scene(**BUSY)
+    steps = 3 * SORT_INTERVAL + 5
+    pure_rng, donated_rng = sim.Streams.from_seed(5), sim.Streams.from_seed(5)
+    model, pure = sim.build(spec, rng=pure_rng)
+    _, donated = sim.build(spec, rng=donated_rng)
+    for _ in range(steps):
+        kept = pure
+        a = sim.step(model, pure, spec.dt, rng=pure_rng)
+        b = sim.step(model, donated, spec.dt, rng=donated_rng, donate=True)
+        assert a.state is not kept and b.state is donated  # advanced in place
+        pure, donated = a.state, b.state
+        assert pure.water.count == donated.water.count and pure.mist.count == donated.mist.count
+        for group in ("water", "mist"):
+            for name in getattr(pure, group).FIELDS:
+                assert np.array_equal(getattr(pure, group).live(name), getattr(donated, group).live(name)), name
+        assert (len(a.events.impacts), len(a.events.splits), len(a.events.mist)) == (
+            len(b.events.impacts),
+            len(b.events.splits),
+            len(b.events.mist),
+        )
+    assert pure.water.count > 100 and len(a.events.impacts) and pure.mist.count  # the mechanisms were busy
 
 
 # --- searches and geometry ---------------------------------------------------------------------
