@@ -77,7 +77,9 @@ def state_bytes(state: sim.State) -> int:
     if listed is not None:
         held += listed.points.nbytes + listed.pairs.nbytes + listed.ids.nbytes
         held += sum(a.nbytes for a in (listed.table, listed.rank) if a is not None)
-        held += sum(part.tree.data.nbytes + part.tree.indices.nbytes for part in listed.parts if part.tree is not None)
+        for tree in (part.tree for part in listed.parts if part.tree is not None):
+            # A tree over all the list's points holds them, not a copy (see neighbors.search_points).
+            held += tree.indices.nbytes + (0 if np.shares_memory(tree.data, listed.points) else tree.data.nbytes)
     return held
 
 

@@ -273,7 +273,8 @@ def search_points(origin: np.ndarray, rate: np.ndarray, radius: np.ndarray) -> t
     drop (at its height) widens its search.
     """
     count = len(radius)
-    midpoint, reach = vec.empty_rows(count), np.empty(count)
+    # Row-major, as cKDTree keeps its points: a tree over all of them holds these, not a copy.
+    midpoint, reach = np.empty((count, 3)), np.empty(count)
     if count == 0:
         return midpoint, reach, Drift.constant(np.zeros(3))
     sample = rate[::16]
