@@ -446,6 +446,32 @@ def near_sphere(start, path, radius, center, sphere_radius, out) -> int:
     return found
 
 
+@kernel(int64(F2, F2, F1, float64, F1, I1, F1, F2))
+def plane_hits(start, path, radius, offset, normal, rows, fraction, contact) -> int:
+    """The moves from ``start`` by ``path`` (N, 3) of spheres of ``radius`` (N,) that meet the
+    plane x . ``normal`` = ``offset`` (from its front; ``normal`` (3,) a unit vector): with the
+    height h = start . n - (offset + r) and the rate v = path . n, those already touching
+    (h < 0) or reaching it in the move (v < 0, h + v < 0). Writes each one's row to ``rows``,
+    its step ``fraction`` (0 if touching, else h / -v) and its ``contact`` start + fraction
+    path - min(h, 0) n (pushed back out of the plane); returns how many. The numpy expressions
+    of :func:`sim.solids.first_hits`, in the same order."""
+    n0, n1, n2 = normal[0], normal[1], normal[2]
+    found = 0
+    for i in range(len(radius)):
+        height = (start[i, 0] * n0 + start[i, 1] * n1 + start[i, 2] * n2) - (offset + radius[i])
+        rate = path[i, 0] * n0 + path[i, 1] * n1 + path[i, 2] * n2
+        if height < 0 or (rate < 0 and height + rate < 0):
+            f = 0.0 if height < 0 else height / (-rate if rate < 0 else 1.0)
+            inside = min(height, 0.0)
+            rows[found] = i
+            fraction[found] = f
+            contact[found, 0] = start[i, 0] + f * path[i, 0] - inside * n0
+            contact[found, 1] = start[i, 1] + f * path[i, 1] - inside * n1
+            contact[found, 2] = start[i, 2] + f * path[i, 2] - inside * n2
+            found += 1
+    return found
+
+
 @kernel(int64(F2, F2, float64, F1, F1, B1, I1))
 def near_box(start, path, margin, low, high, active, out) -> int:
     """Writes to ``out`` the ``active`` rows whose swept box, min(start, start + path) -

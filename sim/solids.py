@@ -245,16 +245,15 @@ def _spheres(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.nda
 
 
 def _planes(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, hits: _Candidates) -> None:
+    """Each plane's hits, in one compiled pass over the moves (:func:`sim.kernels.plane_hits`)."""
+    count = len(radius)
+    rows, fraction, contact = np.empty(count, dtype=np.intp), np.empty(count), np.empty((count, 3))
     for point, normal, solid in zip(solids.plane_point, solids.plane_normal, solids.plane_solid):
-        height = vec.along(start, normal) - (float(point @ normal) + radius)
-        rate = vec.along(path, normal)
-        hit = np.flatnonzero((height < 0) | ((rate < 0) & (height + rate < 0)))
-        if len(hit) == 0:
-            continue
-        h, v = height[hit], rate[hit]
-        fraction = np.where(h < 0, 0.0, h / np.where(v < 0, -v, 1.0))
-        contact = start[hit] + fraction[:, None] * path[hit] - np.minimum(h, 0.0)[:, None] * normal
-        hits.offer(hit, fraction, np.broadcast_to(normal, (len(hit), 3)).copy(), solid, contact)
+        found = kernels.plane_hits(start, path, radius, float(point @ normal), normal, rows, fraction, contact)
+        if found:
+            # Copied out, so that the scratch serves the next plane and is freed with the call.
+            normals = np.broadcast_to(normal, (found, 3)).copy()
+            hits.offer(rows[:found].copy(), fraction[:found].copy(), normals, solid, contact[:found].copy())
 
 
 def _near_group(group: TriangleGroup, start: np.ndarray, path: np.ndarray, margin: float, active) -> np.ndarray:

@@ -818,6 +818,36 @@ def test_projections_along_a_direction_are_the_rows_dot_products_in_every_layout
     assert np.allclose(vec.along(points, direction), points @ direction, rtol=1e-14, atol=1e-14)
 
 
+def test_plane_hits_are_the_swept_spheres_that_touch_or_cross_the_plane(rng):
+    """A sphere of radius r moving from s by p meets the plane x . n = c if it already touches
+    it (h = s . n - (c + r) < 0: fraction 0, contact pushed out by -h along n) or crosses it in
+    the move (p . n < 0 and h + p . n < 0: fraction h / -p . n, contact s + fraction p). The
+    compiled pass gives exactly these numbers, in row order, for either array layout."""
+    count = 4000
+    normal = np.array([0.36, -0.48, 0.8])
+    start = rng.normal(0.0, 0.05, (count, 3)) + 0.02 * normal
+    path = rng.normal(0.0, 0.03, (count, 3))
+    radius = rng.uniform(1e-3, 5e-3, count)
+    offset = 0.01
+    height = start @ normal - (offset + radius)
+    rate = path @ normal
+    hit = np.flatnonzero((height < 0) | ((rate < 0) & (height + rate < 0)))
+    fraction = np.where(height[hit] < 0, 0.0, height[hit] / -rate[hit])
+    contact = start[hit] + fraction[:, None] * path[hit] - np.minimum(height[hit], 0.0)[:, None] * normal
+    assert 0 < len(hit) < count and (fraction > 0).any() and (fraction == 0).any()  # both kinds of hit
+    for layout in (np.ascontiguousarray, np.asfortranarray):
+        rows, found_fraction, found_contact = np.empty(count, dtype=np.intp), np.empty(count), np.empty((count, 3))
+        found = kernels.plane_hits(
+            layout(start), layout(path), radius, offset, normal, rows, found_fraction, found_contact
+        )
+        assert np.array_equal(rows[:found], hit)
+        assert np.allclose(found_fraction[:found], fraction, rtol=1e-12, atol=0)
+        assert np.allclose(found_contact[:found], contact, rtol=0, atol=1e-15)
+    # Crossing drops end on the plane at their contact: (contact . n - c) = r.
+    crossing = fraction > 0
+    assert np.allclose(contact[crossing] @ normal - offset, radius[hit][crossing], rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("spread", [1.0, 1e5])
 def test_cell_counts_match_brute_force_in_a_table_and_in_a_hash(rng, spread):
     """Points sharing a cell are counted exactly, whether the occupied box is small enough for
