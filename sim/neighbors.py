@@ -237,9 +237,12 @@ class Drift:
         if slabs < 2:
             return cls.constant(np.median(shift, axis=0))
         per = count // slabs
-        order = np.argsort(z, kind="stable")[: slabs * per]
-        height = np.median(z[order].reshape(slabs, per), axis=1)
-        value = np.median(shift[order].reshape(slabs, per, 3), axis=1)
+        # Slabs of the sample sorted by height (ties in any order: the drift shapes the
+        # search's work, never its pairs); medians from each slab sorted.
+        order = np.argsort(z)[: slabs * per]
+        middle = [(per - 1) // 2, per // 2]
+        height = z[order].reshape(slabs, per)[:, middle].mean(axis=1)
+        value = np.sort(shift[order].reshape(slabs, per, 3), axis=1)[:, middle].mean(axis=1)
         if not height[-1] > height[0]:  # water at one height (a flat sheet): one shift
             return cls.constant(np.median(shift, axis=0))
         # Knots evenly spaced over the slabs' heights, so that a drop finds its own at once.
