@@ -207,13 +207,22 @@ class _Candidates:
         if len(self.parts) == 1:  # one solid's hits: rows already ascending and distinct
             index, fraction, normal, solid, contact = self.parts[0]
             return Hits(index, fraction, normal, np.ascontiguousarray(solid), contact)
+        # Each row's earliest offer, the first offered among equal fractions (a NaN fraction
+        # only where nothing else was offered): one pass over the offers, no sort.
         index, fraction, normal, solid, contact = (np.concatenate(column) for column in zip(*self.parts))
-        order = np.lexsort((fraction, index))
-        index = index[order]
-        first = np.ones(len(index), dtype=bool)
-        first[1:] = index[1:] != index[:-1]
-        keep = order[first]
-        return Hits(index[first], fraction[keep], normal[keep], solid[keep], contact[keep])
+        rows = int(index.max()) + 1
+        best, chosen = np.full(rows, np.nan), np.full(rows, -1, dtype=np.intp)
+        start = 0
+        for part in self.parts:
+            at = index[start : start + len(part[0])]
+            offered = fraction[start : start + len(part[0])]
+            held = best[at]
+            better = (chosen[at] < 0) | (offered < held) | (np.isnan(held) & ~np.isnan(offered))
+            best[at[better]] = offered[better]
+            chosen[at[better]] = start + np.flatnonzero(better)
+            start += len(part[0])
+        keep = chosen[chosen >= 0]
+        return Hits(index[keep], fraction[keep], normal[keep], solid[keep], contact[keep])
 
 
 def _spheres(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, hits: _Candidates) -> None:

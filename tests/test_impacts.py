@@ -396,7 +396,28 @@ def test_swept_test_finds_the_earliest_of_several_solids():
     assert np.allclose(hits.normal[0], [0, 0, 1])
 
 
-# --- splitting -------------------------------------------------------------------------------
+def test_each_drop_keeps_its_earliest_offered_hit_and_ties_go_to_the_first_solid(rng):
+    """Of the hits several solids offer a drop, the earliest fraction wins; among equal
+    fractions the solid offered first (solids are tested in the scene's order); a drop no
+    solid offered is not hit. Checked against every drop's offers one by one."""
+    found = solids._Candidates()
+    offers: dict[int, list[tuple[float, int]]] = {}
+    for solid in range(4):
+        rows = np.sort(rng.choice(200, 120, replace=False))
+        fraction = rng.choice([0.0, 0.25, 0.5, 0.75], len(rows))  # many ties
+        found.offer(rows, fraction, rng.normal(size=(len(rows), 3)), solid, rng.normal(size=(len(rows), 3)))
+        for row, f in zip(rows, fraction):
+            offers.setdefault(int(row), []).append((float(f), solid))
+    hits = found.earliest()
+    assert list(hits.rows) == sorted(offers)
+    for row, f, solid in zip(hits.rows, hits.fraction, hits.solid):
+        first = min(offers[int(row)], key=lambda offer: offer[0])  # min keeps the first of equals
+        assert (f, solid) == first
+        part = found.parts[solid]
+        assert np.array_equal(hits.contact[hits.rows == row][0], part[4][part[0] == row][0])
+
+
+# --- splitting ---# --- splitting -------------------------------------------------------------------------------
 
 
 def split_once(incoming, *, restitution=0.6, spread=0.5, split_speed=3.0, radius=2e-3, min_radius=2.5e-4):
