@@ -1,13 +1,16 @@
 """Time ``falls run``'s start on an empty numba cache (a fresh install) and on a warm one.
 
-    python benchmarks/bench_cold_start.py [SCENE] [--repeat N] [--steps K] [--compile]
+    python benchmarks/bench_cold_start.py [SCENE] [--repeat N] [--steps K] [--compile] [--no-warm-up]
 
 Each repeat runs ``falls run SCENE`` for ``--steps`` steps (default 1) as a new process twice:
 first with ``NUMBA_CACHE_DIR`` pointing at an empty folder, so every kernel the steps use is
 compiled, then again on the cache that run filled. The wall times are of the whole command:
-interpreter start, imports, scene set-up, the steps, the recordings closed. ``--compile`` also
-runs the scene's whole duration once on an empty cache and sums numba's compile events
-(top-level compilations only), the compiling a first run after an install pays in all.
+interpreter start, imports, scene set-up, the steps, the recordings closed. On an empty cache
+``falls run`` compiles the kernels in a second process beside its imports
+(:mod:`pipeline.warmup`); ``--no-warm-up`` times it without (``FALLS_WARM_UP=0``). ``--compile``
+also runs the scene's whole duration once on an empty cache, with the warm-up off, and sums
+numba's compile events (top-level compilations only): the compiling a first run after an
+install needs in all.
 """
 
 from __future__ import annotations
@@ -47,11 +50,16 @@ finally:
 """
 
 
-def falls_run(scene: Path, cache: Path, out: Path, overrides: list[str], probe: bool = False) -> tuple[float, str]:
-    """Wall time (s) and stderr of one ``falls run`` in a new process with numba's ``cache``."""
+def falls_run(
+    scene: Path, cache: Path, out: Path, overrides: list[str], probe: bool = False, warm_up: bool = True
+) -> tuple[float, str]:
+    """Wall time (s) and stderr of one ``falls run`` in a new process with numba's ``cache``
+    (the ``probe`` counts the compiling in that process, with the warm-up off)."""
     sets = [arg for value in overrides for arg in ("--set", value)]
     command = [sys.executable, "-c", COMPILE_PROBE] if probe else [sys.executable, "-m", "pipeline.entry", "run"]
     environment = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
+    if probe or not warm_up:
+        environment["FALLS_WARM_UP"] = "0"
     started = time.perf_counter()
     done = subprocess.run(
         [*command, str(scene), *sets, "--out", str(out)], cwd=ROOT, env=environment, capture_output=True, text=True
@@ -68,6 +76,7 @@ def main() -> int:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--steps", type=int, default=1, help="steps of each timed run")
     parser.add_argument("--compile", action="store_true", help="also sum the compiling of a whole run")
+    parser.add_argument("--no-warm-up", action="store_true", help="compile in the run's own process only")
     args = parser.parse_args()
     sys.path.insert(0, str(ROOT))
     from pipeline import scenes
@@ -78,8 +87,9 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as scratch:
         for k in range(args.repeat):
             cache = Path(scratch) / f"cache{k}"
-            cold, _ = falls_run(args.scene, cache, Path(scratch) / f"cold{k}", short)
-            warm, _ = falls_run(args.scene, cache, Path(scratch) / f"warm{k}", short)
+            runs = {"warm_up": not args.no_warm_up}
+            cold, _ = falls_run(args.scene, cache, Path(scratch) / f"cold{k}", short, **runs)
+            warm, _ = falls_run(args.scene, cache, Path(scratch) / f"warm{k}", short, **runs)
             print(f"{k + 1:4d} {cold:14.2f} {warm:13.2f}", flush=True)
         if args.compile:
             whole, log = falls_run(args.scene, Path(scratch) / "whole", Path(scratch) / "whole-run", [], probe=True)

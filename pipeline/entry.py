@@ -16,6 +16,10 @@ def main() -> None:
 
     interrupts.install_terminate()
     try:
+        if sys.argv[1:2] == ["run"]:  # compile the kernels beside the imports (a fresh install's first run)
+            from pipeline import warmup
+
+            warmup.start()
         try:
             from pipeline import cli
         except Exception:  # an extension module turns the signal into "ImportError: initialization failed"

@@ -20,6 +20,7 @@ from __future__ import annotations
 import functools
 import math
 import threading
+from collections.abc import Callable
 
 import numba
 import numpy as np
@@ -33,28 +34,43 @@ B1 = boolean[:]
 
 _compiling = threading.Lock()
 
+#: Every kernel by name, in the order of this module (what a warm-up can compile ahead).
+KERNELS: dict[str, Callable] = {}
+#: If set, called with a kernel's name just before the kernel is compiled (or loaded from the
+#: disk cache) in this process: a warm-up compiling the kernels into the cache in another
+#: process (:mod:`pipeline.warmup`) has this process wait for the one it is compiling.
+before_compile: Callable[[str], None] | None = None
+
 
 def kernel(signature):
     """``numba.njit`` (cached, releasing the GIL) for exactly one ``signature``, compiled or
-    loaded from the disk cache on the kernel's first call and never again: other argument types
-    are converted to it (C or Fortran arrays to any-layout ones, ints to floats) rather than
-    compiled for, and a type that cannot be converted is a TypeError, not a silent compile."""
+    loaded from the disk cache on the kernel's first call (or its ``compile()``) and never
+    again: other argument types are converted to it (C or Fortran arrays to any-layout ones,
+    ints to floats) rather than compiled for, and a type that cannot be converted is a
+    TypeError, not a silent compile."""
 
     def wrap(function):
         dispatcher = numba.njit(cache=True, nogil=True)(function)
         compiled = threading.Event()
 
+        def compile_once() -> None:
+            with _compiling:  # a background list build may make the first call too
+                if not compiled.is_set():
+                    if before_compile is not None:
+                        before_compile(function.__name__)
+                    dispatcher.compile(signature)
+                    dispatcher.disable_compile()
+                    compiled.set()
+
         @functools.wraps(function)
         def call(*args):
             if not compiled.is_set():
-                with _compiling:  # a background list build may make the first call too
-                    if not compiled.is_set():
-                        dispatcher.compile(signature)
-                        dispatcher.disable_compile()
-                        compiled.set()
+                compile_once()
             return dispatcher(*args)
 
         call.dispatcher = dispatcher
+        call.compile = compile_once
+        KERNELS[function.__name__] = call
         return call
 
     return wrap
