@@ -824,4 +824,19 @@ def morton_order(points: np.ndarray) -> np.ndarray:
         | (_spread_bits(scaled[:, 1]) << np.uint64(1))
         | (_spread_bits(scaled[:, 2]) << np.uint64(2))
     )
-    return np.argsort(code, kind="stable")
+    return stable_argsort(code)
+
+
+def stable_argsort(keys: np.ndarray) -> np.ndarray:
+    """``np.argsort(keys, kind="stable")`` for integer ``keys`` (N,) with few ties, a quarter
+    of the time: numpy's SIMD sort (not stable), then each run of equal keys put back in index
+    order."""
+    order = np.argsort(keys)
+    ranked = keys[order]
+    tie = np.flatnonzero(ranked[1:] == ranked[:-1])
+    if len(tie):
+        tied = np.zeros(len(keys), dtype=bool)
+        tied[tie] = tied[tie + 1] = True
+        rows = order[tied]  # grouped by key, the groups in key order
+        order[tied] = rows[np.lexsort((rows, keys[rows]))]
+    return order

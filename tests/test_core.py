@@ -890,6 +890,14 @@ def test_wind_cell_counts_and_cell_means(rng):
     assert np.allclose(mean, [[3.0, 0, 0], [0, 0, 0]])
 
 
+@pytest.mark.parametrize("distinct", [1, 7, 500, 10**9])
+def test_the_fast_stable_argsort_is_numpys_stable_argsort(rng, distinct):
+    """Equal keys keep their index order (as numpy's stable sort), however many ties there
+    are: all keys equal, a few values, some ties, almost none."""
+    keys = rng.integers(0, distinct, 5000).astype(np.uint64)
+    assert np.array_equal(neighbors.stable_argsort(keys), np.argsort(keys, kind="stable"))
+
+
 def test_morton_order_is_a_permutation_that_groups_neighbours(rng):
     points = rng.uniform(0, 1, (4096, 3))
     order = neighbors.morton_order(points)
