@@ -194,10 +194,13 @@ def unique_pairs(pairs: np.ndarray) -> np.ndarray:
     """``pairs`` (P, 2) with i < j, sorted by (i, j), duplicates removed."""
     if len(pairs) == 0:
         return pairs.reshape(0, 2).astype(np.intp)
-    pairs = np.sort(pairs, axis=1)
-    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
-    distinct = np.r_[True, (pairs[1:] != pairs[:-1]).any(axis=1)]
-    return pairs[distinct]
+    low, high = np.minimum(pairs[:, 0], pairs[:, 1]), np.maximum(pairs[:, 0], pairs[:, 1])
+    # One integer key per pair, in (i, j) order: equal keys are equal pairs, so an unstable
+    # (SIMD) sort serves.
+    span = int(high.max()) + 1
+    key = np.sort(low.astype(np.int64) * span + high)
+    key = key[np.r_[True, key[1:] != key[:-1]]]
+    return np.column_stack([key // span, key % span]).astype(np.intp)
 
 
 def candidate_pairs(points: np.ndarray, reach: np.ndarray | float, threads: int = 1) -> np.ndarray:

@@ -890,6 +890,14 @@ def test_wind_cell_counts_and_cell_means(rng):
     assert np.allclose(mean, [[3.0, 0, 0], [0, 0, 0]])
 
 
+def test_unique_pairs_are_the_distinct_unordered_pairs_sorted_by_i_then_j(rng):
+    """Each pair once, as (min, max), in lexicographic order, however the input held it."""
+    a, b = rng.integers(0, 300, 4000), rng.integers(0, 300, 4000)
+    pairs = np.column_stack([a, b])[a != b]
+    expected = sorted({(min(i, j), max(i, j)) for i, j in pairs.tolist()})
+    assert neighbors.unique_pairs(pairs).tolist() == [list(p) for p in expected]
+
+
 @pytest.mark.parametrize("distinct", [1, 7, 500, 10**9])
 def test_the_fast_stable_argsort_is_numpys_stable_argsort(rng, distinct):
     """Equal keys keep their index order (as numpy's stable sort), however many ties there
