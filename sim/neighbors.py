@@ -191,14 +191,20 @@ def merge_pairs(found: list[SearchPart]) -> np.ndarray:
 
 
 def unique_pairs(pairs: np.ndarray) -> np.ndarray:
-    """``pairs`` (P, 2) with i < j, sorted by (i, j), duplicates removed."""
+    """``pairs`` (P, 2) as (i, j) with i < j, sorted by (i, j), duplicates removed."""
     if len(pairs) == 0:
         return pairs.reshape(0, 2).astype(np.intp)
-    low, high = np.minimum(pairs[:, 0], pairs[:, 1]), np.maximum(pairs[:, 0], pairs[:, 1])
-    # One integer key per pair, in (i, j) order: equal keys are equal pairs, so an unstable
-    # (SIMD) sort serves.
-    span = int(high.max()) + 1
-    key = np.sort(low.astype(np.int64) * span + high)
+    return distinct_rows(np.minimum(pairs[:, 0], pairs[:, 1]), np.maximum(pairs[:, 0], pairs[:, 1]))
+
+
+def distinct_rows(first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """(P, 2) the distinct (first, second) of the non-negative integers ``first``,
+    ``second`` (N,), sorted by first, then second."""
+    if len(first) == 0:
+        return np.zeros((0, 2), dtype=np.intp)
+    # One integer key per row: equal keys are equal rows, so an unstable (SIMD) sort serves.
+    span = int(second.max()) + 1
+    key = np.sort(first.astype(np.int64) * span + second)
     key = key[np.r_[True, key[1:] != key[:-1]]]
     return np.column_stack([key // span, key % span]).astype(np.intp)
 
@@ -518,10 +524,7 @@ class ListView:
             q, local = within(self.stray_tree, points, reach + float(self.reach[strays].max()))
             found.append(np.column_stack([q, strays[local]]))
         found = np.concatenate(found)
-        if len(found) == 0:
-            return found
-        found = found[np.lexsort((found[:, 1], found[:, 0]))]
-        return found[np.r_[True, (found[1:] != found[:-1]).any(axis=1)]]
+        return distinct_rows(found[:, 0], found[:, 1])
 
 
 class PairSearch:
