@@ -15,6 +15,8 @@ from sim.streams import Streams
 
 #: Steps between spatial re-sorts of the water rows (keeps neighbour searches cache-friendly).
 SORT_INTERVAL = 16
+#: Water fields every step rewrites for all its live drops (from the flights' start values).
+FRESH = ("position", "velocity", "displacement")
 
 
 @dataclass(frozen=True)
@@ -118,7 +120,3 @@ def _begin(state: State, donate: bool) -> tuple[State, Flight]:
             water.reorder(order, skip=FRESH)
         return state, flight
     return state.copy(water=water.copy(order, fresh=FRESH)), flight
-
-
-#: Water fields every step rewrites for all its live drops (from the flights' start values).
-FRESH = ("position", "velocity", "displacement")
