@@ -131,9 +131,8 @@ def bench_recording(particles: int, steps: int, threads: int, rounds: int = 5) -
         framer = Framer(every_step, steps, spec.dt)
         begin = time.perf_counter()
         for index in range(steps):
-            result = sim.step(
-                model, state, spec.dt, rng=step_rng, threads=threads, donate=index > 0
-            )  # start serves each round
+            # The start state serves every round: the first step copies it, the others donate.
+            result = sim.step(model, state, spec.dt, rng=step_rng, threads=threads, donate=index > 0)
             state = result.state
             live += state.water.count + state.mist.count
             frame = StepFrame.of(index, result, framer.draw(index, state) if sinks else None, seen, model)

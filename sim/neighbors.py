@@ -110,18 +110,23 @@ def pair_tasks(points: np.ndarray, reach: np.ndarray | float, threads: int = 1) 
     if count < 2:
         return []
     uniform = np.ndim(reach) == 0
-    reach = np.full(count, reach, dtype=float) if uniform else np.asarray(reach, dtype=float)
-    longest = float(reach.max())
-    shared = min(float(np.quantile(reach[::16], SHARED_REACH_QUANTILE)), longest)
-    far = reach > shared
+    if uniform:  # one reach for all: no far-reaching points, no distance test (no reach read)
+        longest = shared = float(reach)
+        reach, far = np.zeros(0), None
+    else:
+        reach = np.asarray(reach, dtype=float)
+        longest = float(reach.max())
+        shared = min(float(np.quantile(reach[::16], SHARED_REACH_QUANTILE)), longest)
+        far = reach > shared
 
     def search(rows: np.ndarray | None, owned: np.ndarray = EVERY) -> SearchPart:
         """Pairs within reach among ``rows`` (all points if None), as indices into ``points``,
         with at least one point ``owned`` (a bool of each of the rows; empty: all are)."""
-        local, local_reach = (points, reach) if rows is None else (points[rows], reach[rows])
+        local = points if rows is None else points[rows]
+        local_reach = reach if rows is None or uniform else reach[rows]
         tree = build_tree(local)
         pairs = tree.query_pairs(2.0 * shared, output_type="ndarray")
-        seekers = np.flatnonzero(far if rows is None else far[rows])
+        seekers = np.zeros(0, dtype=np.intp) if uniform else np.flatnonzero(far if rows is None else far[rows])
         if len(seekers):
             balls = tree.query_ball_point(local[seekers], local_reach[seekers] + longest, return_sorted=False)
             i, j = _flatten(seekers, balls)
@@ -206,7 +211,7 @@ def distinct_rows(first: np.ndarray, second: np.ndarray) -> np.ndarray:
     span = int(second.max()) + 1
     key = np.sort(first.astype(np.int64) * span + second)
     key = key[np.r_[True, key[1:] != key[:-1]]]
-    return np.column_stack([key // span, key % span]).astype(np.intp)
+    return np.column_stack([key // span, key % span]).astype(np.intp, copy=False)
 
 
 def candidate_pairs(points: np.ndarray, reach: np.ndarray | float, threads: int = 1) -> np.ndarray:

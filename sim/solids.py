@@ -212,15 +212,13 @@ class _Candidates:
         index, fraction, normal, solid, contact = (np.concatenate(column) for column in zip(*self.parts))
         rows = int(index.max()) + 1
         best, chosen = np.full(rows, np.nan), np.full(rows, -1, dtype=np.intp)
-        start = 0
-        for part in self.parts:
-            at = index[start : start + len(part[0])]
-            offered = fraction[start : start + len(part[0])]
+        ends = np.cumsum([len(part[0]) for part in self.parts])
+        for start, end in zip(np.r_[0, ends[:-1]], ends):
+            at, offered = index[start:end], fraction[start:end]
             held = best[at]
             better = (chosen[at] < 0) | (offered < held) | (np.isnan(held) & ~np.isnan(offered))
             best[at[better]] = offered[better]
             chosen[at[better]] = start + np.flatnonzero(better)
-            start += len(part[0])
         keep = chosen[chosen >= 0]
         return Hits(index[keep], fraction[keep], normal[keep], solid[keep], contact[keep])
 
