@@ -249,7 +249,9 @@ def resolve(
     radius = water.radius
     log = _Log()
     hits = _SolidHits.first(model, paths, flight, radius)
-    found = search.candidates(paths.origin[:n], paths.end[:n] - paths.origin[:n], radius[:n], water.id[:n])
+    found = search.candidates(
+        paths.origin[:n], paths.end[:n] - paths.origin[:n], radius[:n], water.id[:n], water.parent_id[:n]
+    )
     touches = _touches(found, paths, radius)
     moved = np.zeros(0, dtype=np.intp)  # rows whose paths are no longer the ones searched
     rounds = 0

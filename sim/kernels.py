@@ -190,9 +190,11 @@ def settle(listed_row, points, listed_points, reach, height, value, widen, half,
     """Sort this step's drops into settled and strays against a Verlet list (see
     :class:`sim.neighbors.PairList`): drop r, listed as row ``listed_row[r]`` (-1 if new), is
     settled if reach_r widen + drift_r <= ``half``, drift_r = |points_r - listed_points_row -
-    C(z_r)| with C the drift since the list (knots ``height``, ``value``) at the drop's height;
-    then ``row_of[row] = r``, else ``stray[r]`` is set. Returns the number of strays now, and
-    the numbers there would be with every drift ``growth`` and ``ahead`` times longer."""
+    C(z_r)| with C the drift since the list (knots ``height``, ``value``) at the drop's height,
+    and no earlier drop has settled on that row (two halves of a split may be listed as their
+    parent); then ``row_of[row] = r`` (``row_of`` holds -1 on entry), else ``stray[r]`` is set.
+    Returns the number of strays now, and the numbers there would be with every drift
+    ``growth`` and ``ahead`` times longer."""
     strays = later = further = 0
     for r in range(len(listed_row)):
         row = listed_row[r]
@@ -203,7 +205,7 @@ def settle(listed_row, points, listed_points, reach, height, value, widen, half,
             d2 = points[r, 2] - listed_points[row, 2] - _drift(j, f, value, 2)
             drift = (d0 * d0 + d1 * d1 + d2 * d2) ** 0.5
             own = reach[r] * widen
-            if own + drift <= half:
+            if own + drift <= half and row_of[row] < 0:
                 row_of[row] = r
                 if own + growth * drift > half:
                     later += 1
@@ -262,13 +264,19 @@ def keep_pairs(pairs, points, reach, owned, exact) -> int:
     return found
 
 
-@kernel(void(I1, int64, I1, I1))
-def lookup(ids, low, table, out) -> None:
-    """``out[r] = table[ids[r] - low]`` where that lies inside ``table``, else -1."""
+@kernel(void(I1, I1, int64, I1, I1))
+def lookup(ids, parents, low, table, out) -> None:
+    """``out[r] = table[ids[r] - low]`` where that lies inside ``table`` and is a row (>= 0),
+    else the same for ``parents[r]`` (if ``parents`` is not empty), else -1."""
     size = len(table)
+    aliased = len(parents) > 0
     for r in range(len(ids)):
         k = ids[r] - low
-        out[r] = table[k] if 0 <= k < size else -1
+        row = table[k] if 0 <= k < size else -1
+        if row < 0 and aliased:
+            k = parents[r] - low
+            row = table[k] if 0 <= k < size else -1
+        out[r] = row
 
 
 @kernel(void(F2, F2, F2, float64, I1, I1, F2))

@@ -28,6 +28,8 @@ if TYPE_CHECKING:
 
 #: ``owned`` of :func:`sim.kernels.keep_pairs` when every point is.
 EVERY = np.zeros(0, dtype=bool)
+#: ``parents`` of :func:`sim.kernels.lookup` when drops are looked up by their own ids only.
+NO_PARENTS = np.zeros(0, dtype=np.int64)
 
 #: Below this many points a pair search is one task (a thread costs ~50 us).
 PARALLEL_POINTS = 40_000
@@ -306,16 +308,17 @@ class PairList:
     """Verlet's neighbour list (Verlet 1967) of the water: every pair of the search points of
     one step that lie within 2 ``half`` of each other, kept so that later steps can reuse it.
 
-    A later step's drops are matched to the list's rows by particle id. A drop i whose search
+    A later step's drops are matched to the list's rows by particle id (water merged or split
+    since, by its parent's; see :meth:`rows`), at most one drop to a row. A drop i whose search
     point m_i lies within drift_i of its listed point p_i once the water's shift since the list,
     C(z) at its height (a :class:`Drift` of slope s), is taken out, and whose reach a_i
     satisfies a_i (1 + s) + drift_i <= ``half``, is *settled*: two settled drops within reach
     (|m_i - m_j| <= a_i + a_j, so their heights differ by at most that) have
     |p_i - p_j| <= |m_i - m_j| (1 + s) + drift_i + drift_j <= 2 half, so the list holds their
-    pair. The rest (strays, and drops born since) search the
-    list's trees for their own neighbourhoods. The list's skin is what its half exceeds the
-    reach shared by nearly all drops by; it adapts to how long lists serve and how many pairs
-    they hold, which changes the work but never the pairs found.
+    pair, whichever drops the rows were listed for. The rest (strays, and drops born since)
+    search the list's trees for their own neighbourhoods. The list's skin is what its half
+    exceeds the reach shared by nearly all drops by; it adapts to how long lists serve and how
+    many pairs they hold, which changes the work but never the pairs found.
 
     Attributes:
         points: (M, 3) m, the search points the list was built on.
@@ -402,25 +405,43 @@ class PairList:
             return min(SKIN_RANGE[1], 1.5 * self.skin)
         return self.skin
 
-    def rows(self, ids: np.ndarray) -> np.ndarray:
-        """(N,) the list row of each particle of ``ids`` (N,), -1 for particles not listed."""
+    def rows(self, ids: np.ndarray, parents: np.ndarray | None = None) -> np.ndarray:
+        """(N,) the list row of each particle of ``ids`` (N,), -1 for particles not listed. A
+        particle not listed under its own id is looked up under its ``parents`` (N,) id, if
+        given: a blob keeps its heavier drop's id as its parent's, and the halves of a split
+        their parent's, so water that merged or split since the list was built is matched to
+        a listed drop it came from (whose id no particle holds any more)."""
         if ids is self.ids:
             return np.arange(len(ids))
         if self.table is not None:
             rows = np.empty(len(ids), dtype=np.intp)
-            kernels.lookup(ids, self.low, self.table, rows)
+            kernels.lookup(ids, NO_PARENTS if parents is None else parents, self.low, self.table, rows)
             return rows
         ordered = self.ids[self.rank]
-        where = np.minimum(np.searchsorted(ordered, ids), len(ordered) - 1)
-        return np.where(ordered[where] == ids, self.rank[where], -1)
+
+        def listed(keys: np.ndarray) -> np.ndarray:
+            where = np.minimum(np.searchsorted(ordered, keys), len(ordered) - 1)
+            return np.where(ordered[where] == keys, self.rank[where], -1)
+
+        rows = listed(ids)
+        if parents is not None:
+            missing = np.flatnonzero(rows < 0)
+            rows[missing] = listed(parents[missing])
+        return rows
 
     def view(
-        self, points: np.ndarray, reach: np.ndarray, ids: np.ndarray, limit: float = STRAY_SHARE
+        self,
+        points: np.ndarray,
+        reach: np.ndarray,
+        ids: np.ndarray,
+        limit: float = STRAY_SHARE,
+        parents: np.ndarray | None = None,
     ) -> ListView | None:
         """This step's candidates from the list, for search ``points`` (N, 3) m with ``reach``
-        (N,) m of the drops ``ids`` (N,); None if more than a share ``limit`` of them stray."""
+        (N,) m of the drops ``ids`` (N,) with ``parents`` (N,) (see :meth:`rows`); None if more
+        than a share ``limit`` of them stray."""
         count = len(ids)
-        listed_row = self.rows(ids)
+        listed_row = self.rows(ids, parents)
         sample = np.flatnonzero(listed_row[::16] >= 0) * 16
         drift = Drift.of(points[sample, 2], points[sample] - self.points[listed_row[sample]])
         row_of = np.full(len(self.points), -1, dtype=np.intp)
@@ -647,21 +668,31 @@ class PairSearch:
 
         return parallel.background(build)
 
-    def candidates(self, origin: np.ndarray, rate: np.ndarray, radius: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    def candidates(
+        self,
+        origin: np.ndarray,
+        rate: np.ndarray,
+        radius: np.ndarray,
+        ids: np.ndarray,
+        parents: np.ndarray | None = None,
+    ) -> np.ndarray:
         """(P, 2) pairs (i < j, sorted) of drops whose spheres can touch on the actual paths
-        ``origin`` + t ``rate`` (both (N, 3) m), t in [0, 1]; ``radius`` (N,) m, ``ids`` (N,)."""
+        ``origin`` + t ``rate`` (both (N, 3) m), t in [0, 1]; ``radius`` (N,) m, ``ids`` (N,),
+        and their ``parents`` (N,) ids, if given (a drop born of a merge or a split since a
+        list was built then reuses the list under its parent's id)."""
         if not self.enabled or len(radius) < 2:
             self.listed, self._view, self._successor = None, None, None
             return np.zeros((0, 2), dtype=np.intp)
         points, reach, self._drift = search_points(origin, rate, radius)
         # A successor that has just taken over serves whatever its strays: it is the newest list.
         limit = 1.0 if self._taken_over else STRAY_SHARE
-        view = None if self.listed is None or self._retired else self.listed.view(points, reach, ids, limit)
+        listed = None if self._retired else self.listed
+        view = None if listed is None else listed.view(points, reach, ids, limit, parents)
         self._view_failed = view is None
         if view is None and self._successor is not None and self._launched >= LEAD - 2:
             # A successor at most two steps from its own step serves if few enough stray (a
             # younger one would have its drops' motion of more steps ahead to make up).
-            view = self._take_over().view(points, reach, ids, limit=2 * STRAY_SHARE)
+            view = self._take_over().view(points, reach, ids, 2 * STRAY_SHARE, parents)
             self._doubt = PROBE_INTERVAL if view is None else 0  # predictions fail here: pause them
         if view is None:
             listed = self._build(points, reach, ids)

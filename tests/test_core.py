@@ -471,6 +471,36 @@ def test_a_drop_settles_only_while_its_reach_plus_drift_fits_the_list(rng):
     assert view.strays.tolist() == [1, 2, 399]
 
 
+@pytest.mark.parametrize("spread", [1, 100])  # ids found in a table, or by a binary search
+def test_merged_and_split_water_is_matched_to_the_list_under_its_parents_id(rng, spread):
+    """A blob (a new id, its heavier drop's id as its parent's) and the halves of a split (new
+    ids, their parent's id) settle on their parent's listed row while their drift fits, so
+    merging water does not search for itself; two halves cannot both hold one row (the first
+    settles, the second strays). The pairs within reach are all found either way:
+    |m_i - m_j| <= a_i + a_j, checked against every pair."""
+    points = rng.uniform(0, 0.3, (300, 3))
+    reach = np.full(300, 0.004)
+    ids = np.arange(300) * spread
+    tasks, half = neighbors.PairList.tasks(points, reach, ids, 1, 1.0)
+    listed = neighbors.PairList.of(parallel.run_all(tasks), points, ids, half, 1.0)
+    assert (listed.table is None) == (spread > 1)
+    moved = points + np.array([0.0, 0.0, -0.05])  # the common shift
+    now_ids, parents = ids.copy(), np.full(300, -1)
+    now_ids[10], parents[10] = 10**6, ids[10]  # drop 10 merged into a blob, a little off its path
+    moved[10, 0] += 0.2 * half
+    now_ids[[7, 20]], parents[[7, 20]] = [10**6 + 1, 10**6 + 2], ids[7]  # drop 7 split: halves in rows 7, 20
+    moved[[7, 20]] = moved[7] + np.array([[0.1, 0, 0], [-0.1, 0, 0]]) * half
+    alone = listed.view(moved, reach, now_ids)
+    assert alone.strays.tolist() == [7, 10, 20]
+    view = listed.view(moved, reach, now_ids, parents=parents)
+    assert view.strays.tolist() == [20]
+    assert view.row_of[[7, 10, 20]].tolist() == [7, 10, -1]
+    gap = np.linalg.norm(moved[:, None] - moved[None], axis=-1)
+    i, j = np.nonzero(np.triu(gap <= reach[:, None] + reach[None], 1))
+    for found in (alone, view):
+        assert found.pairs().tolist() == np.column_stack([i, j]).tolist()
+
+
 def test_reusing_the_pair_list_changes_no_result(monkeypatch):
     """The pair list only saves work: stepping with every step's list thrown away gives the
     same state to the bit, and lists did serve later steps."""
