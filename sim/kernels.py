@@ -207,10 +207,9 @@ def settle(listed_row, points, listed_points, reach, height, value, widen, half,
             own = reach[r] * widen
             if own + drift <= half and row_of[row] < 0:
                 row_of[row] = r
-                if own + growth * drift > half:
-                    later += 1
-                if own + ahead * drift > half:
-                    further += 1
+                # Counted without branches: which drops cross is as good as random.
+                later += own + growth * drift > half
+                further += own + ahead * drift > half
                 continue
         stray[r] = True
         strays += 1
