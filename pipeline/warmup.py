@@ -9,7 +9,9 @@ them, while the run imports its libraries, builds its scene and opens its record
 run first calls a kernel, it loads it from the cache if the warm-up has compiled it, waits for
 it if the warm-up is compiling it at that moment, or else compiles it itself. On a warm cache
 the process only loads the kernels and exits; the results are the same machine code either
-way, so nothing a run computes depends on the warm-up. ``FALLS_WARM_UP=0`` turns it off.
+way, so nothing a run computes depends on the warm-up. While the run first waits for a
+kernel, a thread imports the modules it needs only at its end (:data:`LATE_IMPORTS`).
+``FALLS_WARM_UP=0`` turns it off.
 """
 
 from __future__ import annotations
@@ -46,6 +48,9 @@ ORDER = (
 SWITCH = "FALLS_WARM_UP"
 #: Longest wait (s) for the kernel the warm-up is compiling before compiling it here anyway.
 PATIENCE = 30.0
+#: Modules a run imports only at its end (the audio sink's filters: over half a second),
+#: imported on a thread from the run's first wait for a kernel, in time it would spend idle.
+LATE_IMPORTS = ("scipy.signal",)
 
 
 class WarmUp:
@@ -57,6 +62,7 @@ class WarmUp:
         self.done: set[str] = set()
         self.current: str | None = None
         self._changed = threading.Condition()
+        self._idle_used = False
         threading.Thread(target=self._follow, name="falls-warm-up", daemon=True).start()
 
     def _follow(self) -> None:
@@ -77,7 +83,19 @@ class WarmUp:
         """Return once the kernel ``name`` can be compiled here without compiling it twice:
         the warm-up compiled it, is not compiling it, or has taken too long over it."""
         with self._changed:
+            if self.current == name and not self._idle_used:  # the run is about to wait: use the time
+                self._idle_used = True
+                threading.Thread(target=_import_late, name="falls-late-imports", daemon=True).start()
             self._changed.wait_for(lambda: self.current != name, timeout=PATIENCE)
+
+
+def _import_late() -> None:
+    """Import :data:`LATE_IMPORTS` (one missing is the run's to report, when it needs it)."""
+    for module in LATE_IMPORTS:
+        try:
+            importlib.import_module(module)
+        except ImportError:
+            pass
 
 
 def cached() -> bool:

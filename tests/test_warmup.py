@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -72,11 +73,13 @@ def test_a_first_run_with_the_warm_up_gives_the_results_of_one_without(tmp_path)
     assert any((tmp_path / "cache-warmed").rglob("kernels.along-*.nbi"))
 
 
-def test_a_run_waits_for_the_kernel_the_warm_up_is_compiling_and_for_no_other(tmp_path):
-    """The run follows the warm-up's reports: asking for the kernel being compiled waits until
-    it is done; asking for any other returns at once (the run compiles or loads it itself)."""
+@contextlib.contextmanager
+def compiling_slowly(seconds: float):
+    """A stand-in warm-up process (a real child) that reports compiling a kernel "slow" for
+    ``seconds``, followed by the run's :class:`warmup.WarmUp`, once it has seen the start."""
     script = (
-        "import time\nprint('start slow', flush=True)\ntime.sleep(1.5)\nprint('done slow', flush=True)\ntime.sleep(5)"
+        f"import time\nprint('start slow', flush=True)\ntime.sleep({seconds})\n"
+        "print('done slow', flush=True)\ntime.sleep(5)"
     )
     process = subprocess.Popen(
         [sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True
@@ -87,6 +90,16 @@ def test_a_run_waits_for_the_kernel_the_warm_up_is_compiling_and_for_no_other(tm
         while warm.current != "slow" and time.monotonic() < deadline:
             time.sleep(0.01)
         assert warm.current == "slow"
+        yield warm
+    finally:
+        process.kill()
+        process.wait()
+
+
+def test_a_run_waits_for_the_kernel_the_warm_up_is_compiling_and_for_no_other():
+    """The run follows the warm-up's reports: asking for the kernel being compiled waits until
+    it is done; asking for any other returns at once (the run compiles or loads it itself)."""
+    with compiling_slowly(1.5) as warm:
         begin = time.perf_counter()
         warm.wait("other")
         assert time.perf_counter() - begin < 0.2
@@ -95,6 +108,22 @@ def test_a_run_waits_for_the_kernel_the_warm_up_is_compiling_and_for_no_other(tm
         waited.start()
         waited.join(timeout=10)
         assert not waited.is_alive() and time.perf_counter() - begin > 0.5 and "slow" in warm.done
-    finally:
-        process.kill()
-        process.wait()
+
+
+def test_the_run_imports_its_late_modules_while_it_first_waits_for_a_kernel(tmp_path, monkeypatch):
+    """The modules a run needs only at its end are imported on a thread when the run first has
+    to wait for the kernel the warm-up is compiling (time it would spend idle), and not when
+    it asks for a kernel it need not wait for."""
+    (tmp_path / "falls_late_probe.py").write_text("IMPORTED = True\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(warmup, "LATE_IMPORTS", ("falls_late_probe",))
+    monkeypatch.delitem(sys.modules, "falls_late_probe", raising=False)
+    with compiling_slowly(1.0) as warm:
+        warm.wait("other")  # no wait, so no idle time to fill
+        time.sleep(0.3)
+        assert "falls_late_probe" not in sys.modules
+        warm.wait("slow")
+        deadline = time.monotonic() + 5
+        while "falls_late_probe" not in sys.modules and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert sys.modules["falls_late_probe"].IMPORTED
