@@ -7,8 +7,8 @@ mean and best step, and peak memory per particle. A sheet of 3 mm drops (spacing
 ~1 cm, all physics on: drag, a shielded wind, collisions, a pool, mist) is pre-filled, then
 stepped (6 steps untimed first: a run's first pair lists and their successors, as in any run
 of more than a few steps). With --record the Rerun and MCAP sinks are attached and their cost reported.
---threads 1 runs the step on one thread. Steps donate their state (``sim.step(..., donate=True)``)
-as ``falls run``'s do; --copy times the step that leaves its input unchanged instead.
+--threads 1 runs the step on one thread. Steps run through :class:`sim.Simulation`, which
+donates its state as ``falls run``'s does; --copy times steps that copy it instead.
 """
 
 from __future__ import annotations
@@ -69,16 +69,16 @@ def prefill(model: sim.Model, state: sim.State, particles: int, rng: np.random.G
     return sim.spawn_water(model, state, position, velocity, radius)
 
 
-def state_bytes(state: sim.State) -> int:
+def state_bytes(state: sim.State, neighbors: sim.Neighbors) -> int:
     """Bytes held between steps (allocated before tracing started): the particle arrays and
     the pair list the next step may reuse (its points, pairs, id index and trees' arrays)."""
     held = sum(getattr(group, name).nbytes for group in (state.water, state.mist) for name in sim.Particles.FIELDS)
-    listed = getattr(state, "pair_list", None)
+    listed = None if neighbors.service is None else neighbors.service.listed
     if listed is not None:
         held += listed.points.nbytes + listed.pairs.nbytes + listed.ids.nbytes
         held += sum(a.nbytes for a in (listed.table, listed.rank) if a is not None)
         for tree in (part.tree for part in listed.parts if part.tree is not None):
-            # A tree over all the list's points holds them, not a copy (see neighbors.search_points).
+            # A tree over all the list's points holds them, not a copy (see sim.search.search_points).
             held += tree.indices.nbytes + (0 if np.shares_memory(tree.data, listed.points) else tree.data.nbytes)
     return held
 
@@ -88,14 +88,15 @@ def bench(particles: int, steps: int, threads: int, donate: bool = True) -> dict
     spec = sheet_scene(particles)
     model, state = sim.build(spec, rng=rng)
     state = prefill(model, state, particles, rng)
+    simulation = sim.Simulation(model, state, rng, threads=threads, donate=donate)
     # Warm-up: a run's first steps build its first pair lists and start their successors.
     for _ in range(WARM_UP):
-        state = sim.step(model, state, spec.dt, rng=rng, threads=threads, donate=donate).state
+        simulation.step()
     live, times = [], []
     for _ in range(steps):
-        live.append(state.water.count + state.mist.count)
+        live.append(simulation.state.water.count + simulation.state.mist.count)
         begin = time.perf_counter()
-        state = sim.step(model, state, spec.dt, rng=rng, threads=threads, donate=donate).state
+        simulation.step()
         times.append(time.perf_counter() - begin)
     # All steps count: the pair list is rebuilt every few steps, so a median step would hide
     # the rebuilds (this shared 2-core VM drifts by +-30 %, so compare runs alternately).
@@ -103,7 +104,7 @@ def bench(particles: int, steps: int, threads: int, donate: bool = True) -> dict
     # Peak memory of one more step (tracemalloc slows numpy down, so it is not timed).
     tracemalloc.start()
     held = tracemalloc.get_traced_memory()[0]
-    state = sim.step(model, state, spec.dt, rng=rng, threads=threads, donate=donate).state
+    simulation.step()
     peak = tracemalloc.get_traced_memory()[1] - held
     tracemalloc.stop()
     return {
@@ -111,7 +112,7 @@ def bench(particles: int, steps: int, threads: int, donate: bool = True) -> dict
         "rate": float(np.mean(live)) / step_time,
         "step_ms": 1e3 * step_time,
         "best_ms": 1e3 * min(times),
-        "bytes_per_particle": (peak + state_bytes(state)) / particles,
+        "bytes_per_particle": (peak + state_bytes(simulation.state, simulation.neighbors)) / particles,
         "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
 
@@ -127,12 +128,13 @@ def bench_recording(particles: int, steps: int, threads: int, rounds: int = 5) -
     run = RunSpec(spec, every_step, AudioSpec(), "bench", "")
 
     def simulate(sinks) -> tuple[float, int]:
-        step_rng, state, live, seen = np.random.default_rng(2), start, 0, set()
+        live, seen = 0, set()
+        # The start state serves every round: the simulation steps a copy of it.
+        simulation = sim.Simulation(model, start.copy(), np.random.default_rng(2), threads=threads)
         framer = Framer(every_step, steps, spec.dt)
         begin = time.perf_counter()
         for index in range(steps):
-            # The start state serves every round: the first step copies it, the others donate.
-            result = sim.step(model, state, spec.dt, rng=step_rng, threads=threads, donate=index > 0)
+            result = simulation.step()
             state = result.state
             live += state.water.count + state.mist.count
             frame = StepFrame.of(index, result, framer.draw(index, state) if sinks else None, seen, model)

@@ -36,7 +36,7 @@ RATES = {
         f"mist_{cause.name.lower()}": (lambda e, c=cause: int(np.count_nonzero(e.mist.cause == c)))
         for cause in sim.MistCause
     },
-    "absorbed": lambda e: int(e.removed_count[sim.Removal.ABSORBED]),
+    "absorbed": lambda e: e["removed_absorbed"],
 }
 
 

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 import sim
+import sim.events
 from pipeline import runner, scenes
 
 #: Columns of a summary table, in order (swept parameters are inserted after "seed").
@@ -102,8 +103,8 @@ def summary_row(member: Member, manifest: dict, stats: dict | None) -> dict:
         "splits": totals.get("splits", 0),
         "bounces": totals.get("bounces", 0),
         "coalescences": totals.get("coalescences", 0),
-        "mist": sum(totals.get(f"mist_{c.name.lower()}", 0) for c in sim.MistCause),
-        "removed": sum(totals.get(f"removed_{c.name.lower()}", 0) for c in sim.Removal),
+        "mist": sum(totals.get(name, 0) for name in sim.events.names(group="mist")),
+        "removed": sum(totals.get(name, 0) for name in sim.events.names(group="removed")),
         "final_water": int((stats or {}).get("final", {}).get("water_count", 0)),
         "wall_time": round(float(manifest.get("wall_time", 0.0)), 3),
         "status": manifest.get("status", "failed"),

@@ -255,8 +255,8 @@ def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, t
     context, bar = None, None
     began = time.perf_counter()
     try:
-        rng = sim.Streams.from_seed(seed)
-        model, state = sim.build(spec, rng=rng)
+        streams = sim.Streams.from_seed(seed)
+        model, state = sim.build(spec, rng=streams)
         metadata_strings = {
             key: str(manifest[key])
             for key in ("scene", "seed", "scene_sha256", "run_id", "recording_id", "steps", "dt")
@@ -273,8 +273,9 @@ def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, t
             opened.append(sink)
         bar = _progress(progress, spec.step_count, spec.name)
         seen: set[str] = set()
+        simulation = sim.Simulation(model, state, streams, threads=threads)  # advances the state in place
         for index in range(spec.step_count):
-            result = sim.step(model, state, spec.dt, rng=rng, threads=threads, donate=True)  # no other holder
+            result = simulation.step()
             state = result.state
             steps_done = index + 1
             frame = StepFrame.of(index, result, framer.draw(index, state) if drawn else None, seen, model)

@@ -13,13 +13,18 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from sim.events import Overflow
+from sim import events
 from sim.spec import AreaSpec, DropSizeSpec, EmitterSpec, LipSpec, NozzleSpec
 
 if TYPE_CHECKING:
     from sim.model import Model
-    from sim.motion import Flight
+    from sim.paths import Paths
     from sim.state import State
+
+EMITTED = events.count("emitted", "water drops launched by the emitters")
+OVERFLOW_EMISSION = events.count(
+    "overflow_emission", "drops the emitters owed that the water capacity refused", "overflow"
+)
 
 
 class Emitter(Protocol):
@@ -183,22 +188,21 @@ def emission_counts(emitters, carry: np.ndarray, t0: float, dt: float) -> tuple[
     return counts, new_carry, windows
 
 
-def launch(model: Model, state: State, flight: Flight, dt: float, overflow: np.ndarray, *, rng) -> int:
+def launch(model: Model, state: State, paths: Paths, dt: float, *, rng) -> dict[str, int]:
     """Append the drops the emitters owe over the step starting at ``state.time`` (in place).
 
-    Each new drop gets its launch position and velocity as its ``flight`` start and its launch
-    moment as the flight's ``begin`` fraction; the motion then carries it to the end of the
-    step. Drops beyond the water capacity are counted in ``overflow``. Returns the count.
+    Each new drop's flight starts at its launch position, velocity and moment (a fraction of
+    the step, in ``paths``); the motion then carries it to the end of the step. Drops beyond
+    the water capacity are counted, not made. Returns the step's counts.
     """
     water = state.water
     t0 = state.time
-    flight.launched = water.count
     counts, state.emitter_carry, windows = emission_counts(model.emitters, state.emitter_carry, t0, dt)
-    emitted = 0
+    emitted = refused = 0
     for emitter, count, (begin, end) in zip(model.emitters, counts, windows):
         room = water.capacity - water.count
         if count > room:
-            overflow[Overflow.EMISSION] += count - room
+            refused += count - room
             count = room
         if count <= 0:
             continue
@@ -206,9 +210,6 @@ def launch(model: Model, state: State, flight: Flight, dt: float, overflow: np.n
         radius = sample_radius(emitter.drops, count, rng=rng)
         moment = begin + (end - begin) * rng.random(count)
         rows = state.add_water(position, velocity, radius, model.water_mass(radius))
-        flight.start[rows] = position
-        flight.velocity[rows] = velocity
-        flight.begin[rows] = np.clip((moment - t0) / dt, 0.0, 1.0)
+        paths.emitted(rows, position, velocity, np.clip((moment - t0) / dt, 0.0, 1.0))
         emitted += count
-    flight.count = water.count
-    return emitted
+    return {EMITTED: emitted, OVERFLOW_EMISSION: refused}

@@ -1,14 +1,95 @@
-"""What happened in a step, as arrays, and the statistics derived from them."""
+"""What happened in a step, as arrays, and the statistics derived from them.
+
+Each mechanism declares the counts it reports (:func:`count`), with what they mean and the
+group they belong to ("events", "mist", "removed", "overflow", ...); a step returns them in
+:attr:`StepEvents.counts`. The statistics of a run (``stats.json``), its regression checks,
+the recordings' plots and logs all take the declared statistics from :data:`STATISTICS`, so a
+new mechanism's counts reach them with no edit anywhere else.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import enum
+import importlib
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
 from sim.state import ParticleState, Removal, State
+
+
+class Kind(enum.Enum):
+    """What a statistic describes."""
+
+    COUNT = "count"  # what happened during a step: adds up over a run
+    LEVEL = "level"  # the state at the end of a step
+
+
+@dataclass(frozen=True)
+class Statistic:
+    """A declared statistic: ``name``, its ``kind``, what it means (``doc``), its unit, and the
+    ``group`` it is plotted and summarised with. A level also knows how to measure itself
+    from the state (``of``)."""
+
+    name: str
+    kind: Kind
+    doc: str
+    group: str
+    unit: str = ""
+    of: Callable[[State], float] | None = None
+
+
+#: Every declared statistic by name, in the order of declaration.
+STATISTICS: dict[str, Statistic] = {}
+
+
+def _declare(statistic: Statistic) -> str:
+    known = STATISTICS.get(statistic.name)
+    if known is not None and known != statistic:
+        raise ValueError(f"statistic {statistic.name!r} declared twice, differently")
+    STATISTICS[statistic.name] = statistic
+    return statistic.name
+
+
+def count(name: str, doc: str, group: str = "events") -> str:
+    """Declare a count (what happened during a step) and return its name."""
+    return _declare(Statistic(name, Kind.COUNT, doc, group))
+
+
+def level(name: str, doc: str, group: str, unit: str, of: Callable[[State], float]) -> str:
+    """Declare a level (the state at the end of a step, measured by ``of``); returns its name."""
+    return _declare(Statistic(name, Kind.LEVEL, doc, group, unit, of))
+
+
+#: The groups of statistics in the order they are listed; others follow in order of declaration.
+GROUPS = ("events", "mist", "removed", "overflow", "particles", "mass", "energy")
+
+
+def _declared() -> None:
+    """Make sure every mechanism of the step has declared its statistics."""
+    importlib.import_module("sim.stepping")
+
+
+def groups() -> tuple[str, ...]:
+    """The groups of the declared statistics: :data:`GROUPS` first, then any others."""
+    _declared()
+    declared = dict.fromkeys(s.group for s in STATISTICS.values())
+    return tuple(g for g in GROUPS if g in declared) + tuple(g for g in declared if g not in GROUPS)
+
+
+def names(kind: Kind | None = None, group: str | None = None) -> tuple[str, ...]:
+    """The declared statistics of ``kind`` and ``group`` (all if None): counts before levels,
+    by group (see :func:`groups`), in order of declaration within a group."""
+    _declared()
+    rank = {g: k for k, g in enumerate(groups())}
+    chosen = [
+        (s.kind is Kind.LEVEL, rank[s.group], k, s.name)
+        for k, s in enumerate(STATISTICS.values())
+        if (kind is None or s.kind is kind) and (group is None or s.group == group)
+    ]
+    return tuple(name for *_, name in sorted(chosen))
 
 
 class ImpactOutcome(enum.IntEnum):
@@ -31,16 +112,13 @@ class MistCause(enum.IntEnum):
     SPLIT = 3  # a split on impact
 
 
-class Overflow(enum.IntEnum):
-    """Which creation could not fit in the capacity."""
-
-    EMISSION = 0
-    SPLIT = 1
-    MIST = 2
-
-
 class _EventArrays:
-    """Shared behaviour of the event structures: field-wise concatenation and a length."""
+    """Shared behaviour of the event structures: field-wise concatenation, a length, and an
+    order that does not depend on the particles' rows."""
+
+    @classmethod
+    def empty(cls):
+        raise NotImplementedError
 
     @classmethod
     def concat(cls, parts):
@@ -49,6 +127,10 @@ class _EventArrays:
         if not parts:
             return cls.empty()
         return cls(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(cls)})
+
+    def take(self, order: np.ndarray):
+        """The events in ``order`` (K,)."""
+        return type(self)(**{f.name: getattr(self, f.name)[order] for f in dataclasses.fields(self)})
 
     def __len__(self) -> int:
         return len(getattr(self, dataclasses.fields(self)[0].name))
@@ -137,10 +219,10 @@ class StepEvents:
 
     Attributes:
         time: s at the end of the step.
-        removed_count / removed_mass: (len(Removal),) particles and kg removed, by cause.
-        merged_count: particles that vanished into a coalesced blob.
-        overflow: (len(Overflow),) creations dropped because the capacity was full.
-        emitted_count: new water drops.
+        impacts, pairs, splits, mist: the events, in the order they happened.
+        counts: the step's declared counts (:func:`count`) by name; a count not reported
+            is zero.
+        removed_mass: (len(Removal),) kg removed in the step, by cause.
     """
 
     time: float
@@ -148,40 +230,14 @@ class StepEvents:
     pairs: PairEvents
     splits: SplitEvents
     mist: MistEvents
-    removed_count: np.ndarray
+    counts: Mapping[str, int]
     removed_mass: np.ndarray
-    merged_count: int
-    overflow: np.ndarray
-    emitted_count: int
 
-
-#: Statistics that count what happened during a step; they add up over a run.
-COUNT_NAMES = (
-    "emitted",
-    "impacts",
-    "impacts_split",
-    "impacts_absorbed",
-    "bounces",
-    "coalescences",
-    "merged",
-    "splits",
-    *(f"mist_{c.name.lower()}" for c in MistCause),
-    *(f"removed_{c.name.lower()}" for c in Removal),
-    *(f"overflow_{c.name.lower()}" for c in Overflow),
-)
-#: Statistics that describe the state at the end of a step.
-LEVEL_NAMES = (
-    "water_count",
-    "mist_count",
-    "water_mass",
-    "mist_mass",
-    "removed_mass",
-    "emitted_mass",
-    "kinetic_energy",
-    "struck_count",
-)
-#: Names of the per-step statistics, in a fixed order (see :func:`step_statistics`).
-STAT_NAMES = COUNT_NAMES + LEVEL_NAMES
+    def __getitem__(self, name: str) -> int:
+        """The step's count ``name`` (0 if it was not reported)."""
+        if name not in STATISTICS:
+            raise KeyError(f"no statistic {name!r}")
+        return int(self.counts.get(name, 0))
 
 
 def kinetic_energy(state: State) -> float:
@@ -193,31 +249,51 @@ def kinetic_energy(state: State) -> float:
     return total
 
 
+level("water_count", "water drops alive", "particles", "", lambda s: int(s.water.count))
+level("mist_count", "mist puffs alive", "particles", "", lambda s: int(s.mist.count))
+level(
+    "struck_count",
+    "drops that have struck, split or coalesced",
+    "particles",
+    "",
+    lambda s: int(np.count_nonzero(s.water.live("state") != ParticleState.FRESH)),
+)
+level("water_mass", "mass of the water alive", "mass", "kg", lambda s: float(s.water.live("mass").sum()))
+level("removed_mass", "mass removed since the start", "mass", "kg", lambda s: float(s.removed_mass.sum()))
+level("emitted_mass", "mass emitted since the start", "mass", "kg", lambda s: s.emitted_mass)
+level("mist_mass", "mass of the mist alive", "mass", "kg", lambda s: float(s.mist.live("mass").sum()))
+level("kinetic_energy", "kinetic energy of water and mist", "energy", "J", kinetic_energy)
+
+
 def step_statistics(state: State, events: StepEvents) -> dict[str, float]:
-    """Counts, masses (kg) and energy (J) of a step, keyed by :data:`STAT_NAMES`."""
-    impact_outcomes = np.bincount(events.impacts.outcome, minlength=len(ImpactOutcome))
-    pair_outcomes = np.bincount(events.pairs.outcome, minlength=len(PairOutcome))
-    mist_causes = np.bincount(events.mist.cause, minlength=len(MistCause))
-    ledger = state.mass_ledger()
-    stats = {
-        "water_count": int(state.water.count),
-        "mist_count": int(state.mist.count),
-        "emitted": int(events.emitted_count),
-        "impacts": len(events.impacts),
-        "impacts_split": int(impact_outcomes[ImpactOutcome.SPLIT]),
-        "impacts_absorbed": int(impact_outcomes[ImpactOutcome.ABSORB]),
-        "bounces": int(pair_outcomes[PairOutcome.BOUNCE]),
-        "coalescences": int(pair_outcomes[PairOutcome.COALESCE]),
-        "merged": int(events.merged_count),
-        "splits": len(events.splits),
-        **{f"mist_{c.name.lower()}": int(mist_causes[c]) for c in MistCause},
-        **{f"removed_{c.name.lower()}": int(events.removed_count[c]) for c in Removal},
-        **{f"overflow_{c.name.lower()}": int(events.overflow[c]) for c in Overflow},
-        "water_mass": ledger["water"],
-        "mist_mass": ledger["mist"],
-        "removed_mass": ledger["removed"],
-        "emitted_mass": ledger["emitted"],
-        "kinetic_energy": kinetic_energy(state),
-        "struck_count": int(np.count_nonzero(state.water.live("state") != ParticleState.FRESH)),
-    }
+    """Every declared statistic of a step: its counts and the levels of ``state``."""
+    stats: dict[str, float] = {}
+    for statistic in STATISTICS.values():
+        if statistic.kind is Kind.COUNT:
+            stats[statistic.name] = int(events.counts.get(statistic.name, 0))
+        else:
+            assert statistic.of is not None
+            stats[statistic.name] = statistic.of(state)
     return stats
+
+
+__all__ = [
+    "STATISTICS",
+    "ImpactEvents",
+    "ImpactOutcome",
+    "Kind",
+    "MistCause",
+    "MistEvents",
+    "PairEvents",
+    "PairOutcome",
+    "Removal",
+    "SplitEvents",
+    "Statistic",
+    "StepEvents",
+    "count",
+    "groups",
+    "kinetic_energy",
+    "level",
+    "names",
+    "step_statistics",
+]

@@ -8,7 +8,7 @@ grazing, near 0 head-on), and the tangential part loses at most ``friction`` tim
 impulse (1 + e) v_n (Coulomb). Above ``split_speed`` a drop larger than ``split_min_radius``
 splits into two halves. A slower contact is *sliding*: the normal velocity is removed and
 friction acts on the tangential velocity with the removed normal speed as the impulse.
-An absorbing solid (a pool) takes the drop.
+An absorbing solid (a pool) takes the drop (:mod:`sim.absorption`).
 """
 
 from __future__ import annotations
@@ -18,9 +18,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim import vec
-from sim.events import ImpactOutcome
+from sim import absorption, events, vec
+from sim.events import ImpactEvents, ImpactOutcome, SplitEvents
+from sim.paths import Paths
+from sim.solids import CONTACT_GAP
 from sim.spec import MaterialSpec, RestitutionLaw
+from sim.state import Particles, ParticleState, State
+
+IMPACTS = events.count("impacts", "water drops striking a solid (sliding contacts are not impacts)")
+IMPACTS_SPLIT = events.count("impacts_split", "impacts that split the drop in two")
+IMPACTS_ABSORBED = events.count("impacts_absorbed", "impacts on absorbing solids (the drop is taken)")
+SPLITS = events.count("splits", "drops split in two on impact")
+OVERFLOW_SPLIT = events.count(
+    "overflow_split", "splits the water capacity refused (the drop reflected whole)", "overflow"
+)
 
 #: A tilted normal must keep this cosine with the true one, else the true normal is used.
 SMALLEST_TILT_COSINE = 0.2
@@ -146,7 +157,7 @@ def respond(velocity: np.ndarray, normal: np.ndarray, solid: np.ndarray, radius:
     """The :class:`Response` to contacts of drops of ``radius`` (K,) m arriving at ``velocity``
     (K, 3) on surfaces of unit ``normal`` (K, 3) of solids ``solid`` (K,)."""
     outgoing, angle = reflect(velocity, normal, solid, materials, rng=rng)
-    absorb = materials.absorb[solid]
+    absorb = absorption.absorbing(materials, solid)
     sliding = ~absorb & (-vec.dot(velocity, normal) < materials.slide_speed[solid])
     if sliding.any():
         outgoing[sliding] = slide(velocity[sliding], normal[sliding], materials.friction[solid[sliding]])
@@ -170,3 +181,149 @@ def split_velocities(
     tangent = vec.unit(np.cross(normal, rng.standard_normal(normal.shape)))
     delta = np.minimum(spread * vec.norm(rebound), spare)[:, None] * tangent
     return rebound + delta, rebound - delta, tangent
+
+
+@dataclass(frozen=True)
+class SolidHits:
+    """Drops' coming solid contacts, (H,) each: water ``rows``, the step fraction ``time`` of
+    the contact, the unit surface ``normal`` (H, 3) facing the drop, the ``solid`` index and
+    the drop's centre at ``contact`` (H, 3) m."""
+
+    rows: np.ndarray
+    time: np.ndarray
+    normal: np.ndarray
+    solid: np.ndarray
+    contact: np.ndarray
+
+    @classmethod
+    def empty(cls) -> SolidHits:
+        return cls(np.zeros(0, np.intp), np.zeros(0), np.zeros((0, 3)), np.zeros(0, np.int32), np.zeros((0, 3)))
+
+    def take(self, keep: np.ndarray) -> SolidHits:
+        return SolidHits(self.rows[keep], self.time[keep], self.normal[keep], self.solid[keep], self.contact[keep])
+
+    def join(self, other: SolidHits) -> SolidHits:
+        return SolidHits(*(np.concatenate([a, b]) for a, b in zip(vars(self).values(), vars(other).values())))
+
+
+@dataclass(frozen=True)
+class Struck:
+    """What a round's solid contacts did: the ``impacts`` (sliding contacts are none), the
+    water row of each (``impact_rows``), the ``splits`` and their children's rows
+    (``split_rows``, (S, 2)), the splits the capacity ``refused``, and the rows whose paths
+    ``changed`` (split children included)."""
+
+    impacts: ImpactEvents
+    impact_rows: np.ndarray
+    splits: SplitEvents
+    split_rows: np.ndarray
+    refused: int
+    changed: np.ndarray
+
+
+def strike(model, state: State, paths: Paths, hits: SolidHits, dt: float, *, rng, final: bool = False) -> Struck:
+    """Answer the solid contacts ``hits`` at their moments, in place: reflect, slide, split,
+    or be absorbed; a ``final`` contact leaves its drop at the surface for the rest of the
+    step."""
+    rows = hits.rows
+    if len(rows) == 0:
+        return Struck(ImpactEvents.empty(), rows, SplitEvents.empty(), np.zeros((0, 2), np.intp), 0, rows)
+    water, materials = state.water, model.materials
+    incoming = water.velocity[rows]
+    response = respond(incoming, hits.normal, hits.solid, water.radius[rows], materials, rng=rng)
+    split_at = np.flatnonzero(response.outcome == ImpactOutcome.SPLIT)
+    room = water.capacity - water.count
+    refused = max(len(split_at) - room, 0)
+    if refused:
+        response.outcome[split_at[room:]] = ImpactOutcome.REFLECT
+        split_at = split_at[:room]
+    hit = ~response.sliding
+    impacts = ImpactEvents(
+        particle_id=water.id[rows[hit]],
+        time=state.time + hits.time[hit] * dt,
+        position=hits.contact[hit],
+        normal=hits.normal[hit],
+        speed=vec.norm(incoming[hit]),
+        angle=response.angle[hit],
+        mass=water.mass[rows[hit]],
+        radius=water.radius[rows[hit]],
+        solid=hits.solid[hit].astype(np.int32),
+        outcome=response.outcome[hit],
+    )
+    absorb = response.outcome == ImpactOutcome.ABSORB
+    paths.struck[rows[hit]] = True
+    water.state[rows[hit & ~absorb]] = ParticleState.STRUCK
+    resting = hits.contact + CONTACT_GAP * hits.normal
+    water.velocity[rows] = response.velocity
+    if final:
+        paths.stop(rows, resting, hits.time)
+    else:
+        paths.restart(rows, resting, response.velocity, hits.time, dt)
+    absorption.absorb(paths, rows[absorb], hits.contact[absorb], hits.time[absorb])
+    changed = [rows[~absorb]]
+    splits, children = SplitEvents.empty(), np.zeros((0, 2), np.intp)
+    if len(split_at):
+        chosen = hits.take(split_at)
+        splits, children = split(model, state, paths, chosen, incoming[split_at], resting[split_at], dt, rng=rng)
+        if final:  # the halves stay where they split off
+            every = children.ravel()
+            moment = np.repeat(hits.time[split_at], 2)  # children are (row, new row) per split
+            paths.stop(every, paths.at(every, moment), moment)
+        changed.append(children.ravel())
+    return Struck(impacts, rows[hit], splits, children, refused, np.concatenate(changed))
+
+
+def split(
+    model, state: State, paths: Paths, hits: SolidHits, incoming: np.ndarray, resting: np.ndarray, dt: float, *, rng
+) -> tuple[SplitEvents, np.ndarray]:
+    """Split each drop of ``hits`` (already rebounding) into two halves of equal mass, in
+    place: the drop's row holds one, a new row the other. Returns the splits and the children
+    rows (K, 2)."""
+    water = state.water
+    rows, k = hits.rows, len(hits.rows)
+    new_rows = np.arange(water.count, water.count + k)
+    water.count += k
+    spread = model.materials.split_spread[hits.solid]
+    velocity_a, velocity_b, tangent = split_velocities(incoming, water.velocity[rows], hits.normal, spread, rng=rng)
+    parent_id = water.id[rows].copy()
+    parent_mass = water.mass[rows].copy()
+    half = 0.5 * parent_mass
+    for name in Particles.FIELDS:
+        array = getattr(water, name)
+        array[new_rows] = array[rows]
+    paths.copy_rows(rows, new_rows)
+    paths.braked[new_rows] = 0.0  # the parent's braking stays with one half
+    water.mass[rows], water.mass[new_rows] = half, parent_mass - half
+    water.radius[rows], water.radius[new_rows] = model.water_radius(half), model.water_radius(parent_mass - half)
+    water.velocity[rows], water.velocity[new_rows] = velocity_a, velocity_b
+    water.position[rows] = resting + water.radius[rows, None] * tangent
+    water.position[new_rows] = resting - water.radius[new_rows, None] * tangent
+    water.state[rows] = water.state[new_rows] = ParticleState.SPLIT
+    water.parent_id[rows] = water.parent_id[new_rows] = parent_id
+    water.id[rows] = state.take_ids(k)
+    water.id[new_rows] = state.take_ids(k)
+    for part in (rows, new_rows):
+        paths.restart(part, water.position[part], water.velocity[part], hits.time, dt)
+    children = np.stack([rows, new_rows], axis=1)
+    splits = SplitEvents(
+        parent_id=parent_id,
+        child_id=np.stack([water.id[rows], water.id[new_rows]], axis=1),
+        time=state.time + hits.time * dt,
+        position=resting,
+        normal=hits.normal,
+        speed=vec.norm(incoming),
+        mass=parent_mass,
+    )
+    return splits, children
+
+
+def counts(impacts: ImpactEvents, splits: SplitEvents, refused: int) -> dict[str, int]:
+    """The declared counts of a step's impacts and splits."""
+    outcomes = np.bincount(impacts.outcome, minlength=len(ImpactOutcome))
+    return {
+        IMPACTS: len(impacts),
+        IMPACTS_SPLIT: int(outcomes[ImpactOutcome.SPLIT]),
+        IMPACTS_ABSORBED: int(outcomes[ImpactOutcome.ABSORB]),
+        SPLITS: len(splits),
+        OVERFLOW_SPLIT: refused,
+    }

@@ -12,9 +12,12 @@ random-walks by sqrt(2 sigma^2 T t) = ``turbulence`` sqrt(t) per axis for t >> T
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from sim import drag, neighbors, vec, wind
+from sim import drag, vec, wind
+from sim.jit import F2, I1, float64, kernel, void
 from sim.model import Model
 from sim.motion import integrate
 from sim.solids import CONTACT_GAP, first_hits
@@ -51,7 +54,7 @@ def move(model: Model, puffs: Mist, water: Particles, time: float, dt: float, *,
     position, velocity = puffs.live("position"), puffs.live("velocity")
     air = wind.air_velocity(model.winds, position, time, shielded=False)
     if spec.entrainment > 0 and water.count:
-        air = air + spec.entrainment * neighbors.cell_mean(
+        air = air + spec.entrainment * cell_mean(
             position, water.live("position"), water.live("velocity"), spec.entrainment_radius
         )
     if spec.turbulence > 0:
@@ -94,3 +97,95 @@ def swell(model: Model, puffs: Mist) -> None:
     puffs.radius[: puffs.count] = model.water_radius(puffs.live("mass")) * (
         1.0 + model.mist.swell * np.sin(np.pi * life)
     )
+
+
+def cell_mean(query: np.ndarray, points: np.ndarray, values: np.ndarray, size: float) -> np.ndarray:
+    """Mean of ``values`` (N, 3) over the ``points`` (N, 3) sharing each query point's cell of a
+    grid ``size`` (m) wide (cell boundaries at multiples of ``size``); zero where a query's cell
+    holds no point. (Q, 3).
+
+    Points are looked up in a table over the cells of the queries' bounding box (O(N); only
+    the points inside it when they are few); a box of more than a few million cells falls
+    back to a sorted search.
+    """
+    if len(points) == 0 or len(query) == 0:
+        return np.zeros((len(query), values.shape[1]))
+    origin = np.floor(vec.column_min(query) / size)
+    shape = (np.floor(vec.column_max(query) / size) - origin + 1).astype(np.int64)
+    if values.shape[1] == 3 and float(np.prod(shape.astype(float))) <= max(8 * len(points), 1 << 22):
+        mean = np.empty((len(query), 3))
+        cell_means(query, points, values, size, origin.astype(np.int64), shape, mean)
+        return mean
+    low, high = origin * size, (origin + shape) * size
+    inside = ~vec.outside_box(points, low, high)
+    if np.count_nonzero(inside) < len(points) // 4:  # else gathering them costs more than it saves
+        near = np.flatnonzero(inside)
+        points, values = points[near], values[near]
+
+    def cells(p: np.ndarray) -> np.ndarray:
+        """(len(p),) linear cell numbers inside the box; -1 for points on its faces that
+        rounding puts in a cell beyond it."""
+        linear = np.zeros(len(p), dtype=np.int64)
+        inside = np.ones(len(p), dtype=bool)
+        for k in range(3):
+            c = np.floor(p[:, k] / size).astype(np.int64) - int(origin[k])
+            inside &= (c >= 0) & (c < shape[k])
+            linear *= shape[k]
+            linear += c
+        return np.where(inside, linear, -1)
+
+    query_cells, point_cells = cells(query), cells(points)
+    occupied, query_slot = np.unique(query_cells, return_inverse=True)
+    total = int(shape[0]) * int(shape[1]) * int(shape[2])
+    spare = len(occupied)  # the slot of points in no query's cell, dropped below
+    if total <= max(8 * len(points), 1 << 22):
+        table = np.full(total + 1, spare, dtype=np.int64)  # the last entry serves -1
+        table[occupied] = np.arange(len(occupied))
+        slot = table[point_cells]
+    else:
+        slot = np.minimum(np.searchsorted(occupied, point_cells), spare - 1)
+        slot[occupied[slot] != point_cells] = spare
+    counts = np.bincount(slot, minlength=spare + 1)[:spare]
+    sums = np.stack(
+        [np.bincount(slot, weights=values[:, k], minlength=spare + 1)[:spare] for k in range(values.shape[1])], 1
+    )
+    return sums[query_slot.ravel()] / np.maximum(counts[query_slot.ravel()], 1)[:, None]
+
+
+@kernel(void(F2, F2, F2, float64, I1, I1, F2))
+def cell_means(query, points, values, size, origin, shape, out) -> None:
+    """``out[q]`` = the mean of ``values`` (N, 3) over the ``points`` (N, 3) in query q's cell of
+    a grid ``size`` m wide, zero if none: cells numbered over the box of ``shape`` (3,) cells
+    from cell ``origin`` (3,), which holds every query; points beyond it are skipped. Sums run
+    in point order, as numpy's bincount adds them."""
+    table = np.full(shape[0] * shape[1] * shape[2], -1, dtype=np.int64)
+    slot = np.empty(len(query), dtype=np.int64)
+    slots = 0
+    for q in range(len(query)):
+        linear = 0
+        for k in range(3):
+            linear = linear * shape[k] + (math.floor(query[q, k] / size) - origin[k])
+        if table[linear] < 0:
+            table[linear] = slots
+            slots += 1
+        slot[q] = table[linear]
+    counts = np.zeros(slots)
+    sums = np.zeros((slots, 3))
+    for i in range(len(points)):
+        linear = 0
+        for k in range(3):
+            c = math.floor(points[i, k] / size) - origin[k]
+            if c < 0 or c >= shape[k]:
+                linear = -1
+                break
+            linear = linear * shape[k] + c
+        if linear < 0 or table[linear] < 0:
+            continue
+        s = table[linear]
+        counts[s] += 1.0
+        for k in range(3):
+            sums[s, k] += values[i, k]
+    for q in range(len(query)):
+        s = slot[q]
+        for k in range(3):
+            out[q, k] = sums[s, k] / max(counts[s], 1.0)

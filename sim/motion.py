@@ -7,41 +7,12 @@ without drag, exactly the parabola.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from sim import drag, vec, wind
 from sim.model import Model
+from sim.paths import Paths
 from sim.state import Particles
-
-
-@dataclass
-class Flight:
-    """Where each water drop's flight of this step starts: rows [0, count) of the water.
-
-    Attributes:
-        start: (C, 3) m, position at the start of the flight (the drawn vector's origin).
-        velocity: (C, 3) m/s, velocity at the start of the flight.
-        begin: (C,) fraction of the step at which the flight starts: 0 for a drop alive at
-            the start of the step, its launch moment for a drop emitted during it.
-        count: rows in flight.
-        launched: the first row launched during the step (rows before it have begin 0).
-    """
-
-    start: np.ndarray
-    velocity: np.ndarray
-    begin: np.ndarray
-    count: int = 0
-    launched: int = 0
-
-    @classmethod
-    def empty(cls, capacity: int) -> Flight:
-        return cls(vec.empty_rows(capacity), vec.empty_rows(capacity), np.empty(capacity))
-
-    def duration(self, dt: float) -> np.ndarray:
-        """(count,) s of flight inside the step."""
-        return (1.0 - self.begin[: self.count]) * dt
 
 
 def integrate(
@@ -78,27 +49,27 @@ def integrate(
     return new_position, new_velocity
 
 
-def move_water(model: Model, water: Particles, flight: Flight, time: float, dt: float) -> None:
+def move_water(model: Model, water: Particles, paths: Paths, time: float, dt: float) -> None:
     """Gravity, drag and the shielded winds move each drop from its flight's start to the end
     of the step (in place on the water's positions, velocities and ages).
 
     The winds are sampled at the start positions at ``time`` s, the step's start.
     """
-    n = flight.count
+    n = paths.count
     if n == 0:
         return
-    start, start_velocity = flight.start[:n], flight.velocity[:n]
+    start, start_velocity = paths.launch_position[:n], paths.launch_velocity[:n]
     position, velocity = water.live("position"), water.live("velocity")
     radius, mass = water.live("radius"), water.live("mass")
     air = wind.air_velocity(model.winds, start, time, shielded=True) if model.winds else np.zeros_like(start)
-    duration = flight.duration(dt)
+    duration = paths.duration(dt)
 
     def move(rows: slice) -> None:
         if model.physics.drag:
             rate = drag.drag_rate(radius[rows], mass[rows], start_velocity[rows] - air[rows], model.physics)
         else:
             rate = np.zeros(len(radius[rows]))
-        flown = dt if rows.stop <= flight.launched else duration[rows]  # a whole step, or from the launch
+        flown = dt if rows.stop <= paths.launched else duration[rows]  # a whole step, or from the launch
         position[rows], velocity[rows] = integrate(
             start[rows], start_velocity[rows], air[rows], rate, model.gravity, flown
         )

@@ -2,8 +2,8 @@
 
 Kinematics on straight paths x(t) = origin + t (end - origin) over a fraction t of the step,
 each valid from its own ``begin`` (a drop that bounced at t = 0.4 moves on a new path from
-there); the outcome by the scene's criterion; the bounce impulse and the merge of a
-coalescing pair.
+there); the outcome by the scene's criterion; the bounce impulse, the merge of a coalescing
+pair into one blob, and what both do to the drops (:func:`meet`).
 """
 
 from __future__ import annotations
@@ -12,9 +12,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim import vec
-from sim.events import PairOutcome
+from sim import events, vec
+from sim.events import PairEvents, PairOutcome
+from sim.paths import Paths
+from sim.solids import near_surface
 from sim.spec import CollisionSpec, Criterion, PhysicsSpec
+from sim.state import ParticleState, State
+
+BOUNCES = events.count("bounces", "touching pairs of drops that bounced apart")
+COALESCENCES = events.count("coalescences", "touching pairs of drops that coalesced into one blob")
+MERGED = events.count("merged", "drops that vanished into a coalesced blob")
 
 #: A pair counts as approaching only if the normal relative speed exceeds this share of the
 #: relative speed (a pair that bounced with restitution 0 slides along its contact instead of
@@ -40,6 +47,16 @@ class Touches:
 
     def __len__(self) -> int:
         return len(self.i)
+
+    @classmethod
+    def empty(cls) -> Touches:
+        return cls(np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0), np.zeros((0, 3)))
+
+    def take(self, keep: np.ndarray) -> Touches:
+        return Touches(self.i[keep], self.j[keep], self.time[keep], self.normal[keep])
+
+    def join(self, other: Touches) -> Touches:
+        return Touches(*(np.concatenate([x, y]) for x, y in zip(vars(self).values(), vars(other).values())))
 
 
 def first_touch(
@@ -123,3 +140,85 @@ def merge(mass_i, mass_j, *vectors: tuple[np.ndarray, np.ndarray]) -> tuple[np.n
     total = mass_i + mass_j
     wi, wj = (mass_i / total)[:, None], (mass_j / total)[:, None]
     return total, [wi * a + wj * b for a, b in vectors]
+
+
+@dataclass(frozen=True)
+class Met:
+    """What a round's touching pairs did: the ``pairs`` events, the drops ``merged`` away
+    into blobs, and the rows whose paths ``changed`` (the merged-away drops included)."""
+
+    pairs: PairEvents
+    merged: int
+    changed: np.ndarray
+
+
+def meet(model, state: State, paths: Paths, touches: Touches, dt: float, *, rng) -> Met:
+    """Bounce or coalesce the touching pairs at their moments, in place."""
+    if len(touches) == 0:
+        return Met(PairEvents.empty(), 0, np.zeros(0, dtype=np.intp))
+    water = state.water
+    i, j, time, normal = touches.i, touches.j, touches.time, touches.normal
+    relative_speed = vec.norm(water.velocity[i] - water.velocity[j])
+    at_i, at_j = paths.at(i, time), paths.at(j, time)
+    reach = 1.0 + PRESSED_MARGIN
+    pressed = near_surface(model.solids, at_i, reach * water.radius[i])
+    pressed |= near_surface(model.solids, at_j, reach * water.radius[j])
+    result = outcome(relative_speed, water.radius[i], water.radius[j], model.collision, model.physics, pressed, rng=rng)
+    met = PairEvents(
+        id_a=water.id[i].copy(),
+        id_b=water.id[j].copy(),
+        time=state.time + time * dt,
+        position=0.5 * (at_i + at_j),
+        relative_speed=relative_speed,
+        outcome=result,
+    )
+    bouncing = result == PairOutcome.BOUNCE
+    bi, bj = i[bouncing], j[bouncing]
+    if len(bi):
+        before = vec.norm(water.velocity[bi]), vec.norm(water.velocity[bj])
+        bounce(water.velocity, water.mass, bi, bj, normal[bouncing], model.collision.restitution)
+        paths.braked[bi] += np.maximum(before[0] - vec.norm(water.velocity[bi]), 0.0)
+        paths.braked[bj] += np.maximum(before[1] - vec.norm(water.velocity[bj]), 0.0)
+        paths.restart(bi, at_i[bouncing], water.velocity[bi], time[bouncing], dt)
+        paths.restart(bj, at_j[bouncing], water.velocity[bj], time[bouncing], dt)
+    merging = ~bouncing
+    if not merging.any():
+        return Met(met, 0, np.concatenate([bi, bj]))
+    ci, cj, when = i[merging], j[merging], time[merging]
+    heavier = water.mass[ci] >= water.mass[cj]  # the blob keeps the heavier drop's row
+    keep, gone = np.where(heavier, ci, cj), np.where(heavier, cj, ci)
+    total, (velocity, position, start) = merge(
+        water.mass[keep],
+        water.mass[gone],
+        (water.velocity[keep], water.velocity[gone]),
+        (
+            np.where(heavier[:, None], at_i[merging], at_j[merging]),
+            np.where(heavier[:, None], at_j[merging], at_i[merging]),
+        ),
+        (paths.start[keep], paths.start[gone]),
+    )
+    speed = vec.norm(velocity)
+    paths.braked[keep] += paths.braked[gone]
+    for row in (keep, gone):
+        paths.braked[keep] += np.maximum(vec.norm(water.velocity[row]) - speed, 0.0)
+    water.parent_id[keep] = water.id[keep]
+    water.id[keep] = state.take_ids(len(keep))
+    water.mass[keep] = total
+    water.radius[keep] = model.water_radius(total)
+    water.velocity[keep] = velocity
+    water.state[keep] = ParticleState.COALESCED
+    paths.start[keep] = start
+    paths.restart(keep, position, velocity, when, dt)
+    paths.merged[gone] = True
+    water.mass[gone] = 0.0
+    return Met(met, len(gone), np.concatenate([bi, bj, keep, gone]))
+
+
+def counts(pairs: PairEvents, merged: int) -> dict[str, int]:
+    """The declared counts of a step's pair contacts."""
+    outcomes = np.bincount(pairs.outcome, minlength=len(PairOutcome))
+    return {
+        BOUNCES: int(outcomes[PairOutcome.BOUNCE]),
+        COALESCENCES: int(outcomes[PairOutcome.COALESCE]),
+        MERGED: merged,
+    }

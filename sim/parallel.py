@@ -1,4 +1,4 @@
-"""Running the step's independent pieces of work on several threads.
+"""Running independent pieces of work on several threads.
 
 cKDTree's builds and searches release the GIL for their whole length, so threads use the
 cores of the machine for them. Chains of short numpy calls do not gain (every call hands the
@@ -12,12 +12,13 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any
 
 _background: ThreadPoolExecutor | None = None
 _background_lock = threading.Lock()
 
 
-def background(task: Callable[[], object]) -> Future:
+def background(task: Callable[[], Any]) -> Future:
     """Start ``task`` on the one background thread (tasks queue in order behind each other);
     its result, or its error, comes from the returned future. Work that a later step needs,
     started while this step goes on, keeps a second core busy between the step's own tasks."""
@@ -28,40 +29,56 @@ def background(task: Callable[[], object]) -> Future:
         return _background.submit(task)
 
 
-def run_all(tasks: Sequence[Callable[[], object]], threads: int = 1) -> list:
-    """Run independent ``tasks`` on up to ``threads`` threads (this one and helpers), each
-    thread taking the next task not yet started; their results in task order. If any task
-    raises, the error of the first such task is re-raised once all have finished. With one
-    thread the tasks run in order on this one."""
-    if threads < 1:
-        raise ValueError(f"threads must be >= 1, got {threads}")
-    workers = min(threads, len(tasks))
-    if workers < 2:
-        return [task() for task in tasks]
-    results: list = [None] * len(tasks)
-    errors: dict[int, BaseException] = {}
-    claim = threading.Lock()
-    upcoming = iter(range(len(tasks)))
+class Running:
+    """Independent tasks being run by helper threads, each thread taking the next task not
+    yet started; the thread that started them joins in with :meth:`results`."""
 
-    def work() -> None:
+    def __init__(self, tasks: Sequence[Callable[[], Any]], threads: int) -> None:
+        if threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        self.tasks = tasks
+        self._results: list = [None] * len(tasks)
+        self._errors: dict[int, BaseException] = {}
+        self._claim = threading.Lock()
+        self._upcoming = iter(range(len(tasks)))
+        helpers = min(threads, len(tasks)) - 1
+        self._helpers = [threading.Thread(target=self._work, name=f"falls-helper-{k}") for k in range(helpers)]
+        for helper in self._helpers:
+            helper.start()
+
+    def _work(self) -> None:
         while True:
-            with claim:
-                index = next(upcoming, None)
+            with self._claim:
+                index = next(self._upcoming, None)
             if index is None:
                 return
             try:
-                results[index] = tasks[index]()
-            except BaseException as error:  # re-raised on the calling thread below
-                errors[index] = error
+                self._results[index] = self.tasks[index]()
+            except BaseException as error:  # re-raised on the calling thread
+                self._errors[index] = error
 
-    helpers = [threading.Thread(target=work, name=f"falls-helper-{k}") for k in range(workers - 1)]
-    for helper in helpers:
-        helper.start()
-    try:
-        work()
-    finally:
-        for helper in helpers:
-            helper.join()
-    if errors:
-        raise errors[min(errors)]
-    return results
+    def results(self) -> list:
+        """Run the tasks not yet started on this thread, wait for the helpers, and return the
+        results in task order. If any task raised, the error of the first such task is
+        re-raised once all have finished."""
+        try:
+            self._work()
+        finally:
+            for helper in self._helpers:
+                helper.join()
+        if self._errors:
+            raise self._errors[min(self._errors)]
+        return self._results
+
+
+def start(tasks: Sequence[Callable[[], Any]], threads: int = 1) -> Running:
+    """Start independent ``tasks`` on up to ``threads`` - 1 helper threads; the caller goes on
+    with other work and collects them with :meth:`Running.results` (with one thread, every
+    task runs there, in order)."""
+    return Running(tasks, threads)
+
+
+def run_all(tasks: Sequence[Callable[[], Any]], threads: int = 1) -> list:
+    """Run independent ``tasks`` on up to ``threads`` threads (this one and helpers); their
+    results in task order (see :meth:`Running.results`)."""
+    return start(tasks, threads).results()

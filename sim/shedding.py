@@ -10,20 +10,31 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim import mist, vec
+from sim import events, mist, vec
 from sim.contacts import Contacts
-from sim.events import MistCause, MistEvents, Overflow
+from sim.events import MistCause, MistEvents
 from sim.model import Model
+from sim.paths import Paths
 from sim.state import ParticleState, State
 
+#: The counts of puffs shed, by cause.
+SHED = {
+    cause: events.count(f"mist_{cause.name.lower()}", f"mist puffs shed: {cause.name.lower()}", "mist")
+    for cause in MistCause
+}
+OVERFLOW_MIST = events.count("overflow_mist", "mist puffs asked for that the mist capacity refused", "overflow")
 
-def shed_mist(model: Model, state: State, contacts: Contacts, dt: float, overflow: np.ndarray, *, rng) -> MistEvents:
+
+def shed_mist(
+    model: Model, state: State, paths: Paths, contacts: Contacts, dt: float, *, rng
+) -> tuple[MistEvents, dict[str, int]]:
     """Shed the step's mist from the water, in place; the causes in a fixed order (speed,
-    impact, deceleration, split), which decides who gets a parent's last spare mass."""
+    impact, deceleration, split), which decides who gets a parent's last spare mass. Returns
+    the puffs and the step's counts."""
     spec, water = model.mist, state.water
     if not spec.enabled or water.count == 0:
-        return MistEvents.empty()
-    paths, count = contacts.paths, water.count
+        return MistEvents.empty(), {}
+    count = water.count
     alive = ~paths.merged[:count] & ~paths.absorbed[:count]
     speed = vec.norm(water.velocity[:count])
     flown = (1.0 - paths.launch[:count]) * dt  # s each drop was in flight this step
@@ -39,8 +50,9 @@ def shed_mist(model: Model, state: State, contacts: Contacts, dt: float, overflo
         lost = paths.braked[braking]
         requests.add(braking, rng.poisson(spec.deceleration_per_speed * lost), MistCause.DECELERATION)
     requests.add(contacts.split_rows[:, 0], spec.split_count, MistCause.SPLIT, contacts.splits.normal)
-    overflow[Overflow.MIST] += requests.overflow
-    return _release(model, state, *requests.arrays(), rng=rng)
+    shed = _release(model, state, *requests.arrays(), rng=rng)
+    causes = np.bincount(shed.cause, minlength=len(MistCause))
+    return shed, {SHED[c]: int(causes[c]) for c in MistCause} | {OVERFLOW_MIST: requests.overflow}
 
 
 class _Requests:

@@ -5,14 +5,11 @@ from __future__ import annotations
 import dataclasses
 import enum
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
 from sim import vec
-
-if TYPE_CHECKING:
-    from sim.neighbors import PairList
 
 
 class ParticleState(enum.IntEnum):
@@ -161,9 +158,6 @@ class State:
         emitter_carry: (E,) fractional drops owed by each emitter (emission is per unit time).
         emitted_mass: kg of water ever emitted.
         removed_mass: (len(Removal),) kg removed, by cause.
-        pair_list: the last step's neighbour list of the water (a
-            :class:`sim.neighbors.PairList`), which the next step may reuse; it saves work
-            and never changes a result. None before the first step.
     """
 
     water: Particles
@@ -174,7 +168,6 @@ class State:
     emitter_carry: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
     emitted_mass: float = 0.0
     removed_mass: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(len(Removal)))
-    pair_list: PairList | None = None
 
     def copy(self, water: Particles | None = None) -> State:
         """A deep copy; with ``water`` given, that takes the place of a copy of the water."""

@@ -4,12 +4,12 @@ Particle vectors are (N, 3) arrays laid out column by column (Fortran order, see
 :func:`empty_rows`): numpy then runs elementwise work along each component's contiguous
 column. In row-major order its inner loop runs over the three components of one row, and
 broadcasting a per-row scalar or a constant vector costs several times more (figures in the
-README's performance section).
+benchmarks/README.md).
 
 numpy reduces an (N, 3) array along axis 0, or takes row norms with ``linalg.norm``, several
 times slower than column-wise or ``einsum`` forms; these are the hot-path spellings. Products
 with ``@`` (``np.dot``) go to BLAS, whose thread pool then spins on the cores the step's own
-threads need (on this project's 2-core machine, a third of the CPU time of a large step): the
+threads need (a third of the CPU time of a large step on two cores): the
 hot path projects with :func:`along` instead.
 """
 
@@ -19,7 +19,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from sim import kernels
+from sim.jit import F1, F2, kernel, void
 
 #: Rows per block for chains of elementwise work: a block's temporaries stay in the CPU cache.
 BLOCK_ROWS = 8192
@@ -45,8 +45,16 @@ def along(a: np.ndarray, direction: np.ndarray) -> np.ndarray:
     without BLAS, in one compiled pass over either layout (column by column in numpy, a
     row-major array would take three strided passes)."""
     out = np.empty(len(a))
-    kernels.along(a, np.asarray(direction, dtype=float), out)
+    _along(a, np.asarray(direction, dtype=float), out)
     return out
+
+
+@kernel(void(F2, F1, F1))
+def _along(a, direction, out) -> None:
+    """``out[i]`` = a_i . direction for the rows of ``a`` (N, 3), summed in axis order."""
+    d0, d1, d2 = direction[0], direction[1], direction[2]
+    for i in range(a.shape[0]):
+        out[i] = a[i, 0] * d0 + a[i, 1] * d1 + a[i, 2] * d2
 
 
 def norm(a: np.ndarray) -> np.ndarray:

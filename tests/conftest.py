@@ -44,18 +44,18 @@ def run(
     model: sim.Model | None = None,
     seed: int = 0,
     threads: int = 1,
+    **options,
 ):
-    """Step ``spec`` from ``seed`` as the runner does, and return (model, final state, list of StepEvents)."""
+    """Step ``spec`` from ``seed`` as the runner does (through :class:`sim.Simulation`; the
+    ``state`` given is left as it is), and return (model, final state, list of StepEvents)."""
     rng = sim.Streams.from_seed(seed)
     if model is None:
         model, fresh = sim.build(spec, rng=rng)
         state = fresh if state is None else state
-    events = []
-    for _ in range(steps):
-        result = sim.step(model, state, spec.dt, rng=rng, threads=threads)
-        state = result.state
-        events.append(result.events)
-    return model, state, events
+    assert state is not None
+    simulation = sim.Simulation(model, state.copy(), rng, threads=threads, **options)
+    events = [simulation.step().events for _ in range(steps)]
+    return model, simulation.state, events
 
 
 @pytest.fixture

@@ -7,6 +7,7 @@ import pytest
 from conftest import SCENES
 
 import sim
+import sim.events
 from pipeline import scenes
 
 #: End-to-end: real runs of bundled scenes and the CLI (``pytest -m 'not slow'`` skips them).
@@ -47,7 +48,7 @@ def test_bundled_scene_runs_and_conserves_mass(outcome):
     assert ledger["water"] + ledger["mist"] + ledger["removed"] == pytest.approx(ledger["emitted"], rel=1e-12)
     totals = result["totals"]
     assert totals["impacts"] > 0, name
-    assert sum(totals[f"overflow_{c.name.lower()}"] for c in sim.Overflow) == 0, f"{name} hit its capacity"
+    assert sum(totals[n] for n in sim.events.names(group="overflow")) == 0, f"{name} hit its capacity"
 
 
 EXPECTED = {

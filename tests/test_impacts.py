@@ -248,7 +248,7 @@ def test_new_drops_meet_the_solids_in_their_first_flight(speed):
     dt = 0.004
     spec = quiet(dt=dt, max_particles=1000, solids=[plate], emitters=[{**nozzle, "rate": 500 / dt, "stop": dt}])
     _, state, events = run(spec, 30)
-    assert sum(e.emitted_count for e in events) == 500
+    assert sum(e["emitted"] for e in events) == 500
     assert state.water.count == 500 and not below_footprint(state.water, plate).any()
     assert sum(len(e.impacts) for e in events) >= 500
     if speed > 100:
@@ -400,7 +400,7 @@ def test_each_drop_keeps_its_earliest_offered_hit_and_ties_go_to_the_first_solid
     """Of the hits several solids offer a drop, the earliest fraction wins; among equal
     fractions the solid offered first (solids are tested in the scene's order); a drop no
     solid offered is not hit. Checked against every drop's offers one by one."""
-    found = solids._Candidates()
+    found = solids.sweep._Candidates()
     offers: dict[int, list[tuple[float, int]]] = {}
     for solid in range(4):
         rows = np.sort(rng.choice(200, 120, replace=False))

@@ -196,7 +196,7 @@ def test_mist_swells_then_contracts_and_expires_at_its_own_lifetime():
     )
     assert np.allclose(mist.live("radius"), expected)
     assert mist.count == np.count_nonzero(np.linspace(0.5, 1.5, 100) > 0.6 + 1e-9)
-    assert sum(int(e.removed_count[sim.Removal.EXPIRED]) for e in events) == 100 - mist.count
+    assert sum(e["removed_expired"] for e in events) == 100 - mist.count
 
 
 # --- motion ------------------------------------------------------------------------------------

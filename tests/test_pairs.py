@@ -95,7 +95,7 @@ def test_chains_of_slow_contacts_merge_into_one_blob():
     mass, before = state.water.live("mass").sum(), momentum(state)
     _, state, events = run(spec, 3, state, model)
     assert state.water.count == 1
-    assert sum(e.merged_count for e in events) == 4
+    assert sum(e["merged"] for e in events) == 4
     assert state.water.mass[0] == pytest.approx(mass, rel=1e-15)
     assert np.allclose(momentum(state), before, atol=1e-20)
 

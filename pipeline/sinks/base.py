@@ -9,6 +9,7 @@ from typing import Protocol
 import numpy as np
 
 import sim
+import sim.events
 from pipeline.frames import Drawing
 from pipeline.scenes import RunSpec
 
@@ -215,12 +216,14 @@ def notable_events(
         first("bounce", "first bounce between drops")
     if len(events.mist):
         first("mist", f"first mist: {len(events.mist)} puff(s)")
-    for cause in sim.Overflow:
-        key = f"overflow:{cause.name}:{int(time // OVERFLOW_REPORT_INTERVAL)}"
-        if events.overflow[cause] and key not in seen:
+    for name in sim.events.names(group="overflow"):
+        key = f"{name}:{int(time // OVERFLOW_REPORT_INTERVAL)}"
+        if events[name] and key not in seen:
             seen.add(key)
-            count, name = int(events.overflow[cause]), cause.name.lower()
-            lines.append(("WARN", f"capacity full: {count} {name} creations dropped this step (totals: stats.json)"))
+            kind = name.removeprefix("overflow_")
+            lines.append(
+                ("WARN", f"capacity full: {events[name]} {kind} creations dropped this step (totals: stats.json)")
+            )
     if len(events.splits) >= 200:
         lines.append(("INFO", f"burst: {len(events.splits)} splits in one step"))
     return lines

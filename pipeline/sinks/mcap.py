@@ -33,6 +33,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 import sim
+import sim.events
 from pipeline.frames import Drawn
 from pipeline.scenes import Compression
 from pipeline.sinks.base import (
@@ -348,12 +349,8 @@ def event_records(frame: StepFrame, solid_names: tuple[str, ...]) -> list[dict]:
         causes = np.bincount(events.mist.cause, minlength=len(sim.MistCause))
         by = {cause.name.lower(): int(causes[cause]) for cause in sim.MistCause if causes[cause]}
         records.append(_summary("mist", frame, len(events.mist), centroid=_centroid(events.mist.position), by=by))
-    if events.removed_count.any():
-        by = {
-            cause.name.lower(): int(events.removed_count[cause]) for cause in sim.Removal if events.removed_count[cause]
-        }
-        records.append(_summary("removal", frame, events.removed_count.sum(), by=by))
-    if events.overflow.any():
-        by = {cause.name.lower(): int(events.overflow[cause]) for cause in sim.Overflow if events.overflow[cause]}
-        records.append(_summary("overflow", frame, events.overflow.sum(), by=by))
+    for group, kind in (("removed", "removal"), ("overflow", "overflow")):
+        by = {name.removeprefix(f"{group}_"): events[name] for name in sim.events.names(group=group) if events[name]}
+        if by:
+            records.append(_summary(kind, frame, sum(by.values()), by=by))
     return records

@@ -27,6 +27,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 import sim
+import sim.events
 from pipeline.sinks.base import (
     POOL_COLOR,
     SOLID_COLOR,
@@ -42,7 +43,7 @@ from pipeline.sinks.base import (
 SERIES = {
     "particles": ("water_count", "mist_count", "struck_count"),
     "events": ("impacts", "splits", "bounces", "coalescences", "removed_absorbed"),
-    "mist": tuple(f"mist_{c.name.lower()}" for c in sim.MistCause),
+    "mist": sim.events.names(group="mist"),
     "mass": ("water_mass", "removed_mass", "emitted_mass", "mist_mass"),
     "energy": ("kinetic_energy",),
 }

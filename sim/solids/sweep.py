@@ -1,0 +1,322 @@
+"""The swept particle-solid tests: each particle's earliest contact with any solid over its
+move, so that nothing tunnels.
+
+A particle of radius r touches a sphere of radius R when its centre reaches R + r, and a plane
+or triangle when its centre comes within r of it (the surface seen shifted towards the
+particle by r). Planes are one-sided; rectangles, polygons and meshes are two-sided. The
+inner loops are compiled passes (a drop against a triangle is a handful of flops; in numpy a
+chain of gathers as long as the candidate list) that do the numpy expressions documented on
+each, in the same order; loops run in candidate order, so ties go to the first candidate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim import vec
+from sim.jit import B1, F1, F2, I1, float64, helper, int64, kernel, void
+from sim.search import build_tree
+from sim.solids.compiled import Solids, TriangleGroup
+
+#: Distance (m) a particle is left off a surface after contact.
+CONTACT_GAP = 1e-6
+
+
+@dataclass(frozen=True)
+class Hits:
+    """The earliest contact of each particle that touches a solid during its move:
+    ``rows`` (K,) ascending particle indices, ``fraction`` (K,) of the path travelled at
+    contact, unit ``normal`` (K, 3) facing the particle, ``solid`` (K,) index, ``contact``
+    (K, 3) centre position at contact (m)."""
+
+    rows: np.ndarray
+    fraction: np.ndarray
+    normal: np.ndarray
+    solid: np.ndarray
+    contact: np.ndarray
+
+
+class _Candidates:
+    """Collects candidate contacts from every solid; keeps each particle's earliest. Each
+    offer's rows are ascending and distinct (one solid, or one group, hits a drop once)."""
+
+    def __init__(self) -> None:
+        self.parts: list[tuple] = []
+
+    def offer(self, index: np.ndarray, fraction: np.ndarray, normal: np.ndarray, solid, contact: np.ndarray) -> None:
+        if len(index):
+            self.parts.append(
+                (index, fraction, normal, np.broadcast_to(np.asarray(solid, dtype=np.int32), index.shape), contact)
+            )
+
+    def earliest(self) -> Hits:
+        if not self.parts:
+            empty = np.zeros(0)
+            return Hits(
+                np.zeros(0, dtype=np.intp), empty, np.zeros((0, 3)), np.zeros(0, dtype=np.int32), np.zeros((0, 3))
+            )
+        if len(self.parts) == 1:  # one solid's hits: rows already ascending and distinct
+            index, fraction, normal, solid, contact = self.parts[0]
+            return Hits(index, fraction, normal, np.ascontiguousarray(solid), contact)
+        # Each row's earliest offer, the first offered among equal fractions (a NaN fraction
+        # only where nothing else was offered): one pass over the offers, no sort.
+        index, fraction, normal, solid, contact = (np.concatenate(column) for column in zip(*self.parts))
+        rows = int(index.max()) + 1
+        best, chosen = np.full(rows, np.nan), np.full(rows, -1, dtype=np.intp)
+        ends = np.cumsum([len(part[0]) for part in self.parts])
+        for start, end in zip(np.r_[0, ends[:-1]], ends):
+            at, offered = index[start:end], fraction[start:end]
+            held = best[at]
+            better = (chosen[at] < 0) | (offered < held) | (np.isnan(held) & ~np.isnan(offered))
+            best[at[better]] = offered[better]
+            chosen[at[better]] = start + np.flatnonzero(better)
+        keep = chosen[chosen >= 0]
+        return Hits(index[keep], fraction[keep], normal[keep], solid[keep], contact[keep])
+
+
+def _spheres(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, hits: _Candidates) -> None:
+    rows = np.empty(len(start), dtype=np.intp)
+    for center, sphere_radius, solid in zip(solids.sphere_center, solids.sphere_radius, solids.sphere_solid):
+        # A compiled pass finds the few drops that may come near; numpy tests them exactly.
+        rows_near = rows[: near_sphere(start, path, radius, center, float(sphere_radius), rows)]
+        reach = sphere_radius + radius[rows_near]
+        relative = start[rows_near] - center
+        distance = np.sqrt(np.einsum("ij,ij->i", relative, relative))
+        path_length = np.sqrt(np.einsum("ij,ij->i", path[rows_near], path[rows_near]))
+        close = np.flatnonzero(distance - path_length < reach)
+        near = rows_near[close]
+        if len(near) == 0:
+            continue
+        rel, d, r_total = relative[close], path[near], reach[close]
+        a = np.einsum("ij,ij->i", d, d)
+        b = np.einsum("ij,ij->i", rel, d)
+        c = np.einsum("ij,ij->i", rel, rel) - r_total**2
+        inside = c < 0
+        disc = b * b - a * c
+        root = (-b - np.sqrt(np.maximum(disc, 0.0))) / np.where(a > 0, a, 1.0)
+        hit = inside | ((a > 0) & (b < 0) & (disc >= 0) & (root <= 1.0))
+        fraction = np.where(inside, 0.0, root)[hit]
+        at = rel[hit] + fraction[:, None] * d[hit]
+        normal = vec.unit(at)
+        contact = center + normal * r_total[hit][:, None]
+        hits.offer(near[hit], fraction, normal, solid, contact)
+
+
+def _planes(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, hits: _Candidates) -> None:
+    """Each plane's hits, in one compiled pass over the moves (:func:`sim.plane_hits`)."""
+    count = len(radius)
+    rows, fraction, contact = np.empty(count, dtype=np.intp), np.empty(count), np.empty((count, 3))
+    for point, normal, solid in zip(solids.plane_point, solids.plane_normal, solids.plane_solid):
+        found = plane_hits(start, path, radius, float(point @ normal), normal, rows, fraction, contact)
+        if found:
+            # Copied out, so that the scratch serves the next plane and is freed with the call.
+            normals = np.broadcast_to(normal, (found, 3)).copy()
+            hits.offer(rows[:found].copy(), fraction[:found].copy(), normals, solid, contact[:found].copy())
+
+
+def near_group(group: TriangleGroup, start: np.ndarray, path: np.ndarray, margin: float, active) -> np.ndarray:
+    """Rows among ``active`` whose swept box (``start`` to ``start`` + ``path``, (N, 3) m, grown
+    by ``margin`` m) overlaps the group's bounding box."""
+    rows = np.empty(len(start), dtype=np.intp)
+    return rows[: near_box(start, path, margin, group.low.min(axis=0), group.high.max(axis=0), active, rows)]
+
+
+def tree_candidates(group: TriangleGroup, centre: np.ndarray, rows: np.ndarray, extra: float):
+    """(row, triangle) pairs of a large group: the triangles whose centroid lies within their
+    size class's reach plus ``extra`` m of a ``centre`` (K, 3) m of ``rows`` (K,)."""
+    found = build_tree(centre)
+    drops, triangles = [np.zeros(0, dtype=np.intp)], [np.zeros(0, dtype=np.intp)]
+    for part in group.trees:
+        pairs = found.sparse_distance_matrix(part.tree, part.reach + extra, output_type="ndarray")
+        drops.append(rows[pairs["i"]])
+        triangles.append(part.triangles[pairs["j"]])
+    return np.concatenate(drops), np.concatenate(triangles)
+
+
+def _triangles(solids: Solids, start, path, radius, hits: _Candidates, active) -> None:
+    """Each drop's earliest hit on each solid made of triangles (see :func:`sim.sweep_boxes`)."""
+    n = len(start)
+    margin = float(radius.max(initial=0.0))
+    best = np.full(n, np.inf)
+    normal, contact = np.empty((n, 3)), np.empty((n, 3))
+    for group in solids.triangle_groups:
+        near = near_group(group, start, path, margin, active)
+        if len(near) == 0:
+            continue
+        geometry = (group.a, group.normal, group.dual1, group.dual2)
+        if not group.trees:
+            boxes = (group.low, group.high)
+            sweep_boxes(near, start, path, radius, margin, *geometry, *boxes, best, normal, contact)
+        else:
+            begin = start[near]
+            end = begin + path[near]
+            middle = 0.5 * (begin + end)
+            half = 0.5 * vec.norm(end - begin).max()
+            drops, triangles = tree_candidates(group, middle, near, half + margin)
+            sweep_pairs(drops, triangles, start, path, radius, *geometry, best, normal, contact)
+        hit = near[np.isfinite(best[near])]
+        if len(hit):
+            hits.offer(hit, best[hit], normal[hit], group.solid, contact[hit])
+            best[hit] = np.inf
+
+
+def first_hits(
+    solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, active: np.ndarray | None = None
+) -> Hits:
+    """Earliest contact of each particle moving from ``start`` by ``path`` (N, 3) m with
+    ``radius`` (N,) m; only rows where ``active`` (N,) bool are tested."""
+    n = len(start)
+    found = _Candidates()
+    if n == 0 or solids.count == 0:
+        return found.earliest()
+    if active is None:
+        active = np.ones(n, dtype=bool)
+    if len(solids.sphere_solid) or len(solids.plane_solid):
+        index = np.flatnonzero(active)
+        # Testing everyone and dropping the inactive is cheaper than gathering most rows.
+        everyone = len(index) > n // 2
+        sub = _Candidates()
+        arrays = (start, path, radius) if everyone else (start[index], path[index], radius[index])
+        if len(solids.sphere_solid):
+            _spheres(solids, *arrays, sub)
+        if len(solids.plane_solid):
+            _planes(solids, *arrays, sub)
+        for rows, fraction, normal, solid, contact in sub.parts:
+            if everyone:
+                keep = active[rows]
+                found.offer(rows[keep], fraction[keep], normal[keep], solid[keep], contact[keep])
+            else:
+                found.offer(index[rows], fraction, normal, solid, contact)
+    if solids.triangle_groups:
+        _triangles(solids, start, path, radius, found, active)
+    return found.earliest()
+
+
+#: Barycentric tolerance of the inside-the-triangle test.
+EDGE_TOLERANCE = 1e-9
+
+
+@helper
+def _sweep(i, t, start, path, radius, a, normal, dual1, dual2, best, hit_normal, hit_contact) -> None:
+    """Test drop ``i`` against triangle ``t``; keep it in ``best[i]`` if it is earlier.
+
+    With offset = x0 - a, the normal n turned to the drop's side, h = offset . n - r and
+    w = path . n: the drop crosses the plane when w < 0 and h + w < 0, at fraction
+    f = clip(h / -w, 0, 1); it hits if q = offset + f path has barycentric u, v >= 0, u + v <= 1.
+    """
+    o0, o1, o2 = start[i, 0] - a[t, 0], start[i, 1] - a[t, 1], start[i, 2] - a[t, 2]
+    side = 1.0 if o0 * normal[t, 0] + o1 * normal[t, 1] + o2 * normal[t, 2] >= 0 else -1.0
+    n0, n1, n2 = normal[t, 0] * side, normal[t, 1] * side, normal[t, 2] * side
+    height = o0 * n0 + o1 * n1 + o2 * n2 - radius[i]
+    d0, d1, d2 = path[i, 0], path[i, 1], path[i, 2]
+    rate = d0 * n0 + d1 * n1 + d2 * n2
+    if not (rate < 0 and height + rate < 0):
+        return
+    fraction = min(max(height / -rate, 0.0), 1.0)
+    q0, q1, q2 = o0 + fraction * d0, o1 + fraction * d1, o2 + fraction * d2
+    u = q0 * dual1[t, 0] + q1 * dual1[t, 1] + q2 * dual1[t, 2]
+    v = q0 * dual2[t, 0] + q1 * dual2[t, 1] + q2 * dual2[t, 2]
+    if not (u >= -EDGE_TOLERANCE and v >= -EDGE_TOLERANCE and u + v <= 1 + EDGE_TOLERANCE):
+        return
+    if fraction < best[i]:
+        best[i] = fraction
+        lift = min(height, 0.0)
+        hit_normal[i, 0], hit_normal[i, 1], hit_normal[i, 2] = n0, n1, n2
+        hit_contact[i, 0] = start[i, 0] + fraction * d0 - lift * n0
+        hit_contact[i, 1] = start[i, 1] + fraction * d1 - lift * n1
+        hit_contact[i, 2] = start[i, 2] + fraction * d2 - lift * n2
+
+
+@kernel(void(I1, F2, F2, F1, float64, F2, F2, F2, F2, F2, F2, F1, F2, F2))
+def sweep_boxes(rows, start, path, radius, margin, a, normal, dual1, dual2, low, high, best, hit_normal, hit_contact):
+    """Every drop of ``rows`` against every triangle whose box overlaps the drop's swept box
+    (min(x0, x0 + path) - margin .. max(...) + margin), triangles in order."""
+    for i in rows:
+        e0, e1, e2 = start[i, 0] + path[i, 0], start[i, 1] + path[i, 1], start[i, 2] + path[i, 2]
+        lo0, hi0 = min(start[i, 0], e0) - margin, max(start[i, 0], e0) + margin
+        lo1, hi1 = min(start[i, 1], e1) - margin, max(start[i, 1], e1) + margin
+        lo2, hi2 = min(start[i, 2], e2) - margin, max(start[i, 2], e2) + margin
+        for t in range(len(a)):
+            if (
+                hi0 >= low[t, 0]
+                and lo0 <= high[t, 0]
+                and hi1 >= low[t, 1]
+                and lo1 <= high[t, 1]
+                and hi2 >= low[t, 2]
+                and lo2 <= high[t, 2]
+            ):
+                _sweep(i, t, start, path, radius, a, normal, dual1, dual2, best, hit_normal, hit_contact)
+
+
+@kernel(void(I1, I1, F2, F2, F1, F2, F2, F2, F2, F1, F2, F2))
+def sweep_pairs(drops, triangles, start, path, radius, a, normal, dual1, dual2, best, hit_normal, hit_contact):
+    """Each candidate pair (``drops[k]``, ``triangles[k]``), in order."""
+    for k in range(len(drops)):
+        _sweep(drops[k], triangles[k], start, path, radius, a, normal, dual1, dual2, best, hit_normal, hit_contact)
+
+
+@kernel(int64(F2, F2, F1, F1, float64, I1))
+def near_sphere(start, path, radius, center, sphere_radius, out) -> int:
+    """Writes to ``out`` the rows whose move from ``start`` by ``path`` (N, 3) may bring a drop
+    of ``radius`` (N,) within reach of the sphere at ``center`` (3,): |start - center| -
+    |path| < sphere_radius + radius, with a relative slack of 1e-9 (the caller tests exactly).
+    Returns how many."""
+    found = 0
+    for i in range(len(radius)):
+        r0, r1, r2 = start[i, 0] - center[0], start[i, 1] - center[1], start[i, 2] - center[2]
+        distance = (r0 * r0 + r1 * r1 + r2 * r2) ** 0.5
+        length = (path[i, 0] * path[i, 0] + path[i, 1] * path[i, 1] + path[i, 2] * path[i, 2]) ** 0.5
+        reach = sphere_radius + radius[i]
+        if distance - length < reach + 1e-9 * (distance + length + reach):
+            out[found] = i
+            found += 1
+    return found
+
+
+@kernel(int64(F2, F2, F1, float64, F1, I1, F1, F2))
+def plane_hits(start, path, radius, offset, normal, rows, fraction, contact) -> int:
+    """The moves from ``start`` by ``path`` (N, 3) of spheres of ``radius`` (N,) that meet the
+    plane x . ``normal`` = ``offset`` (from its front; ``normal`` (3,) a unit vector): with the
+    height h = start . n - (offset + r) and the rate v = path . n, those already touching
+    (h < 0) or reaching it in the move (v < 0, h + v < 0). Writes each one's row to ``rows``,
+    its step ``fraction`` (0 if touching, else h / -v) and its ``contact`` start + fraction
+    path - min(h, 0) n (pushed back out of the plane); returns how many. The numpy expressions
+    of :func:`first_hits`, in the same order."""
+    n0, n1, n2 = normal[0], normal[1], normal[2]
+    found = 0
+    for i in range(len(radius)):
+        height = (start[i, 0] * n0 + start[i, 1] * n1 + start[i, 2] * n2) - (offset + radius[i])
+        rate = path[i, 0] * n0 + path[i, 1] * n1 + path[i, 2] * n2
+        if height < 0 or (rate < 0 and height + rate < 0):
+            f = 0.0 if height < 0 else height / (-rate if rate < 0 else 1.0)
+            inside = min(height, 0.0)
+            rows[found] = i
+            fraction[found] = f
+            contact[found, 0] = start[i, 0] + f * path[i, 0] - inside * n0
+            contact[found, 1] = start[i, 1] + f * path[i, 1] - inside * n1
+            contact[found, 2] = start[i, 2] + f * path[i, 2] - inside * n2
+            found += 1
+    return found
+
+
+@kernel(int64(F2, F2, float64, F1, F1, B1, I1))
+def near_box(start, path, margin, low, high, active, out) -> int:
+    """Writes to ``out`` the ``active`` rows whose swept box, min(start, start + path) -
+    ``margin`` .. max(...) + ``margin``, overlaps the box [``low``, ``high``] (3,); returns how
+    many. The same comparisons as numpy's on the same numbers."""
+    found = 0
+    for i in range(len(start)):
+        if not active[i]:
+            continue
+        overlaps = True
+        for k in range(3):
+            end = start[i, k] + path[i, k]
+            if max(start[i, k], end) + margin < low[k] or min(start[i, k], end) - margin > high[k]:
+                overlaps = False
+                break
+        if overlaps:
+            out[found] = i
+            found += 1
+    return found

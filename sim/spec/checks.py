@@ -1,0 +1,208 @@
+"""Checks that span fields of a scene: non-zero directions, finite vectors, windows, meshes
+that triangulate, materials that exist, emission that can fit."""
+
+from __future__ import annotations
+
+import math
+import re
+
+import numpy as np
+
+from sim.spec.fields import CHECKS, MAX_GUST_KNOTS, MAX_LIP_POINTS, MAX_POLYGON_VERTICES, SpecError
+from sim.spec.scene import (
+    AreaSpec,
+    BoundsSpec,
+    DropSizeSpec,
+    HeightfieldSpec,
+    LipSpec,
+    MeshSpec,
+    NozzleSpec,
+    PlaneSpec,
+    PolygonSpec,
+    RectangleSpec,
+    SceneSpec,
+    SphereSpec,
+    WindKind,
+    WindSpec,
+)
+
+
+def _join(path: str, name: str) -> str:
+    return f"{path}.{name}" if path else name
+
+
+def _nonzero(vector: tuple[float, ...], path: str) -> None:
+    if not all(math.isfinite(c) for c in vector) or math.hypot(*vector) < 1e-12:
+        raise SpecError(path, f"must be a finite non-zero vector, got {list(vector)}")
+
+
+def _finite(vector: tuple[float, ...], path: str) -> None:
+    if not all(math.isfinite(c) for c in vector):
+        raise SpecError(path, f"must be finite, got {list(vector)}")
+
+
+def _check_drops(spec: DropSizeSpec, path: str) -> None:
+    low = spec.min_radius or spec.radius / 4
+    high = spec.max_radius if math.isfinite(spec.max_radius) else spec.radius * 4
+    if not low <= spec.radius <= high:
+        raise SpecError(_join(path, "radius"), f"must lie in [min_radius, max_radius] = [{low}, {high}]")
+
+
+def _check_window(spec: NozzleSpec | LipSpec | AreaSpec, path: str) -> None:
+    if spec.stop <= spec.start:
+        raise SpecError(_join(path, "stop"), f"must be > start ({spec.start}), got {spec.stop}")
+
+
+def _check_nozzle(spec: NozzleSpec, path: str) -> None:
+    _finite(spec.position, _join(path, "position"))
+    _nonzero(spec.direction, _join(path, "direction"))
+    _check_window(spec, path)
+
+
+def _check_lip(spec: LipSpec, path: str) -> None:
+    if not 2 <= len(spec.points) <= MAX_LIP_POINTS:
+        raise SpecError(_join(path, "points"), f"needs 2 to {MAX_LIP_POINTS} points, got {len(spec.points)}")
+    for i, p in enumerate(spec.points):
+        _finite(p, _join(path, f"points.{i}"))
+    segments = np.diff(np.array(spec.points)[:, :2], axis=0)
+    if np.any(np.hypot(segments[:, 0], segments[:, 1]) < 1e-9):
+        raise SpecError(_join(path, "points"), "consecutive points must differ horizontally")
+    _finite(spec.velocity, _join(path, "velocity"))
+    _check_window(spec, path)
+
+
+def _check_area(spec: AreaSpec, path: str) -> None:
+    _finite(spec.center, _join(path, "center"))
+    if min(spec.size) <= 0 or not all(math.isfinite(s) for s in spec.size):
+        raise SpecError(_join(path, "size"), f"must be two positive lengths, got {list(spec.size)}")
+    _finite(spec.velocity, _join(path, "velocity"))
+    _check_window(spec, path)
+
+
+def _check_sphere(spec: SphereSpec, path: str) -> None:
+    _finite(spec.center, _join(path, "center"))
+
+
+def _check_plane(spec: PlaneSpec, path: str) -> None:
+    _finite(spec.point, _join(path, "point"))
+    _nonzero(spec.normal, _join(path, "normal"))
+
+
+def _check_rectangle(spec: RectangleSpec, path: str) -> None:
+    _finite(spec.center, _join(path, "center"))
+    _nonzero(spec.u, _join(path, "u"))
+    _nonzero(spec.v, _join(path, "v"))
+    if np.linalg.norm(np.cross(spec.u, spec.v)) < 1e-9 * np.linalg.norm(spec.u) * np.linalg.norm(spec.v) + 1e-18:
+        raise SpecError(_join(path, "v"), "must not be parallel to u (degenerate rectangle)")
+
+
+def _check_polygon(spec: PolygonSpec, path: str) -> None:
+    from sim.geometry import GeometryError, triangulate_polygon
+
+    if len(spec.vertices) > MAX_POLYGON_VERTICES:
+        raise SpecError(
+            _join(path, "vertices"),
+            f"has {len(spec.vertices)} vertices; a polygon has at most {MAX_POLYGON_VERTICES} "
+            '(use kind = "mesh" for more)',
+        )
+    try:
+        triangulate_polygon(np.array(spec.vertices, dtype=float))
+    except GeometryError as error:
+        raise SpecError(_join(path, "vertices"), str(error)) from None
+
+
+def _check_mesh(spec: MeshSpec, path: str) -> None:
+    from sim.geometry import GeometryError, check_mesh, placed
+
+    if not spec.vertices and spec.file:
+        raise SpecError(_join(path, "file"), "is read by the scene loader (pipeline.scenes.load); sim reads no files")
+    if not spec.vertices or not spec.triangles:
+        raise SpecError(_join(path, "vertices"), "a mesh needs vertices and triangles, or a file")
+    _finite(spec.translate, _join(path, "translate"))
+    _finite(spec.rotate_deg, _join(path, "rotate_deg"))
+    if not all(math.isfinite(c) and c != 0 for c in spec.scale):
+        raise SpecError(_join(path, "scale"), f"must be three finite non-zero factors, got {list(spec.scale)}")
+    try:
+        check_mesh(placed(spec), np.array(spec.triangles).reshape(-1, 3))
+    except GeometryError as error:
+        raise SpecError(_join(path, "triangles"), str(error)) from None
+
+
+def _check_heightfield(spec: HeightfieldSpec, path: str) -> None:
+    if not spec.heights and spec.file:
+        raise SpecError(_join(path, "file"), "is read by the scene loader (pipeline.scenes.load); sim reads no files")
+    rows = {len(r) for r in spec.heights}
+    if len(spec.heights) < 2 or len(rows) != 1 or rows.pop() < 2:
+        raise SpecError(_join(path, "heights"), "must be a rectangular grid of at least 2 x 2 numbers")
+    if min(spec.cell) <= 0:
+        raise SpecError(_join(path, "cell"), f"must be two positive lengths, got {list(spec.cell)}")
+
+
+def _check_wind(spec: WindSpec, path: str) -> None:
+    _nonzero(spec.direction, _join(path, "direction"))
+    if spec.kind is WindKind.REGION:
+        if any(lo >= hi for lo, hi in zip(spec.region_min, spec.region_max)):
+            raise SpecError(_join(path, "region_max"), "must exceed region_min on every axis")
+        if all(math.isinf(c) for c in spec.region_min + spec.region_max):
+            raise SpecError(_join(path, "region_min"), "a region wind needs region_min/region_max")
+
+
+def _check_bounds_box(spec: BoundsSpec, path: str) -> None:
+    if any(lo >= hi for lo, hi in zip(spec.min, spec.max)):
+        raise SpecError(
+            _join(path, "max"), f"must exceed min on every axis, got min={list(spec.min)} max={list(spec.max)}"
+        )
+
+
+CHECKS.update(
+    {
+        DropSizeSpec: _check_drops,
+        NozzleSpec: _check_nozzle,
+        LipSpec: _check_lip,
+        AreaSpec: _check_area,
+        SphereSpec: _check_sphere,
+        PlaneSpec: _check_plane,
+        RectangleSpec: _check_rectangle,
+        PolygonSpec: _check_polygon,
+        MeshSpec: _check_mesh,
+        HeightfieldSpec: _check_heightfield,
+        WindSpec: _check_wind,
+        BoundsSpec: _check_bounds_box,
+        SceneSpec: lambda spec, _path: _check_scene(spec),
+    }
+)
+
+
+#: A scene name becomes folder and file names (outputs/<name>/, baselines/<name>.json): letters,
+#: digits, '_', '.', '-', starting with a letter or digit, at most 64 characters.
+SCENE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+
+
+def _check_scene(spec: SceneSpec) -> None:
+    if not SCENE_NAME.fullmatch(spec.name):
+        raise SpecError(
+            "name",
+            f"{spec.name[:80]!r} cannot name files: use letters, digits, '_', '.' and '-', "
+            "starting with a letter or digit, at most 64 characters",
+        )
+    names = {name for name, _ in spec.materials} | {"default"}
+    for i, solid in enumerate(spec.solids):
+        if solid.material not in names:
+            raise SpecError(
+                f"solids.{i}.material", f"unknown material {solid.material!r}; defined: {', '.join(sorted(names))}"
+            )
+    for i, wind in enumerate(spec.winds):
+        if spec.duration / wind.gust_period > MAX_GUST_KNOTS:  # every wind draws its gust noise
+            raise SpecError(
+                f"winds.{i}.gust_period",
+                f"{wind.gust_period:g} s asks for {spec.duration / wind.gust_period:.3g} gust changes over the "
+                f"{spec.duration:g} s run; at most {MAX_GUST_KNOTS} "
+                f"(gust_period >= {spec.duration / MAX_GUST_KNOTS:.3g} s)",
+            )
+    per_step = sum(e.rate for e in spec.emitters) * spec.dt
+    if per_step > spec.max_particles:
+        raise SpecError(
+            "max_particles",
+            f"emitters release {per_step:.0f} drops per step (sum of rates x dt) which can never fit in "
+            f"max_particles = {spec.max_particles}; raise max_particles or lower the rates",
+        )
