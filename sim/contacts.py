@@ -11,8 +11,10 @@ flies into in the same step, a drop struck by another one reaches the rock at th
 and a chain of slow drops merges into one blob: outcomes converge as the step shrinks (taking
 one contact per drop per step, or pairs before solids, made bounce rates grow by a fifth at
 every halving of dt in a splashing jet). After :data:`MAX_ROUNDS` rounds the remaining pair
-contacts wait for the next step and the remaining solid contacts stop their drops at the
-surface, so that nothing passes through a solid.
+contacts wait for the next step (counted) and the drops go on meeting solids alone, up to
+:data:`MAX_SOLID_ROUNDS` rounds in all: a drop flung between two walls meets each of them as
+often as its path does, and is slowed by every impact. Whatever contacts are left then stop
+their drops at the surface (counted), so that nothing passes through a solid.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim import impacts, pairs
+from sim import events, impacts, pairs
 from sim.events import ImpactEvents, PairEvents, SplitEvents
 from sim.impacts import SolidHits, Struck
 from sim.model import Model
@@ -33,6 +35,15 @@ from sim.state import State
 
 #: Rounds of contacts per step; a drop takes part in at most one contact per round.
 MAX_ROUNDS = 16
+#: Rounds in all, the last ones of solid contacts only (a drop rattling between two rocks).
+MAX_SOLID_ROUNDS = 256
+
+PAIRS_DEFERRED = events.count(
+    "pairs_deferred", f"touching pairs left for the next step after {MAX_ROUNDS} contact rounds"
+)
+CONTACTS_CAPPED = events.count(
+    "contacts_capped", f"drops stopped at a solid's surface: their contacts outnumbered {MAX_SOLID_ROUNDS} rounds"
+)
 
 
 @dataclass
@@ -90,18 +101,37 @@ def _touches(candidates: np.ndarray, paths: Paths, radius: np.ndarray) -> Touche
 
 
 def earliest(
-    hit_rows: np.ndarray, hit_time: np.ndarray, pair_i: np.ndarray, pair_j: np.ndarray, pair_time, count: int
+    hit_rows: np.ndarray,
+    hit_time: np.ndarray,
+    pair_i: np.ndarray,
+    pair_j: np.ndarray,
+    pair_time: np.ndarray,
+    ids: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Which coming contacts happen next: (H,) bool for the solid contacts of ``hit_rows`` at
     ``hit_time`` and (P,) bool for the pair contacts (``pair_i``, ``pair_j``) at ``pair_time``
-    (step fractions; rows < ``count``). A contact is taken if it is the earliest of every drop
-    it involves (ties: solid contacts first, then in the given order); so each drop takes
-    part in at most one, and the earliest of all is always taken."""
+    (step fractions; rows of the drops whose particle ids are ``ids``). A contact is taken if
+    it is the earliest of every drop it involves; ties go to solid contacts first, then to the
+    lower ids (a pair by its lower id, then its higher), never to the rows: so each drop takes
+    part in at most one, the earliest of all is always taken, and where drops are stored
+    changes nothing."""
     times = np.concatenate([hit_time, pair_time])
+    order = np.argsort(times, kind="stable")
+    ranked = times[order]
+    tie = np.flatnonzero(ranked[1:] == ranked[:-1])
+    if len(tie):  # equal times: solids first, then by the ids involved
+        a, b = ids[pair_i], ids[pair_j]
+        kind = np.r_[np.zeros(len(hit_time), np.int64), np.ones(len(pair_time), np.int64)]
+        first = np.r_[ids[hit_rows], np.minimum(a, b)]
+        second = np.r_[ids[hit_rows], np.maximum(a, b)]
+        tied = np.zeros(len(times), dtype=bool)
+        tied[tie] = tied[tie + 1] = True
+        rows = order[tied]  # grouped by time, the groups in time order
+        order[tied] = rows[np.lexsort((second[rows], first[rows], kind[rows], times[rows]))]
     rank = np.empty(len(times), dtype=np.int64)
-    rank[np.argsort(times, kind="stable")] = np.arange(len(times))
+    rank[order] = np.arange(len(times))
     hit_rank, pair_rank = rank[: len(hit_time)], rank[len(hit_time) :]
-    best = np.full(count, len(times), dtype=np.int64)
+    best = np.full(len(ids), len(times), dtype=np.int64)
     np.minimum.at(best, hit_rows, hit_rank)
     np.minimum.at(best, pair_i, pair_rank)
     np.minimum.at(best, pair_j, pair_rank)
@@ -115,12 +145,13 @@ class _Log:
         self.struck: list[Struck] = []
         self.met: list[Met] = []
 
-    def contacts(self, rounds: int) -> Contacts:
+    def contacts(self, rounds: int, deferred: int, capped: int) -> Contacts:
         impact_events = ImpactEvents.concat([s.impacts for s in self.struck])
         split_events = SplitEvents.concat([s.splits for s in self.struck])
         pair_events = PairEvents.concat([m.pairs for m in self.met])
         counts = impacts.counts(impact_events, split_events, sum(s.refused for s in self.struck))
         counts |= pairs.counts(pair_events, sum(m.merged for m in self.met))
+        counts |= {PAIRS_DEFERRED: deferred, CONTACTS_CAPPED: capped}
         return Contacts(
             impacts=impact_events,
             splits=split_events,
@@ -151,16 +182,21 @@ def resolve(model: Model, state: State, paths: Paths, search: StepSearch, dt: fl
     )
     touches = _touches(found, paths, radius)
     moved = np.zeros(0, dtype=np.intp)  # rows whose paths are no longer the ones searched
-    rounds = 0
+    rounds = deferred = capped = 0
     while len(hits.rows) or len(touches):
-        if rounds == MAX_ROUNDS:  # the rest waits; no drop may pass through a solid meanwhile
-            log.struck.append(impacts.strike(model, state, paths, hits, dt, rng=rng, final=True))
+        if rounds == MAX_ROUNDS and len(touches):  # the pairs left wait for the next step
+            deferred, touches = len(touches), Touches.empty()
+        if rounds == MAX_SOLID_ROUNDS:  # no drop may pass through a solid meanwhile
+            capped = len(hits.rows)
+            log.struck.append(impacts.strike(model, state, paths, hits, dt, rng=rng, round=rounds, final=True))
             break
-        rounds += 1
         # The contacts that come first for every drop they involve happen now ...
-        take_hit, take_pair = earliest(hits.rows, hits.time, touches.i, touches.j, touches.time, water.count)
-        struck = impacts.strike(model, state, paths, hits.take(take_hit), dt, rng=rng)
-        met = pairs.meet(model, state, paths, touches.take(take_pair), dt, rng=rng)
+        take_hit, take_pair = earliest(
+            hits.rows, hits.time, touches.i, touches.j, touches.time, water.id[: water.count]
+        )
+        struck = impacts.strike(model, state, paths, hits.take(take_hit), dt, rng=rng, round=rounds)
+        met = pairs.meet(model, state, paths, touches.take(take_pair), dt, rng=rng, round=rounds)
+        rounds += 1
         log.struck.append(struck)
         log.met.append(met)
         # ... and the drops they sent on new paths are tested again, against solids and drops.
@@ -168,12 +204,13 @@ def resolve(model: Model, state: State, paths: Paths, search: StepSearch, dt: fl
         moved = np.union1d(moved, changed)
         kept = ~take_hit & ~np.isin(hits.rows, changed)
         hits = hits.take(kept).join(_solid_hits(model, paths, changed, radius))
-        kept = ~take_pair & ~np.isin(touches.i, changed) & ~np.isin(touches.j, changed)
-        fresh = _candidates_near(search, paths, radius, changed[paths.active(changed)], moved)
-        touches = touches.take(kept).join(_touches(fresh, paths, radius))
+        if rounds < MAX_ROUNDS:
+            kept = ~take_pair & ~np.isin(touches.i, changed) & ~np.isin(touches.j, changed)
+            fresh = _candidates_near(search, paths, radius, changed[paths.active(changed)], moved)
+            touches = touches.take(kept).join(_touches(fresh, paths, radius))
     count = water.count
     water.displacement[:count] = water.position[:count] - paths.start[:count]
-    return log.contacts(rounds)
+    return log.contacts(rounds, deferred, capped)
 
 
 def _candidates_near(

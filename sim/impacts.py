@@ -24,6 +24,7 @@ from sim.paths import Paths
 from sim.solids import CONTACT_GAP
 from sim.spec import MaterialSpec, RestitutionLaw
 from sim.state import Particles, ParticleState, State
+from sim.streams import Keyed, purpose
 
 IMPACTS = events.count("impacts", "water drops striking a solid (sliding contacts are not impacts)")
 IMPACTS_SPLIT = events.count("impacts_split", "impacts that split the drop in two")
@@ -92,13 +93,12 @@ def restitution(angle: np.ndarray, solid: np.ndarray, materials: Materials) -> n
     )
 
 
-def perturbed_normals(
-    normal: np.ndarray, roughness: np.ndarray, velocity: np.ndarray, *, rng: np.random.Generator
-) -> np.ndarray:
-    """(K, 3) unit normals tilted at random by ``roughness`` (K,); a tilt that would turn the
-    normal more than ~78 degrees from the true one, or face it along the incoming velocity (so
-    that the drop would not be reflected at all), keeps the true normal."""
-    tilted = vec.unit(normal + rng.standard_normal(normal.shape) * roughness[:, None])
+def perturbed_normals(normal: np.ndarray, roughness: np.ndarray, velocity: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """(K, 3) unit normals tilted at random by ``roughness`` (K,): normal + roughness ``noise``
+    ((K, 3) standard normal), made a unit vector; a tilt that would turn the normal more than
+    ~78 degrees from the true one, or face it along the incoming velocity (so that the drop
+    would not be reflected at all), keeps the true normal."""
+    tilted = vec.unit(normal + noise * roughness[:, None])
     keep = (vec.dot(tilted, normal) < SMALLEST_TILT_COSINE) | (vec.dot(tilted, velocity) >= 0)
     return np.where(keep[:, None], normal, tilted)
 
@@ -111,8 +111,9 @@ def coulomb(tangential: np.ndarray, impulse: np.ndarray, friction: np.ndarray) -
     return tangential * kept[:, None]
 
 
-def reflect(velocity: np.ndarray, normal: np.ndarray, solid: np.ndarray, materials: Materials, *, rng):
-    """Rebound velocities (K, 3) about randomly perturbed normals, and the incidence angles (K,).
+def reflect(velocity: np.ndarray, normal: np.ndarray, solid: np.ndarray, materials: Materials, noise: np.ndarray):
+    """Rebound velocities (K, 3) about normals perturbed by ``noise`` (see
+    :func:`perturbed_normals`), and the incidence angles (K,).
 
     About the tilted normal n': v_n = v.n' n', v_t = v - v_n; v_out = coulomb(v_t, (1 + e)|v.n'|)
     - e v_n with e = e(theta), theta the incidence angle on the true surface; any part still
@@ -121,7 +122,7 @@ def reflect(velocity: np.ndarray, normal: np.ndarray, solid: np.ndarray, materia
     speed = vec.norm(velocity)
     into = -vec.dot(velocity, normal)
     angle = np.arcsin(np.clip(into / np.maximum(speed, 1e-300), 0.0, 1.0))
-    tilted = perturbed_normals(normal, materials.roughness[solid], velocity, rng=rng)
+    tilted = perturbed_normals(normal, materials.roughness[solid], velocity, noise)
     normal_speed = vec.dot(velocity, tilted)
     tangential = velocity - normal_speed[:, None] * tilted
     e = restitution(angle, solid, materials)
@@ -153,10 +154,13 @@ class Response:
     sliding: np.ndarray
 
 
-def respond(velocity: np.ndarray, normal: np.ndarray, solid: np.ndarray, radius: np.ndarray, materials, *, rng):
+def respond(
+    velocity: np.ndarray, normal: np.ndarray, solid: np.ndarray, radius: np.ndarray, materials, noise: np.ndarray
+):
     """The :class:`Response` to contacts of drops of ``radius`` (K,) m arriving at ``velocity``
-    (K, 3) on surfaces of unit ``normal`` (K, 3) of solids ``solid`` (K,)."""
-    outgoing, angle = reflect(velocity, normal, solid, materials, rng=rng)
+    (K, 3) on surfaces of unit ``normal`` (K, 3) of solids ``solid`` (K,), the normals tilted
+    by ``noise`` (K, 3) (see :func:`perturbed_normals`)."""
+    outgoing, angle = reflect(velocity, normal, solid, materials, noise)
     absorb = absorption.absorbing(materials, solid)
     sliding = ~absorb & (-vec.dot(velocity, normal) < materials.slide_speed[solid])
     if sliding.any():
@@ -168,17 +172,18 @@ def respond(velocity: np.ndarray, normal: np.ndarray, solid: np.ndarray, radius:
 
 
 def split_velocities(
-    incoming: np.ndarray, rebound: np.ndarray, normal: np.ndarray, spread: np.ndarray, *, rng
+    incoming: np.ndarray, rebound: np.ndarray, normal: np.ndarray, spread: np.ndarray, noise: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Velocities (K, 3) of the two equal halves of drops that split, and the unit tangent
     (K, 3) along which they separate.
 
     The halves leave with the rebound velocity +- delta t, t a random unit tangent of the
-    surface, |delta| = min(``spread`` |v_out|, sqrt(|v_in|^2 - |v_out|^2)): momentum is that of
-    the rebound exactly, and kinetic energy does not rise above the incoming drop's.
+    surface (normal x ``noise``, (K, 3) standard normal, made a unit vector),
+    |delta| = min(``spread`` |v_out|, sqrt(|v_in|^2 - |v_out|^2)): momentum is that of the
+    rebound exactly, and kinetic energy does not rise above the incoming drop's.
     """
     spare = np.sqrt(np.maximum(vec.dot(incoming, incoming) - vec.dot(rebound, rebound), 0.0))
-    tangent = vec.unit(np.cross(normal, rng.standard_normal(normal.shape)))
+    tangent = vec.unit(np.cross(normal, noise))
     delta = np.minimum(spread * vec.norm(rebound), spare)[:, None] * tangent
     return rebound + delta, rebound - delta, tangent
 
@@ -221,22 +226,32 @@ class Struck:
     changed: np.ndarray
 
 
-def strike(model, state: State, paths: Paths, hits: SolidHits, dt: float, *, rng, final: bool = False) -> Struck:
-    """Answer the solid contacts ``hits`` at their moments, in place: reflect, slide, split,
-    or be absorbed; a ``final`` contact leaves its drop at the surface for the rest of the
-    step."""
+#: What :func:`strike` draws, keyed by drop, step and contact round (see :func:`sim.streams.purpose`).
+TILT, SPLIT = 0, 1
+
+
+def strike(
+    model, state: State, paths: Paths, hits: SolidHits, dt: float, *, rng: Keyed, round: int, final: bool = False
+) -> Struck:
+    """Answer the solid contacts ``hits`` of contact ``round`` at their moments, in place:
+    reflect, slide, split, or be absorbed; a ``final`` contact leaves its drop at the surface
+    for the rest of the step. The normals' tilts and the splits' tangents are drawn for each
+    drop (its id, the step, the round), so they do not depend on where drops are stored."""
     rows = hits.rows
     if len(rows) == 0:
         return Struck(ImpactEvents.empty(), rows, SplitEvents.empty(), np.zeros((0, 2), np.intp), 0, rows)
     water, materials = state.water, model.materials
     incoming = water.velocity[rows]
-    response = respond(incoming, hits.normal, hits.solid, water.radius[rows], materials, rng=rng)
+    ids = water.id[rows]
+    tilt = rng.normal(state.step_index, ids, purpose(TILT, round), 3)
+    response = respond(incoming, hits.normal, hits.solid, water.radius[rows], materials, tilt)
     split_at = np.flatnonzero(response.outcome == ImpactOutcome.SPLIT)
     room = water.capacity - water.count
     refused = max(len(split_at) - room, 0)
-    if refused:
+    if refused:  # the capacity takes the splits of the drops with the lowest ids
+        split_at = split_at[np.argsort(ids[split_at], kind="stable")]
         response.outcome[split_at[room:]] = ImpactOutcome.REFLECT
-        split_at = split_at[:room]
+        split_at = np.sort(split_at[:room])
     hit = ~response.sliding
     impacts = ImpactEvents(
         particle_id=water.id[rows[hit]],
@@ -263,8 +278,9 @@ def strike(model, state: State, paths: Paths, hits: SolidHits, dt: float, *, rng
     changed = [rows[~absorb]]
     splits, children = SplitEvents.empty(), np.zeros((0, 2), np.intp)
     if len(split_at):
+        noise = rng.normal(state.step_index, ids[split_at], purpose(SPLIT, round), 3)
         chosen = hits.take(split_at)
-        splits, children = split(model, state, paths, chosen, incoming[split_at], resting[split_at], dt, rng=rng)
+        splits, children = split(model, state, paths, chosen, incoming[split_at], resting[split_at], dt, noise)
         if final:  # the halves stay where they split off
             every = children.ravel()
             moment = np.repeat(hits.time[split_at], 2)  # children are (row, new row) per split
@@ -274,17 +290,26 @@ def strike(model, state: State, paths: Paths, hits: SolidHits, dt: float, *, rng
 
 
 def split(
-    model, state: State, paths: Paths, hits: SolidHits, incoming: np.ndarray, resting: np.ndarray, dt: float, *, rng
+    model,
+    state: State,
+    paths: Paths,
+    hits: SolidHits,
+    incoming: np.ndarray,
+    resting: np.ndarray,
+    dt: float,
+    noise: np.ndarray,
 ) -> tuple[SplitEvents, np.ndarray]:
     """Split each drop of ``hits`` (already rebounding) into two halves of equal mass, in
-    place: the drop's row holds one, a new row the other. Returns the splits and the children
+    place: the drop's row holds one, a new row the other; they separate along the tangent of
+    ``noise`` (see :func:`split_velocities`). The children's ids follow their parents' (the
+    lower parent id, the lower pair of ids), not the rows. Returns the splits and the children
     rows (K, 2)."""
     water = state.water
     rows, k = hits.rows, len(hits.rows)
     new_rows = np.arange(water.count, water.count + k)
     water.count += k
     spread = model.materials.split_spread[hits.solid]
-    velocity_a, velocity_b, tangent = split_velocities(incoming, water.velocity[rows], hits.normal, spread, rng=rng)
+    velocity_a, velocity_b, tangent = split_velocities(incoming, water.velocity[rows], hits.normal, spread, noise)
     parent_id = water.id[rows].copy()
     parent_mass = water.mass[rows].copy()
     half = 0.5 * parent_mass
@@ -300,8 +325,10 @@ def split(
     water.position[new_rows] = resting - water.radius[new_rows, None] * tangent
     water.state[rows] = water.state[new_rows] = ParticleState.SPLIT
     water.parent_id[rows] = water.parent_id[new_rows] = parent_id
-    water.id[rows] = state.take_ids(k)
-    water.id[new_rows] = state.take_ids(k)
+    fresh = state.take_ids(2 * k)
+    rank = np.empty(k, dtype=np.intp)
+    rank[np.argsort(parent_id, kind="stable")] = np.arange(k)
+    water.id[rows], water.id[new_rows] = fresh[2 * rank], fresh[2 * rank + 1]
     for part in (rows, new_rows):
         paths.restart(part, water.position[part], water.velocity[part], hits.time, dt)
     children = np.stack([rows, new_rows], axis=1)

@@ -23,6 +23,7 @@ from sim.motion import integrate
 from sim.solids import CONTACT_GAP, first_hits
 from sim.spec import MistSpec
 from sim.state import Mist, Particles
+from sim.streams import Keyed, purpose
 
 
 def turbulence_speed(spec: MistSpec) -> float:
@@ -30,22 +31,25 @@ def turbulence_speed(spec: MistSpec) -> float:
     return spec.turbulence / np.sqrt(2.0 * spec.turbulence_time)
 
 
-def advance_turbulence(spec: MistSpec, turbulence: np.ndarray, dt: float, *, rng) -> None:
+def advance_turbulence(spec: MistSpec, turbulence: np.ndarray, dt: float, noise: np.ndarray) -> None:
     """The exact Ornstein-Uhlenbeck update of the turbulent air velocities (N, 3), in place:
-    u <- u e^(-dt/T) + sigma sqrt(1 - e^(-2 dt/T)) xi, xi standard normal."""
+    u <- u e^(-dt/T) + sigma sqrt(1 - e^(-2 dt/T)) xi, xi the standard normal ``noise`` (N, 3)."""
     decay = np.exp(-dt / spec.turbulence_time)
     turbulence *= decay
-    turbulence += (turbulence_speed(spec) * np.sqrt(-np.expm1(-2.0 * dt / spec.turbulence_time))) * rng.standard_normal(
-        turbulence.shape
-    )
+    turbulence += (turbulence_speed(spec) * np.sqrt(-np.expm1(-2.0 * dt / spec.turbulence_time))) * noise
 
 
-def move(model: Model, puffs: Mist, water: Particles, time: float, dt: float, *, rng) -> None:
-    """Move the live mist over one step, in place; puffs reaching a solid stay at its surface.
+#: What the mist's motion draws, keyed by puff and step (see :func:`sim.streams.purpose`).
+TURBULENCE = 0
+
+
+def move(model: Model, puffs: Mist, water: Particles, time: float, dt: float, step: int, *, rng: Keyed) -> None:
+    """Move the live mist over step ``step``, in place; puffs reaching a solid stay at its surface.
 
     The air a puff feels: every wind at full strength, plus ``entrainment`` times the mean
     velocity of the water in its grid cell ``entrainment_radius`` wide (fast water drags air
-    along), plus its turbulent air velocity. Body force: gravity plus ``buoyancy`` up.
+    along), plus its turbulent air velocity (its random kicks drawn for each puff). Body
+    force: gravity plus ``buoyancy`` up.
     """
     spec = model.mist
     n = puffs.count
@@ -59,7 +63,7 @@ def move(model: Model, puffs: Mist, water: Particles, time: float, dt: float, *,
         )
     if spec.turbulence > 0:
         turbulence = puffs.live("turbulence")
-        advance_turbulence(spec, turbulence, dt, rng=rng)
+        advance_turbulence(spec, turbulence, dt, rng.normal(step, puffs.live("id"), purpose(TURBULENCE), 3))
         air = air + turbulence
     rate = drag.drag_rate(puffs.live("radius"), puffs.live("mass"), velocity - air, model.physics)
     acceleration = model.gravity + np.array([0.0, 0.0, spec.buoyancy])
@@ -99,10 +103,23 @@ def swell(model: Model, puffs: Mist) -> None:
     )
 
 
+def fixed_point_scale(values: np.ndarray) -> float:
+    """A power of two by which every one of ``values`` (N, K), rounded to an integer, can be
+    summed over all N in int64 without overflow: sums of such integers are exact, so a mean
+    does not depend on the order its terms are added in (the water's rows are in any order),
+    and each term is rounded by at most 1 / (2 scale)."""
+    largest = float(np.max(np.abs(values))) if values.size else 0.0
+    if not largest > 0:
+        return 1.0
+    _, exponent = math.frexp(len(values) * largest)  # N max|v| < 2^exponent
+    return math.ldexp(1.0, min(62 - exponent, 1000))
+
+
 def cell_mean(query: np.ndarray, points: np.ndarray, values: np.ndarray, size: float) -> np.ndarray:
     """Mean of ``values`` (N, 3) over the ``points`` (N, 3) sharing each query point's cell of a
     grid ``size`` (m) wide (cell boundaries at multiples of ``size``); zero where a query's cell
-    holds no point. (Q, 3).
+    holds no point. (Q, 3). The sums are exact (:func:`fixed_point_scale`), so the means do
+    not depend on the order of the points.
 
     Points are looked up in a table over the cells of the queries' bounding box (O(N); only
     the points inside it when they are few); a box of more than a few million cells falls
@@ -110,11 +127,12 @@ def cell_mean(query: np.ndarray, points: np.ndarray, values: np.ndarray, size: f
     """
     if len(points) == 0 or len(query) == 0:
         return np.zeros((len(query), values.shape[1]))
+    scale = fixed_point_scale(values)
     origin = np.floor(vec.column_min(query) / size)
     shape = (np.floor(vec.column_max(query) / size) - origin + 1).astype(np.int64)
     if values.shape[1] == 3 and float(np.prod(shape.astype(float))) <= max(8 * len(points), 1 << 22):
         mean = np.empty((len(query), 3))
-        cell_means(query, points, values, size, origin.astype(np.int64), shape, mean)
+        cell_means(query, points, values, size, scale, origin.astype(np.int64), shape, mean)
         return mean
     low, high = origin * size, (origin + shape) * size
     inside = ~vec.outside_box(points, low, high)
@@ -146,18 +164,19 @@ def cell_mean(query: np.ndarray, points: np.ndarray, values: np.ndarray, size: f
         slot = np.minimum(np.searchsorted(occupied, point_cells), spare - 1)
         slot[occupied[slot] != point_cells] = spare
     counts = np.bincount(slot, minlength=spare + 1)[:spare]
-    sums = np.stack(
-        [np.bincount(slot, weights=values[:, k], minlength=spare + 1)[:spare] for k in range(values.shape[1])], 1
-    )
-    return sums[query_slot.ravel()] / np.maximum(counts[query_slot.ravel()], 1)[:, None]
+    sums = np.zeros((spare + 1, values.shape[1]), dtype=np.int64)
+    np.add.at(sums, slot, np.floor(values * scale + 0.5).astype(np.int64))
+    query_slot = query_slot.ravel()
+    return (sums[query_slot] / scale) / np.maximum(counts[query_slot], 1)[:, None]
 
 
-@kernel(void(F2, F2, F2, float64, I1, I1, F2))
-def cell_means(query, points, values, size, origin, shape, out) -> None:
+@kernel(void(F2, F2, F2, float64, float64, I1, I1, F2))
+def cell_means(query, points, values, size, scale, origin, shape, out) -> None:
     """``out[q]`` = the mean of ``values`` (N, 3) over the ``points`` (N, 3) in query q's cell of
     a grid ``size`` m wide, zero if none: cells numbered over the box of ``shape`` (3,) cells
-    from cell ``origin`` (3,), which holds every query; points beyond it are skipped. Sums run
-    in point order, as numpy's bincount adds them."""
+    from cell ``origin`` (3,), which holds every query; points beyond it are skipped. The sums
+    are of the values times ``scale`` rounded to integers (:func:`fixed_point_scale`): exact,
+    in any order."""
     table = np.full(shape[0] * shape[1] * shape[2], -1, dtype=np.int64)
     slot = np.empty(len(query), dtype=np.int64)
     slots = 0
@@ -170,7 +189,7 @@ def cell_means(query, points, values, size, origin, shape, out) -> None:
             slots += 1
         slot[q] = table[linear]
     counts = np.zeros(slots)
-    sums = np.zeros((slots, 3))
+    sums = np.zeros((slots, 3), dtype=np.int64)
     for i in range(len(points)):
         linear = 0
         for k in range(3):
@@ -184,8 +203,8 @@ def cell_means(query, points, values, size, origin, shape, out) -> None:
         s = table[linear]
         counts[s] += 1.0
         for k in range(3):
-            sums[s, k] += values[i, k]
+            sums[s, k] += np.int64(math.floor(values[i, k] * scale + 0.5))
     for q in range(len(query)):
         s = slot[q]
         for k in range(3):
-            out[q, k] = sums[s, k] / max(counts[s], 1.0)
+            out[q, k] = (sums[s, k] / scale) / max(counts[s], 1.0)

@@ -18,6 +18,7 @@ from sim.paths import Paths
 from sim.solids import near_surface
 from sim.spec import CollisionSpec, Criterion, PhysicsSpec
 from sim.state import ParticleState, State
+from sim.streams import Keyed, pair_keys, purpose
 
 BOUNCES = events.count("bounces", "touching pairs of drops that bounced apart")
 COALESCENCES = events.count("coalescences", "touching pairs of drops that coalesced into one blob")
@@ -109,17 +110,20 @@ def outcome(
     collision: CollisionSpec,
     physics: PhysicsSpec,
     pressed: np.ndarray | None = None,
-    *,
-    rng,
+    uniform: np.ndarray | None = None,
 ) -> np.ndarray:
     """(P,) :class:`PairOutcome` of pairs touching at relative ``speed`` (P,) m/s; pairs with a
-    drop ``pressed`` (P,) bool against a solid (see :data:`PRESSED_MARGIN`) coalesce."""
+    drop ``pressed`` (P,) bool against a solid (see :data:`PRESSED_MARGIN`) coalesce. The
+    ``orourke`` criterion coalesces a pair if its ``uniform`` (P,) draw in [0, 1) falls below
+    the merge probability."""
     if collision.criterion is Criterion.SPEED:
         bounce = speed > collision.bounce_speed
     elif collision.criterion is Criterion.WEBER:  # Ashgriz & Poo (1990): on the smaller diameter
         bounce = weber_number(speed, 2.0 * np.minimum(radius_i, radius_j), physics) > collision.weber_critical
     else:
-        bounce = rng.random(len(speed)) >= orourke_merge_probability(speed, radius_i, radius_j, physics)
+        if uniform is None:
+            raise ValueError("the orourke criterion needs a uniform draw per pair")
+        bounce = uniform >= orourke_merge_probability(speed, radius_i, radius_j, physics)
     if pressed is not None:
         bounce &= ~pressed
     return np.where(bounce, PairOutcome.BOUNCE, PairOutcome.COALESCE).astype(np.uint8)
@@ -152,8 +156,15 @@ class Met:
     changed: np.ndarray
 
 
-def meet(model, state: State, paths: Paths, touches: Touches, dt: float, *, rng) -> Met:
-    """Bounce or coalesce the touching pairs at their moments, in place."""
+#: What :func:`meet` draws, keyed by pair, step and contact round (see :func:`sim.streams.purpose`).
+COALESCE = 2
+
+
+def meet(model, state: State, paths: Paths, touches: Touches, dt: float, *, rng: Keyed, round: int) -> Met:
+    """Bounce or coalesce the touching pairs of contact ``round`` at their moments, in place.
+    A pair's draw is keyed by its two ids, the step and the round; a blob keeps the row of the
+    heavier drop (of equal masses, the one with the lower id) and takes new ids in the order
+    of its kept drop's id, so that nothing depends on where drops are stored."""
     if len(touches) == 0:
         return Met(PairEvents.empty(), 0, np.zeros(0, dtype=np.intp))
     water = state.water
@@ -163,7 +174,12 @@ def meet(model, state: State, paths: Paths, touches: Touches, dt: float, *, rng)
     reach = 1.0 + PRESSED_MARGIN
     pressed = near_surface(model.solids, at_i, reach * water.radius[i])
     pressed |= near_surface(model.solids, at_j, reach * water.radius[j])
-    result = outcome(relative_speed, water.radius[i], water.radius[j], model.collision, model.physics, pressed, rng=rng)
+    uniform = None
+    if model.collision.criterion is Criterion.OROURKE:
+        keys = pair_keys(water.id[i], water.id[j])
+        uniform = rng.uniform(state.step_index, keys, purpose(COALESCE, round))[:, 0]
+    collision, physics = model.collision, model.physics
+    result = outcome(relative_speed, water.radius[i], water.radius[j], collision, physics, pressed, uniform)
     met = PairEvents(
         id_a=water.id[i].copy(),
         id_b=water.id[j].copy(),
@@ -185,7 +201,8 @@ def meet(model, state: State, paths: Paths, touches: Touches, dt: float, *, rng)
     if not merging.any():
         return Met(met, 0, np.concatenate([bi, bj]))
     ci, cj, when = i[merging], j[merging], time[merging]
-    heavier = water.mass[ci] >= water.mass[cj]  # the blob keeps the heavier drop's row
+    mass_i, mass_j = water.mass[ci], water.mass[cj]
+    heavier = (mass_i > mass_j) | ((mass_i == mass_j) & (water.id[ci] < water.id[cj]))  # the blob keeps its row
     keep, gone = np.where(heavier, ci, cj), np.where(heavier, cj, ci)
     total, (velocity, position, start) = merge(
         water.mass[keep],
@@ -202,7 +219,9 @@ def meet(model, state: State, paths: Paths, touches: Touches, dt: float, *, rng)
     for row in (keep, gone):
         paths.braked[keep] += np.maximum(vec.norm(water.velocity[row]) - speed, 0.0)
     water.parent_id[keep] = water.id[keep]
-    water.id[keep] = state.take_ids(len(keep))
+    rank = np.empty(len(keep), dtype=np.intp)
+    rank[np.argsort(water.id[keep], kind="stable")] = np.arange(len(keep))
+    water.id[keep] = state.take_ids(len(keep))[rank]
     water.mass[keep] = total
     water.radius[keep] = model.water_radius(total)
     water.velocity[keep] = velocity

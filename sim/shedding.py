@@ -16,6 +16,7 @@ from sim.events import MistCause, MistEvents
 from sim.model import Model
 from sim.paths import Paths
 from sim.state import ParticleState, State
+from sim.streams import Keyed, purpose
 
 #: The counts of puffs shed, by cause.
 SHED = {
@@ -23,14 +24,27 @@ SHED = {
     for cause in MistCause
 }
 OVERFLOW_MIST = events.count("overflow_mist", "mist puffs asked for that the mist capacity refused", "overflow")
+#: A parent's share of spare mass within this relative distance of a whole number of puffs
+#: counts as that number: the last bits of a drop's mass differ between CPUs (cbrt, pow), and
+#: a share of exactly two puffs must give two puffs on every one of them.
+PUFF_TOLERANCE = 1e-9
+#: What shedding draws, keyed by drop or puff and step (see :func:`sim.streams.purpose`).
+SPEED, DECELERATION, DIRECTION, LIFETIME, TURBULENCE = range(5)
+
+
+def whole_puffs(share: np.ndarray, puff: float) -> np.ndarray:
+    """(N,) the whole numbers of puffs of mass ``puff`` kg in ``share`` (N,) kg: floor(share /
+    puff), a share a relative :data:`PUFF_TOLERANCE` short of a whole number counted whole."""
+    return np.floor(share / puff * (1.0 + PUFF_TOLERANCE))
 
 
 def shed_mist(
-    model: Model, state: State, paths: Paths, contacts: Contacts, dt: float, *, rng
+    model: Model, state: State, paths: Paths, contacts: Contacts, dt: float, *, rng: Keyed
 ) -> tuple[MistEvents, dict[str, int]]:
     """Shed the step's mist from the water, in place; the causes in a fixed order (speed,
-    impact, deceleration, split), which decides who gets a parent's last spare mass. Returns
-    the puffs and the step's counts."""
+    impact, deceleration, split), which decides who gets a parent's last spare mass. Counts and
+    directions are drawn for each drop and puff (keyed by id and step). Returns the puffs and
+    the step's counts."""
     spec, water = model.mist, state.water
     if not spec.enabled or water.count == 0:
         return MistEvents.empty(), {}
@@ -38,17 +52,22 @@ def shed_mist(
     alive = ~paths.merged[:count] & ~paths.absorbed[:count]
     speed = vec.norm(water.velocity[:count])
     flown = (1.0 - paths.launch[:count]) * dt  # s each drop was in flight this step
-    allowed = np.floor(spec.max_parent_fraction * water.mass[:count] / model.mist_mass)
-    requests = _Requests(allowed, state.mist.capacity - state.mist.count)
+    allowed = whole_puffs(spec.max_parent_fraction * water.mass[:count], model.mist_mass)
+    requests = _Requests(allowed, state.mist.capacity - state.mist.count, water.id[:count])
+    step, ids = state.step_index, water.id
     if spec.speed_rate > 0:  # escaping droplets: speed_rate puffs per second of fast flight
         fast = np.flatnonzero(alive & (speed > spec.speed_threshold))
-        requests.add(fast, rng.poisson(spec.speed_rate * flown[fast]), MistCause.SPEED)
+        asked = rng.poisson(step, ids[fast], purpose(SPEED), spec.speed_rate * flown[fast], allowed[fast])
+        requests.add(fast, asked, MistCause.SPEED)
     loud = contacts.impacts.speed > spec.impact_speed
     requests.add(contacts.impact_rows[loud], spec.impact_count, MistCause.IMPACT, contacts.impacts.normal[loud])
     if spec.deceleration_per_speed > 0:  # braking: puffs per m/s of speed lost (see Paths.braked)
         braking = np.flatnonzero(alive & (paths.braked[:count] > 0))
         lost = paths.braked[braking]
-        requests.add(braking, rng.poisson(spec.deceleration_per_speed * lost), MistCause.DECELERATION)
+        asked = rng.poisson(
+            step, ids[braking], purpose(DECELERATION), spec.deceleration_per_speed * lost, allowed[braking]
+        )
+        requests.add(braking, asked, MistCause.DECELERATION)
     requests.add(contacts.split_rows[:, 0], spec.split_count, MistCause.SPLIT, contacts.splits.normal)
     shed = _release(model, state, *requests.arrays(), rng=rng)
     causes = np.bincount(shed.cause, minlength=len(MistCause))
@@ -63,17 +82,22 @@ class _Requests:
     ``max_parent_fraction`` of it), and the mist takes at most ``free`` more; what a request
     asks beyond either is never expanded (a drop braking from 1e9 m/s asks for billions), and
     what the capacity refuses is counted in ``overflow``. Entries are granted in order: cause by
-    cause, parent by parent, so the first puffs asked for are the ones made.
+    cause, and within a cause by the parents' ``ids`` (C,) (a parent's own entries in the order
+    given), so the first puffs asked for are the ones made, wherever the parents are stored.
     """
 
-    def __init__(self, allowed: np.ndarray, free: int) -> None:
+    def __init__(self, allowed: np.ndarray, free: int, ids: np.ndarray) -> None:
         self.remaining = allowed.copy()
         self.room = int(free)
+        self.ids = ids
         self.overflow = 0
         self.parents, self.causes, self.away = [], [], []
 
     def add(self, rows: np.ndarray, counts, cause: MistCause, away: np.ndarray | None = None) -> None:
         counts = np.broadcast_to(np.asarray(counts, dtype=np.int64), rows.shape)
+        order = np.argsort(self.ids[rows], kind="stable")
+        rows, counts = rows[order], counts[order]
+        away = None if away is None else away[order]
         granted = self._grant(rows, counts)
         total = int(granted.sum())
         if total == 0:
@@ -111,7 +135,7 @@ class _Requests:
 
 
 def _release(
-    model: Model, state: State, parents: np.ndarray, causes: np.ndarray, away: np.ndarray, *, rng
+    model: Model, state: State, parents: np.ndarray, causes: np.ndarray, away: np.ndarray, *, rng: Keyed
 ) -> MistEvents:
     """Create one puff per entry of ``parents`` (K,) water rows, in place.
 
@@ -121,8 +145,9 @@ def _release(
     ``model.mist_mass`` from its parent (at most ``max_parent_fraction`` of the parent per
     step; requests beyond are dropped) and the parent's radius shrinks to match. It is born at
     age 0 with a lifetime uniform in ``lifetime`` (1 +- ``lifetime_jitter``) and a turbulent
-    air velocity drawn from the turbulence's stationary spread. The requests are within the
-    parents' spare mass and the mist capacity already (:class:`_Requests`).
+    air velocity drawn from the turbulence's stationary spread; these draws are its own (keyed
+    by its id). The requests are within the parents' spare mass and the mist capacity already
+    (:class:`_Requests`).
     """
     water, puffs, spec = state.water, state.mist, model.mist
     k = len(parents)
@@ -131,7 +156,8 @@ def _release(
     np.subtract.at(water.mass, parents, model.mist_mass)
     touched = np.unique(parents)
     water.radius[touched] = model.water_radius(water.mass[touched])
-    direction = vec.unit(rng.standard_normal((k, 3)))
+    step, born = state.step_index, state.take_ids(k)
+    direction = vec.unit(rng.normal(step, born, purpose(DIRECTION), 3))
     direction *= np.where(vec.dot(direction, away) < 0, -1.0, 1.0)[:, None]
     rows = slice(puffs.count, puffs.count + k)
     clearance = (water.radius[parents] + spec.radius)[:, None]
@@ -141,10 +167,11 @@ def _release(
     puffs.mass[rows] = model.mist_mass
     puffs.radius[rows] = spec.radius
     puffs.age[rows] = 0.0
-    puffs.lifetime[rows] = spec.lifetime * (1.0 + spec.lifetime_jitter * rng.uniform(-1.0, 1.0, k))
-    puffs.turbulence[rows] = mist.turbulence_speed(spec) * rng.standard_normal((k, 3))
+    jitter = 2.0 * rng.uniform(step, born, purpose(LIFETIME))[:, 0] - 1.0
+    puffs.lifetime[rows] = spec.lifetime * (1.0 + spec.lifetime_jitter * jitter)
+    puffs.turbulence[rows] = mist.turbulence_speed(spec) * rng.normal(step, born, purpose(TURBULENCE), 3)
     puffs.state[rows] = ParticleState.MIST
-    puffs.id[rows] = state.take_ids(k)
+    puffs.id[rows] = born
     puffs.parent_id[rows] = water.id[parents]
     puffs.count += k
     return MistEvents(

@@ -79,7 +79,7 @@ def step(
         dt,
     )
     motion.move_water(model, water, paths, state.time, dt)
-    mist.move(model, state.mist, water, state.time, dt, rng=streams.turbulence)
+    mist.move(model, state.mist, water, state.time, dt, state.step_index, rng=streams.turbulence)
     # 3. Contacts in time order: pairs bounce or coalesce, solids reflect, split or absorb.
     met = contacts.resolve(model, state, paths, search, dt, rng=streams.contacts)
     # 4. Mist from fast, striking, braking and splitting water.

@@ -22,7 +22,9 @@ def materials(**fields) -> impacts.Materials:
 def reflect(velocity, material, rng, normal=NORMAL_UP):
     velocity = np.atleast_2d(np.asarray(velocity, dtype=float))
     normal = np.broadcast_to(normal, velocity.shape)
-    return impacts.reflect(velocity, normal, np.zeros(len(velocity), dtype=int), material, rng=rng)
+    return impacts.reflect(
+        velocity, normal, np.zeros(len(velocity), dtype=int), material, rng.standard_normal(normal.shape)
+    )
 
 
 # --- restitution by incidence angle ----------------------------------------------------------
@@ -92,7 +94,7 @@ def test_a_perturbed_normal_never_turns_too_far_or_along_the_drop(rng):
     # incoming velocity, are replaced by the true normal; the rest are kept as drawn.
     normal = np.tile(NORMAL_UP, (20000, 1))
     velocity = np.tile([[3.0, 0.0, -1.0]], (20000, 1))
-    tilted = impacts.perturbed_normals(normal, np.full(20000, 2.0), velocity, rng=rng)
+    tilted = impacts.perturbed_normals(normal, np.full(20000, 2.0), velocity, rng.standard_normal(normal.shape))
     kept = ~np.all(tilted == normal, axis=1)
     assert 0.2 < kept.mean() < 0.9  # both happen at this roughness
     assert np.all(tilted[kept, 2] >= impacts.SMALLEST_TILT_COSINE)
@@ -491,3 +493,55 @@ def test_only_fast_impacts_of_large_enough_drops_split():
     assert len(split_once([0.0, 0.0, -3.1])[2].splits) == 1
     assert len(split_once([0.0, 0.0, -8.0], radius=0.2e-3)[2].splits) == 0
     assert len(split_once([0.0, 0.0, -8.0], radius=0.3e-3)[2].splits) == 1
+
+
+def between_two_walls(restitution: float, speed: float = 20.0):
+    """A 1 mm drop at 20 m/s between two walls 1 cm apart (no gravity, no drag), at dt = 10 ms:
+    its centre crosses the 8 mm between the walls' reaches 25 times a step."""
+    walls = {"restitution": "constant", "restitution_value": restitution, "roughness": 0.0, "friction": 0.0}
+    spec = quiet(
+        dt=0.01,
+        duration=0.5,
+        physics={"gravity": [0, 0, 0], "drag": False},
+        materials={"wall": walls},
+        solids=[
+            {"kind": "plane", "point": [-0.005, 0, 0], "normal": [1, 0, 0], "material": "wall"},
+            {"kind": "plane", "point": [0.005, 0, 0], "normal": [-1, 0, 0], "material": "wall"},
+        ],
+    )
+    return spec, *spawn(spec, [[0.0, 0, 0]], [[speed, 0, 0]], 1e-3)
+
+
+def test_a_drop_between_two_walls_meets_them_as_often_as_its_path_does():
+    """More contacts in a step than the step's rounds of pairs: the drop goes on meeting the
+    walls alone. At 20 m/s over 0.5 s its centre travels 10 m, the first wall 4 mm away and
+    then one every 8 mm: floor((10 - 0.004) / 0.008) + 1 = 1250 impacts, none cut short, and
+    with restitution 1 it keeps its speed and stays between the walls."""
+    spec, model, state = between_two_walls(1.0)
+    _, state, events = run(spec, 50, state, model)
+    assert sum(e["impacts"] for e in events) == 1250
+    assert sum(e["contacts_capped"] for e in events) == 0
+    assert state.water.count == 1 and abs(state.water.position[0, 0]) <= 0.004 + 1e-9
+    assert np.linalg.norm(state.water.velocity[0]) == pytest.approx(20.0, rel=1e-9)
+
+
+def test_every_contact_of_a_drop_between_two_walls_slows_it():
+    """With restitution 0.98 the drop loses 2 % of its speed at every impact: after the n
+    impacts of its first step, more than the step's rounds of pairs, it moves at
+    20 x 0.98^n m/s, as if every contact had happened."""
+    spec, model, state = between_two_walls(0.98)
+    _, state, events = run(spec, 1, state, model)
+    n = events[0]["impacts"]
+    assert n > contacts.MAX_ROUNDS
+    assert np.linalg.norm(state.water.velocity[0]) == pytest.approx(20.0 * 0.98**n, rel=1e-9)
+
+
+def test_contacts_beyond_the_last_round_stop_the_drop_at_the_surface_and_are_counted(monkeypatch):
+    """Beyond the step's last round a drop still meeting a solid stops at its surface for the
+    rest of the step (it never passes through), and the count says so."""
+    monkeypatch.setattr(contacts, "MAX_SOLID_ROUNDS", 20)
+    spec, model, state = between_two_walls(1.0)
+    _, state, events = run(spec, 3, state, model)
+    assert [e["contacts_capped"] for e in events] == [1, 1, 1]
+    assert [e["impacts"] for e in events] == [21, 21, 21]  # 20 rounds and the final contact
+    assert abs(state.water.position[0, 0]) <= 0.004 + 1e-9

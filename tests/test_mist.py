@@ -32,6 +32,7 @@ def puffs_at(spec, count, position=(0.0, 0.0, 0.0), velocity=(0.0, 0.0, 0.0), tu
     mist.age[:count] = 0.0
     mist.lifetime[:count] = 100.0
     mist.turbulence[:count] = turbulence * np.random.default_rng(seed).standard_normal((count, 3))
+    mist.id[:count] = state.take_ids(count)  # every puff its own: its random kicks are its own
     mist.count = count
     return model, state
 

@@ -139,7 +139,7 @@ def _triangles(solids: Solids, start, path, radius, hits: _Candidates, active) -
     """Each drop's earliest hit on each solid made of triangles (see :func:`sim.sweep_boxes`)."""
     n = len(start)
     margin = float(radius.max(initial=0.0))
-    best = np.full(n, np.inf)
+    best, chosen = np.full(n, np.inf), np.full(n, -1, dtype=np.int64)
     normal, contact = np.empty((n, 3)), np.empty((n, 3))
     for group in solids.triangle_groups:
         near = near_group(group, start, path, margin, active)
@@ -148,18 +148,18 @@ def _triangles(solids: Solids, start, path, radius, hits: _Candidates, active) -
         geometry = (group.a, group.normal, group.dual1, group.dual2)
         if not group.trees:
             boxes = (group.low, group.high)
-            sweep_boxes(near, start, path, radius, margin, *geometry, *boxes, best, normal, contact)
+            sweep_boxes(near, start, path, radius, margin, *geometry, *boxes, best, chosen, normal, contact)
         else:
             begin = start[near]
             end = begin + path[near]
             middle = 0.5 * (begin + end)
             half = 0.5 * vec.norm(end - begin).max()
             drops, triangles = tree_candidates(group, middle, near, half + margin)
-            sweep_pairs(drops, triangles, start, path, radius, *geometry, best, normal, contact)
+            sweep_pairs(drops, triangles, start, path, radius, *geometry, best, chosen, normal, contact)
         hit = near[np.isfinite(best[near])]
         if len(hit):
             hits.offer(hit, best[hit], normal[hit], group.solid, contact[hit])
-            best[hit] = np.inf
+            best[hit], chosen[hit] = np.inf, -1
 
 
 def first_hits(
@@ -199,8 +199,9 @@ EDGE_TOLERANCE = 1e-9
 
 
 @helper
-def _sweep(i, t, start, path, radius, a, normal, dual1, dual2, best, hit_normal, hit_contact) -> None:
-    """Test drop ``i`` against triangle ``t``; keep it in ``best[i]`` if it is earlier.
+def _sweep(i, t, start, path, radius, a, normal, dual1, dual2, best, chosen, hit_normal, hit_contact) -> None:
+    """Test drop ``i`` against triangle ``t``; keep it in ``best[i]`` (and ``chosen[i]``) if it is
+    earlier, or as early and of a lower index (ties never depend on the candidates' order).
 
     With offset = x0 - a, the normal n turned to the drop's side, h = offset . n - r and
     w = path . n: the drop crosses the plane when w < 0 and h + w < 0, at fraction
@@ -220,8 +221,8 @@ def _sweep(i, t, start, path, radius, a, normal, dual1, dual2, best, hit_normal,
     v = q0 * dual2[t, 0] + q1 * dual2[t, 1] + q2 * dual2[t, 2]
     if not (u >= -EDGE_TOLERANCE and v >= -EDGE_TOLERANCE and u + v <= 1 + EDGE_TOLERANCE):
         return
-    if fraction < best[i]:
-        best[i] = fraction
+    if fraction < best[i] or (fraction == best[i] and t < chosen[i]):
+        best[i], chosen[i] = fraction, t
         lift = min(height, 0.0)
         hit_normal[i, 0], hit_normal[i, 1], hit_normal[i, 2] = n0, n1, n2
         hit_contact[i, 0] = start[i, 0] + fraction * d0 - lift * n0
@@ -229,8 +230,10 @@ def _sweep(i, t, start, path, radius, a, normal, dual1, dual2, best, hit_normal,
         hit_contact[i, 2] = start[i, 2] + fraction * d2 - lift * n2
 
 
-@kernel(void(I1, F2, F2, F1, float64, F2, F2, F2, F2, F2, F2, F1, F2, F2))
-def sweep_boxes(rows, start, path, radius, margin, a, normal, dual1, dual2, low, high, best, hit_normal, hit_contact):
+@kernel(void(I1, F2, F2, F1, float64, F2, F2, F2, F2, F2, F2, F1, I1, F2, F2))
+def sweep_boxes(
+    rows, start, path, radius, margin, a, normal, dual1, dual2, low, high, best, chosen, hit_normal, hit_contact
+):
     """Every drop of ``rows`` against every triangle whose box overlaps the drop's swept box
     (min(x0, x0 + path) - margin .. max(...) + margin), triangles in order."""
     for i in rows:
@@ -247,14 +250,16 @@ def sweep_boxes(rows, start, path, radius, margin, a, normal, dual1, dual2, low,
                 and hi2 >= low[t, 2]
                 and lo2 <= high[t, 2]
             ):
-                _sweep(i, t, start, path, radius, a, normal, dual1, dual2, best, hit_normal, hit_contact)
+                _sweep(i, t, start, path, radius, a, normal, dual1, dual2, best, chosen, hit_normal, hit_contact)
 
 
-@kernel(void(I1, I1, F2, F2, F1, F2, F2, F2, F2, F1, F2, F2))
-def sweep_pairs(drops, triangles, start, path, radius, a, normal, dual1, dual2, best, hit_normal, hit_contact):
+@kernel(void(I1, I1, F2, F2, F1, F2, F2, F2, F2, F1, I1, F2, F2))
+def sweep_pairs(drops, triangles, start, path, radius, a, normal, dual1, dual2, best, chosen, hit_normal, hit_contact):
     """Each candidate pair (``drops[k]``, ``triangles[k]``), in order."""
     for k in range(len(drops)):
-        _sweep(drops[k], triangles[k], start, path, radius, a, normal, dual1, dual2, best, hit_normal, hit_contact)
+        _sweep(
+            drops[k], triangles[k], start, path, radius, a, normal, dual1, dual2, best, chosen, hit_normal, hit_contact
+        )
 
 
 @kernel(int64(F2, F2, F1, F1, float64, I1))
