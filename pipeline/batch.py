@@ -25,6 +25,7 @@ import numpy as np
 
 import sim
 from pipeline import runner, scenes
+from pipeline.defaults import DEFAULT_SINKS
 
 #: Columns of a summary table, in order (swept parameters are inserted after "seed").
 SUMMARY_COLUMNS = (
@@ -61,7 +62,7 @@ class Member:
     out_dir: str
     overrides: tuple[str, ...] = ()
     seed: int | None = None
-    sinks: tuple[str, ...] = runner.DEFAULT_SINKS
+    sinks: tuple[str, ...] = DEFAULT_SINKS
     params: dict[str, object] = field(default_factory=dict)
     threads: int | None = None  # None: chosen by execute() so that members x threads fits the cores
     scene_text: str = ""

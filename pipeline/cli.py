@@ -28,6 +28,8 @@ from rich.table import Table
 
 import sim
 from pipeline import batch, files, frames, interrupts, regress, runner, scenes, sweep
+from pipeline.defaults import DEFAULT_SINKS, MAX_STEPS, SinkName
+from pipeline.memory import total_memory
 
 try:  # typer >= 0.17 carries its own copy of click, whose exceptions it raises
     from typer._click import exceptions as click_errors
@@ -95,14 +97,6 @@ def falls(
     statistics. Exit codes: 0 ok, 1 run failed or regression found, 2 bad input, 130 interrupted,
     143 terminated.
     """
-
-
-class SinkName(enum.StrEnum):
-    rerun = "rerun"
-    mcap = "mcap"
-    audio = "audio"
-    usd = "usd"
-    ply = "ply"
 
 
 class ReportFormat(enum.StrEnum):
@@ -186,7 +180,7 @@ def run_command(
     grpc_port: Annotated[int, typer.Option(min=1, max=65535, help="gRPC port for --serve and --spawn.")] = 9876,
     max_steps: Annotated[
         int, typer.Option(min=1, help="Refuse a run of more steps than this (duration / dt).")
-    ] = scenes.Limits.steps,
+    ] = MAX_STEPS,
     max_memory: Annotated[
         float | None,
         typer.Option(min=0.001, help="Refuse a run that may need more GB than this (default: 80 % of the RAM)."),
@@ -219,7 +213,7 @@ def run_command(
         raise fail(str(error)) from None
     seed = run_spec.scene.seed if seed is None else seed
     out_dir = out if out is not None else runner.default_run_dir(run_spec, seed)
-    chosen = [s.value for s in sink] if sink else list(runner.DEFAULT_SINKS)
+    chosen = [s.value for s in sink] if sink else list(DEFAULT_SINKS)
     if live is not None and "rerun" not in chosen:
         raise fail("--spawn, --connect and --serve stream the Rerun recording: keep the rerun sink")
     largest = frames.largest_recording(run_spec.recording, run_spec.scene, tuple(chosen))
@@ -384,7 +378,7 @@ def report_failures(rows: list[dict]) -> None:
 def chosen_sinks(sink: list[SinkName] | None, stats_only: bool) -> tuple[str, ...]:
     if stats_only:
         return ()
-    return tuple(s.value for s in sink) if sink else tuple(runner.DEFAULT_SINKS)
+    return tuple(s.value for s in sink) if sink else DEFAULT_SINKS
 
 
 SinkOption = Annotated[
@@ -791,7 +785,7 @@ def open_viewer(path: Path, web: bool, port: int, grpc_port: int) -> None:
         link.unlink(missing_ok=True)
         link.symlink_to(path.name)
         path = link
-    memory, warning = viewer_memory(path.stat().st_size, scenes.total_memory())
+    memory, warning = viewer_memory(path.stat().st_size, total_memory())
     if warning:
         typer.echo(f"falls: warning: {warning}", err=True)
     limit = f"{max(memory >> 20, 1)}MiB"

@@ -1,16 +1,19 @@
-"""Keep freed memory in the process for the next step.
+"""Keep freed memory in the process for the next step; the size of the RAM.
 
 A step allocates and frees tens of MB of numpy temporaries. By default glibc hands large freed
 blocks back to the kernel, so the next step faults fresh zeroed pages in again: ~10 000 page
 faults per step at 100k particles, 15-20 % of its time on this machine. Fixing the mmap
 threshold at its maximum and raising the trim threshold keeps those blocks in the heap for
 reuse; the process holds its peak footprint instead of shrinking between steps.
+
+Nothing here imports more than the standard library: the viewer asks for the RAM's size too.
 """
 
 from __future__ import annotations
 
 import ctypes
 import functools
+import os
 import platform
 
 _M_TRIM_THRESHOLD = -1  # mallopt parameter numbers from glibc's malloc.h
@@ -28,3 +31,11 @@ def retain_freed_memory() -> bool:
         return False
     libc = ctypes.CDLL("libc.so.6")
     return bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD) and libc.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))
+
+
+def total_memory() -> int:
+    """Bytes of RAM on this machine."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 16 << 30

@@ -32,6 +32,7 @@ import numpy as np
 
 import sim
 from pipeline import interrupts, scenes
+from pipeline.defaults import DEFAULT_SINKS
 from pipeline.frames import Framer, largest_recording
 from pipeline.memory import retain_freed_memory
 from pipeline.scenes import RunSpec
@@ -42,10 +43,9 @@ from pipeline.sinks.rerun import RerunSink
 from pipeline.sinks.stats import StatsSink
 from pipeline.sinks.usd import PlySink, UsdSink
 
-#: Selectable recorders, by name; stats.json and manifest.json are always written.
+#: Selectable recorders, by name (:class:`pipeline.defaults.SinkName`; the default ones are
+#: :data:`DEFAULT_SINKS`); stats.json and manifest.json are always written.
 SINKS = {"rerun": RerunSink, "mcap": McapSink, "audio": AudioSink, "usd": UsdSink, "ply": PlySink}
-#: The recorders a run writes unless told otherwise (the point caches are asked for).
-DEFAULT_SINKS = ("rerun", "mcap", "audio")
 #: Sinks close in this order: the .rrd embeds the finished WAV.
 CLOSE_ORDER = ("stats", "audio", "mcap", "rerun")
 OUTPUT_FILES = ("recording.rrd", "recording.mcap", "impacts.wav", "stats.json", "recording.usdc", "ply")

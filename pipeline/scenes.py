@@ -10,13 +10,14 @@ import copy
 import enum
 import hashlib
 import math
-import os
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from pipeline import files, terrain
+from pipeline.defaults import MAX_STEPS
+from pipeline.memory import total_memory
 from sim.spec import RENAMED, SceneSpec, SpecError, Vec3, param, parse
 
 
@@ -225,14 +226,6 @@ def read_text(path: str | Path) -> str:
         raise SceneError(str(path), "", f"cannot read: {error}") from None
 
 
-def total_memory() -> int:
-    """Bytes of RAM on this machine."""
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        return 16 << 30
-
-
 #: Bytes a live water drop and a live mist puff cost over a step (their arrays, the step's
 #: temporaries and the pair list; ~600 B measured by benchmarks/bench_step.py at 100k drops).
 WATER_BYTES = 700
@@ -245,7 +238,7 @@ class Limits:
     ``--max-memory`` raise them): its steps, and its memory at its most (the live drops and
     puffs it can hold, and the sound it synthesises). Default memory: 80 % of the RAM."""
 
-    steps: int = 2_000_000
+    steps: int = MAX_STEPS
     memory: float = 0.0
 
     def memory_bytes(self) -> float:
