@@ -26,6 +26,7 @@ import numpy as np
 import sim
 from pipeline import runner, scenes
 from pipeline.defaults import DEFAULT_SINKS
+from pipeline.manifest import Manifest
 
 #: Columns of a summary table, in order (swept parameters are inserted after "seed").
 SUMMARY_COLUMNS = (
@@ -91,8 +92,9 @@ def threads_per_member(workers: int, cores: int | None = None) -> int:
     return max(1, cores // max(1, workers))
 
 
-def summary_row(member: Member, manifest: dict, stats: dict | None) -> dict:
-    """One row of a summary table from a run's manifest and stats."""
+def summary_row(member: Member, manifest: Manifest | dict, stats: dict | None) -> dict:
+    """One row of a summary table from a run's manifest (or what stands in for one when the
+    member never ran: its status and error) and stats."""
     row = {"label": member.label, "scene": manifest.get("scene", Path(member.scene).stem), "seed": manifest.get("seed")}
     row |= dict(member.params)
     totals = (stats or {}).get("totals", {})
@@ -133,18 +135,18 @@ def completed_row(member: Member) -> dict | None:
     (scene text, overrides, seed), else None: what a resumed sweep skips."""
     folder = Path(member.out_dir)
     try:
-        manifest = json.loads((folder / "manifest.json").read_text())
+        manifest = Manifest.of_run(folder)  # a damaged one (ManifestError, a ValueError): run it again
         stats = json.loads((folder / "stats.json").read_text())
         spec = member.spec()
     except (OSError, ValueError):
         return None
     seed = spec.scene.seed if member.seed is None else member.seed
     same = (
-        manifest.get("status") == "completed"
-        and manifest.get("scene_sha256") == spec.source_hash
-        and manifest.get("overrides") == list(member.overrides)
-        and manifest.get("seed") == seed
-        and set(manifest.get("sinks", [])) >= set(member.sinks)
+        manifest.status == "completed"
+        and manifest.scene_sha256 == spec.source_hash
+        and manifest.overrides == tuple(member.overrides)
+        and manifest.seed == seed
+        and set(manifest.sinks) >= set(member.sinks)
     )
     return summary_row(member, manifest, stats) | {"resumed": True} if same else None
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import enum
 import json
-import math
 import os
 import shutil
 import signal
@@ -29,6 +28,7 @@ from rich.table import Table
 import sim
 from pipeline import batch, files, frames, interrupts, regress, runner, scenes, sweep
 from pipeline.defaults import DEFAULT_SINKS, MAX_STEPS, SinkName
+from pipeline.manifest import Manifest, ManifestError
 from pipeline.memory import total_memory
 
 try:  # typer >= 0.17 carries its own copy of click, whose exceptions it raises
@@ -242,17 +242,18 @@ def run_command(
         raise fail(str(error)) from None
     except interrupts.Interrupted as stop:  # before the run began
         raise fail("interrupted", stop.exit_code) from None
-    totals = result.stats["totals"]
+    totals, manifest = result.stats["totals"], result.manifest
+    mist = sum(totals[f"mist_{cause.name.lower()}"] for cause in sim.MistCause)
     typer.echo(
-        f"{result.status}: {run_spec.scene.name} seed {seed}, {result.manifest['steps_done']} steps in "
-        f"{result.manifest['wall_time']:.1f} s; impacts {totals['impacts']}, splits {totals['splits']}, "
-        f"coalescences {totals['coalescences']}, mist {sum(totals[f'mist_{c.name.lower()}'] for c in sim.MistCause)}"
+        f"{result.status}: {run_spec.scene.name} seed {seed}, {manifest.steps_done} steps in "
+        f"{manifest.wall_time:.1f} s; impacts {totals['impacts']}, splits {totals['splits']}, "
+        f"coalescences {totals['coalescences']}, mist {mist}"
     )
     typer.echo(f"  -> {result.out_dir}")
-    if result.status == "interrupted" or result.manifest.get("signal"):
-        code = interrupts.exit_code(result.manifest.get("signal"))
+    if result.status == "interrupted" or manifest.signal:
+        code = interrupts.exit_code(manifest.signal)
         kept = "its files were complete first" if result.status == "completed" else "partial files kept as *.partial"
-        raise fail(f"interrupted ({result.manifest.get('signal') or 'SIGINT'}); {kept}", code)
+        raise fail(f"interrupted ({manifest.signal or 'SIGINT'}); {kept}", code)
     if result.status == "failed":
         raise fail(f"run failed: {result.error}", 1)
 
@@ -529,8 +530,8 @@ def _measure(paths, overrides, seeds_of, jobs: int, scratch: Path) -> dict:
         if path.is_dir() and (path / "manifest.json").exists():
             manifest = read_manifest(path)
             stats_path = path / "stats.json"
-            if manifest.get("status") != "completed":
-                raise fail(f"{path}: run is {manifest.get('status')}, not completed")
+            if manifest.status != "completed":
+                raise fail(f"{path}: run is {manifest.status}, not completed")
             if not stats_path.exists():
                 raise fail(f"{path}: damaged run folder (completed, but no stats.json)")
             try:
@@ -539,15 +540,11 @@ def _measure(paths, overrides, seeds_of, jobs: int, scratch: Path) -> dict:
                 raise fail(str(error)) from None
             except (ValueError, KeyError, TypeError) as error:
                 raise fail(f"{stats_path}: damaged ({type(error).__name__}: {error})") from None
-            identity = (
-                manifest["scene_sha256"],
-                float(manifest.get("steps", 0)) * float(manifest.get("dt", 0.0)),
-                tuple(manifest.get("overrides") or ()),
-            )
-            entry = results.setdefault(manifest["scene"], (None, {}, identity))
+            identity = (manifest.scene_sha256, float(manifest.steps) * float(manifest.dt), manifest.overrides)
+            entry = results.setdefault(manifest.scene, (None, {}, identity))
             if entry[2] != identity:
-                raise fail(f"{path}: runs of {manifest['scene']!r} differ in scene, duration or overrides")
-            entry[1][int(manifest["seed"])] = measured
+                raise fail(f"{path}: runs of {manifest.scene!r} differ in scene, duration or overrides")
+            entry[1][int(manifest.seed)] = measured
             continue
         for scene_path in scenes.find_scenes([path]):
             spec = load_scene(scene_path, overrides)
@@ -921,42 +918,12 @@ class ExportFormat(enum.StrEnum):
     ply = "ply"
 
 
-def read_manifest(run: Path) -> dict:
+def read_manifest(run: Path) -> Manifest:
     """The run folder's manifest, or a one-line error (exit 2) saying what is wrong with it."""
-    path = run / "manifest.json"
-    if not path.exists():
-        raise fail(f"{run}: not a run folder (no manifest.json)")
     try:
-        manifest = files.read_json(path)
-    except files.FileProblem as error:
+        return Manifest.of_run(run)
+    except ManifestError as error:
         raise fail(str(error)) from None
-    if not isinstance(manifest, dict):
-        raise fail(f"{path}: damaged (a {type(manifest).__name__}, not an object)")
-    missing = [key for key in ("scene", "scene_file", "scene_sha256", "seed", "status") if key not in manifest]
-    if missing:
-        raise fail(f"{path}: damaged (no {', '.join(missing)})")
-    for key, kind, test in MANIFEST_FIELDS:
-        if key in manifest and not test(manifest[key]):
-            raise fail(f"{path}: damaged ({key} must be {kind}, got {manifest[key]!r:.60})")
-    return manifest
-
-
-def _number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
-#: Manifest fields the commands use, and what they must be.
-MANIFEST_FIELDS = (
-    ("scene", "a scene name", lambda v: isinstance(v, str) and sim.spec.SCENE_NAME.fullmatch(v) is not None),
-    ("scene_file", "a string", lambda v: isinstance(v, str)),
-    ("scene_sha256", "a string", lambda v: isinstance(v, str)),
-    ("seed", "an integer >= 0", lambda v: isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2**64),
-    ("status", "a string", lambda v: isinstance(v, str)),
-    ("steps", "a number", _number),
-    ("dt", "a number", _number),
-    ("steps_done", "a number", _number),
-    ("overrides", "a list of strings", lambda v: isinstance(v, list) and all(isinstance(o, str) for o in v)),
-)
 
 
 @app.command("export")
@@ -978,19 +945,17 @@ def export_command(
         falls export outputs/veil/latest --format ply
     """
     manifest = read_manifest(run)
-    if manifest["status"] != "completed":
-        raise fail(f"{run}: the run is {manifest['status']}; export needs a completed run")
-    spec = load_scene(Path(manifest["scene_file"]), list(manifest.get("overrides") or []))
-    if spec.source_hash != manifest["scene_sha256"]:
-        raise fail(
-            f"{manifest['scene_file']}: changed since the run (sha256 differs); export re-runs it, so it must not"
-        )
+    if manifest.status != "completed":
+        raise fail(f"{run}: the run is {manifest.status}; export needs a completed run")
+    spec = load_scene(Path(manifest.scene_file), list(manifest.overrides))
+    if spec.source_hash != manifest.scene_sha256:
+        raise fail(f"{manifest.scene_file}: changed since the run (sha256 differs); export re-runs it, so it must not")
     scratch = Path(tempfile.mkdtemp(prefix=".export-", dir=run))
     try:
         result = runner.run(
             spec,
             scratch,
-            seed=int(manifest["seed"]),
+            seed=int(manifest.seed),
             sinks=(format.value,),
             threads=threads or runner.available_cores(),
         )
@@ -1016,21 +981,20 @@ def info_command(run: Annotated[Path, typer.Argument(help="A run folder.")]) -> 
     """
     manifest = read_manifest(run)
     typer.echo(
-        f"{manifest['scene']}: {manifest['status']}, seed {manifest['seed']}, "
-        f"{manifest.get('steps_done', 0)}/{manifest['steps']} steps"
+        f"{manifest.scene}: {manifest.status}, seed {manifest.seed}, {manifest.steps_done or 0}/{manifest.steps} steps"
     )
-    typer.echo(f"  scene file {manifest['scene_file']} (sha256 {manifest['scene_sha256'][:12]})")
-    if manifest.get("overrides"):
-        typer.echo(f"  overrides {' '.join(manifest['overrides'])}")
-    if "wall_time" in manifest:
+    typer.echo(f"  scene file {manifest.scene_file} (sha256 {manifest.scene_sha256[:12]})")
+    if manifest.overrides:
+        typer.echo(f"  overrides {' '.join(manifest.overrides)}")
+    if manifest.wall_time is not None:
         typer.echo(
-            f"  wall time {manifest['wall_time']:.1f} s, "
-            f"{manifest['particle_steps_per_second'] / 1e6:.2f} M particle-steps/s"
+            f"  wall time {manifest.wall_time:.1f} s, "
+            f"{(manifest.particle_steps_per_second or 0.0) / 1e6:.2f} M particle-steps/s"
         )
-    if manifest.get("error"):
-        typer.echo(f"  error: {manifest['error']}")
-    frames_done = manifest.get("frames_done", 0)
-    for file in manifest.get("files", {}).values():
+    if manifest.error:
+        typer.echo(f"  error: {manifest.error}")
+    frames_done = manifest.frames_done or 0
+    for file in (manifest.files or {}).values():
         size = (run / file).stat().st_size if (run / file).exists() else 0
         per_frame = f", {size / frames_done / 1e3:.0f} kB a frame" if frames_done and "recording" in file else ""
         typer.echo(f"  {file}  {size / 1e6:.1f} MB{per_frame}")

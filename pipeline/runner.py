@@ -13,8 +13,8 @@ is going the manifest says ``"running"``.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
-import json
 import os
 import platform
 import shutil
@@ -34,6 +34,7 @@ import sim
 from pipeline import interrupts, scenes
 from pipeline.defaults import DEFAULT_SINKS
 from pipeline.frames import Framer, largest_recording
+from pipeline.manifest import Manifest
 from pipeline.memory import retain_freed_memory
 from pipeline.scenes import RunSpec
 from pipeline.sinks.audio import AudioSink
@@ -56,7 +57,7 @@ RECORDING_NAMESPACE = uuid.UUID("6f0c1b8e-7d0a-4a53-9a38-8f1f0c2a6d15")
 class RunResult:
     out_dir: Path
     status: str  # completed | interrupted | failed
-    manifest: dict
+    manifest: Manifest  # as written to the folder's manifest.json
     stats: dict
     error: str | None = None
 
@@ -89,17 +90,6 @@ def default_run_dir(run: RunSpec, seed: int, root: Path = Path("outputs")) -> Pa
     """``root/<scene>/<UTC time>-seed<seed>``."""
     stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
     return root / run.scene.name / f"{stamp}-seed{seed}"
-
-
-def _write_json(path: Path, data: dict) -> None:
-    """Replace ``path`` atomically (a reader never sees half a file)."""
-    scratch = path.with_name(path.name + ".tmp")
-    try:
-        scratch.write_text(json.dumps(data, indent=2, default=str))
-        os.replace(scratch, path)
-    except OSError:
-        scratch.unlink(missing_ok=True)
-        raise
 
 
 #: Space kept aside in a run folder (``.reserve``) while a run writes, freed just before the
@@ -164,7 +154,7 @@ def run(
         raise ValueError(f"unknown sink {unknown[0]!r}; choose from {', '.join(SINKS)}")
     out_dir = Path(out_dir)
     with interrupts.Guard(keep=hold_signals) as guard, _locked(out_dir):
-        manifest: dict = {}
+        manifest: Manifest | None = None
         try:
             for name in OUTPUT_FILES:  # an earlier run's outputs must not pass for this run's
                 for stale in (out_dir / name, out_dir / f"{name}{PARTIAL}", out_dir / f"recording{PARTIAL}.usdc"):
@@ -175,31 +165,31 @@ def run(
             started = datetime.now(UTC)
             rid = recording_id(run_spec, seed)
             framer = Framer(run_spec.recording, spec.step_count, spec.dt)
-            manifest = {
-                "status": "running",
-                "scene": spec.name,
-                "description": spec.description,
-                "scene_file": run_spec.source,
-                "scene_sha256": run_spec.source_hash,
-                "seed": seed,
-                "overrides": list(run_spec.overrides),
-                "run_id": out_dir.name,
-                "recording_id": rid,
-                "steps": spec.step_count,
-                "dt": spec.dt,
-                "duration": spec.step_count * spec.dt,
-                "sinks": [name for name in SINKS if name in sinks],
-                "recording_fps": run_spec.recording.fps,
-                "recording_mist_fps": run_spec.recording.mist_fps,
-                "frames": int(np.count_nonzero(framer.water_frames)),
-                "mist_frames": int(np.count_nonzero(framer.mist_frames)),
-                "recording_bytes_at_most": largest_recording(run_spec.recording, spec, tuple(sinks)),
-                "threads": threads,
-                "versions": package_versions(),
-                "command": sys.argv,
-                "started": started.isoformat(),
-            }
-            _write_json(out_dir / "manifest.json", manifest)
+            manifest = Manifest(
+                status="running",
+                scene=spec.name,
+                description=spec.description,
+                scene_file=run_spec.source,
+                scene_sha256=run_spec.source_hash,
+                seed=seed,
+                overrides=run_spec.overrides,
+                run_id=out_dir.name,
+                recording_id=rid,
+                steps=spec.step_count,
+                dt=spec.dt,
+                duration=spec.step_count * spec.dt,
+                sinks=[name for name in SINKS if name in sinks],
+                recording_fps=run_spec.recording.fps,
+                recording_mist_fps=run_spec.recording.mist_fps,
+                frames=int(np.count_nonzero(framer.water_frames)),
+                mist_frames=int(np.count_nonzero(framer.mist_frames)),
+                recording_bytes_at_most=largest_recording(run_spec.recording, spec, tuple(sinks)),
+                threads=threads,
+                versions=package_versions(),
+                command=sys.argv,
+                started=started.isoformat(),
+            )
+            manifest.write(out_dir / "manifest.json")
             try:
                 (out_dir / RESERVE).write_bytes(b"\0" * RESERVE_BYTES)
             except OSError:  # no room even to begin: leave nothing that says "running"
@@ -208,17 +198,19 @@ def run(
                 raise
         except interrupts.Interrupted:  # before the run began: say so if it had said "running"
             guard.hold()
-            if (out_dir / "manifest.json").exists() and manifest:
-                manifest.update(status="interrupted", signal=guard.signal_name, steps_done=0)
-                _write_json(out_dir / "manifest.json", manifest)
+            if (out_dir / "manifest.json").exists() and manifest is not None:
+                manifest = dataclasses.replace(manifest, status="interrupted", signal=guard.signal_name, steps_done=0)
+                manifest.write(out_dir / "manifest.json")
             raise
-        status, error, _, files, summary = _simulate(
+        manifest, files, summary = _simulate(
             run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, threads, live, framer, guard
         )
-        manifest.update(signal=guard.signal_name, files=files, totals=summary.get("totals", {}))
+        manifest = dataclasses.replace(
+            manifest, signal=guard.signal_name, files=files, totals=summary.get("totals", {})
+        )
         (out_dir / RESERVE).unlink(missing_ok=True)
-        _write_json(out_dir / "manifest.json", manifest)
-    return RunResult(out_dir, status, manifest, summary, error)
+        manifest.write(out_dir / "manifest.json")
+    return RunResult(out_dir, manifest.status, manifest, summary, manifest.error)
 
 
 class FolderBusy(RuntimeError):
@@ -244,12 +236,12 @@ def _locked(out_dir: Path):
 
 
 def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, threads, live, framer, guard):
-    """Open the sinks, step the scene and close the sinks: (status, error, steps done, files,
-    statistics). A signal (``guard``) or an error at any moment, opening the sinks included,
-    ends the run as "interrupted" or "failed"; from the closing on, signals are held until the
-    files are closed and, only if the run completed, renamed to their final names."""
+    """Open the sinks, step the scene and close the sinks: (the manifest with how the run went,
+    the files written, statistics). A signal (``guard``) or an error at any moment, opening the
+    sinks included, ends the run as "interrupted" or "failed"; from the closing on, signals are
+    held until the files are closed and, only if the run completed, renamed to their final names."""
     spec = run_spec.scene
-    status, error, steps_done = "completed", None, 0
+    status, error, steps_done, trace = "completed", None, 0, None
     stats_sink = StatsSink()
     opened: list[Sink] = []
     context, bar = None, None
@@ -258,13 +250,13 @@ def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, t
         rng = sim.Streams.from_seed(seed)
         model, state = sim.build(spec, rng=rng)
         metadata_strings = {
-            key: str(manifest[key])
+            key: str(getattr(manifest, key))
             for key in ("scene", "seed", "scene_sha256", "run_id", "recording_id", "steps", "dt")
         }
         metadata_strings["overrides"] = " ".join(run_spec.overrides)
-        metadata_strings["falls"] = manifest["versions"]["falls"]
+        metadata_strings["falls"] = manifest.versions["falls"]
         context = RunContext(
-            run_spec, model, seed, out_dir, out_dir.name, manifest["recording_id"], metadata_strings, live=live
+            run_spec, model, seed, out_dir, out_dir.name, manifest.recording_id, metadata_strings, live=live
         )
         chosen: list[Sink] = [stats_sink, *(SINKS[name]() for name in SINKS if name in sinks), *extra_sinks]
         drawn = any(getattr(sink, "draws", True) for sink in chosen)
@@ -286,7 +278,7 @@ def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, t
         status = "interrupted"
     except Exception as exc:  # recorded in the manifest; the caller reports it
         status, error = "failed", f"{type(exc).__name__}: {exc}"
-        manifest["traceback"] = traceback.format_exc()
+        trace = traceback.format_exc()
     guard.hold()  # from here on a signal waits until the files are closed
     if bar is not None:
         bar[0].stop()
@@ -314,8 +306,10 @@ def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, t
     summary = stats_sink.summary() if stats_sink in opened else {"totals": {}, "series": {}}
     series = summary.get("series", {})
     live_steps = sum(series.get("water_count", [])) + sum(series.get("mist_count", []))
-    manifest.update(
+    manifest = dataclasses.replace(
+        manifest,
         status=status,
+        traceback=trace,
         error=error,
         steps_done=steps_done,
         frames_done=int(np.count_nonzero(framer.water_frames[:steps_done])),
@@ -324,4 +318,4 @@ def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, t
         particle_steps_per_second=live_steps / wall if wall > 0 else 0.0,
         finished=datetime.now(UTC).isoformat(),
     )
-    return status, error, steps_done, files, summary
+    return manifest, files, summary
