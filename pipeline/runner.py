@@ -38,7 +38,7 @@ from pipeline.manifest import Manifest
 from pipeline.memory import retain_freed_memory
 from pipeline.scenes import RunSpec
 from pipeline.sinks.audio import AudioSink
-from pipeline.sinks.base import PARTIAL, RunContext, Sink, StepFrame
+from pipeline.sinks.base import PARTIAL, RunContext, Sink, Sound, StepFrame
 from pipeline.sinks.mcap import McapSink
 from pipeline.sinks.rerun import RerunSink
 from pipeline.sinks.stats import StatsSink
@@ -47,7 +47,7 @@ from pipeline.sinks.usd import PlySink, UsdSink
 #: Selectable recorders, by name (:class:`pipeline.defaults.SinkName`; the default ones are
 #: :data:`DEFAULT_SINKS`); stats.json and manifest.json are always written.
 SINKS = {"rerun": RerunSink, "mcap": McapSink, "audio": AudioSink, "usd": UsdSink, "ply": PlySink}
-#: Sinks close in this order: the .rrd embeds the finished WAV.
+#: Sinks close in this order: the sound's maker before the sinks that embed it.
 CLOSE_ORDER = ("stats", "audio", "mcap", "rerun")
 OUTPUT_FILES = ("recording.rrd", "recording.mcap", "impacts.wav", "stats.json", "recording.usdc", "ply")
 RECORDING_NAMESPACE = uuid.UUID("6f0c1b8e-7d0a-4a53-9a38-8f1f0c2a6d15")
@@ -284,9 +284,13 @@ def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, t
         bar[0].stop()
     wall = time.perf_counter() - began
     rank = {name: k for k, name in enumerate(CLOSE_ORDER)}
+    sound: Sound | None = None  # the finished sound, handed from its maker to the sinks that embed it
     for sink in sorted(opened, key=lambda s: rank.get(s.name, len(rank))):
         try:
+            if sound is not None and getattr(sink, "embeds_audio", False):
+                sink.embed_audio(sound)
             sink.close(status)
+            sound = getattr(sink, "sound", None) or sound
         except Exception as exc:
             if status == "completed":
                 status, error = "failed", f"closing {sink.name}: {type(exc).__name__}: {exc}"

@@ -389,6 +389,48 @@ def _synth(times, energies, radii, pans, duration=1.0, seed=0):
     )
 
 
+class Listener:
+    """A sink that embeds the run's sound, as the Rerun sink does (and an MCAP sink will, as
+    Foxglove RawAudio): it keeps what the runner hands it, and whether it had closed by then."""
+
+    name = "listener"
+    draws = False
+    embeds_audio = True
+
+    def open(self, context):
+        self.heard, self.closed = [], False
+
+    def write(self, frame):
+        pass
+
+    def embed_audio(self, sound):
+        self.heard.append((sound, self.closed))
+
+    def close(self, status):
+        self.closed = True
+
+
+def test_the_runner_hands_the_finished_sound_to_every_sink_that_embeds_it(tmp_path):
+    import io
+
+    spec = scenes.load(SCENES / "obstacle.toml", (f"duration={BRIEF['obstacle']}",))
+    listener = Listener()
+    runner.run(spec, tmp_path / "heard", sinks=("rerun", "audio"), extra_sinks=[listener])
+    ((sound, closed),) = listener.heard  # once, before the sink closed
+    assert not closed
+    wav, rate = soundfile.read(tmp_path / "heard" / "impacts.wav", dtype="float32", always_2d=True)
+    assert rate == sound.sample_rate == 48_000 and np.abs(wav).max() > 1e-3
+    assert np.array_equal(sound.samples, wav) and sound.duration == pytest.approx(BRIEF["obstacle"])
+    # The .rrd embeds the same sound (not a file read back: the same samples, encoded).
+    _, blobs = readers.rrd_column(tmp_path / "heard" / "recording.rrd", "/audio/impacts", "AssetAudio:blob")
+    embedded, embedded_rate = soundfile.read(io.BytesIO(blobs[0].tobytes()), dtype="float32", always_2d=True)
+    assert embedded_rate == rate and np.array_equal(embedded, wav)
+    # No audio sink, no sound: nothing is handed over, nothing embedded.
+    deaf = Listener()
+    runner.run(spec, tmp_path / "deaf", sinks=("rerun",), extra_sinks=[deaf])
+    assert deaf.heard == [] and "/audio/impacts" not in readers.rrd_summary(tmp_path / "deaf" / "recording.rrd")
+
+
 def test_a_silent_scene_gives_a_silent_valid_file(tmp_path):
     spec = scenes.load(SCENES / "veil.toml", ("duration=0.1",))  # the water has not landed yet
     result = runner.run(spec, tmp_path, sinks=("audio",))

@@ -11,9 +11,8 @@ is scaled down to it (no clipping, no distortion). 48 kHz stereo float32.
 from __future__ import annotations
 
 import numpy as np
-import soundfile
 
-from pipeline.sinks.base import RunContext, StepFrame
+from pipeline.sinks.base import RunContext, Sound, StepFrame
 
 #: Band centres, Hz (half-octave steps from 250 Hz to 12 kHz).
 BAND_CENTERS = 250.0 * 2.0 ** (np.arange(12) / 2.0)
@@ -90,12 +89,16 @@ def synthesize(
 
 
 class AudioSink:
+    """``impacts.wav``; the finished sound is also kept as ``sound`` once the sink has closed,
+    for the runner to hand to the sinks that embed it."""
+
     name = "audio"
     draws = False
     file_name = "impacts.wav"
 
     def open(self, context: RunContext) -> None:
         self.context = context
+        self.sound: Sound | None = None
         self.path = context.partial_path(self.file_name)
         low, high = context.model.bounds_min[0], context.model.bounds_max[0]
         self.x_range = (low, high) if np.isfinite(low) and np.isfinite(high) else (-5.0, 5.0)
@@ -135,4 +138,6 @@ class AudioSink:
             gain=spec.gain,
             rng=np.random.default_rng(np.random.SeedSequence([self.context.seed, 0xA0D10])),
         )
-        soundfile.write(self.path, audio, spec.sample_rate, subtype="FLOAT", format="WAV")
+        sound = Sound(audio, spec.sample_rate)
+        sound.write_wav(self.path)
+        self.sound = sound

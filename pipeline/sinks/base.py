@@ -35,8 +35,9 @@ POOL_COLOR = np.array([60, 120, 190, 150], dtype=np.uint8)
 class RunContext:
     """What a sink needs to open: the run, the compiled model and where to write.
 
-    ``files`` maps a file's final name to its path; sinks add what they write so later sinks
-    (the .rrd embeds the WAV) and the runner (which moves completed files into place) find it.
+    ``files`` maps a file's final name to its path; sinks add what they write so that the
+    runner moves the completed files into place (a sink never reads another's file: what one
+    sink makes for others, such as the sound, the runner hands over; see :class:`Sink`).
     """
 
     run: RunSpec
@@ -91,10 +92,48 @@ class StepFrame:
         return cls(index, state.time, state, events, sim.step_statistics(state, events), notes, drawing)
 
 
+#: How falls stores sound: WAV of 32-bit floats (``impacts.wav``, and embedded in the .rrd).
+WAV_FORMAT = {"format": "WAV", "subtype": "FLOAT"}
+
+
+@dataclass(frozen=True)
+class Sound:
+    """The run's finished sound: ``samples`` (N, channels) float32 in [-1, 1] at
+    ``sample_rate`` Hz, from the start of the run to its end (or to the last step run)."""
+
+    samples: np.ndarray
+    sample_rate: int
+
+    @property
+    def duration(self) -> float:
+        """s of sound."""
+        return len(self.samples) / self.sample_rate
+
+    def write_wav(self, target) -> None:
+        """Write the sound as WAV to ``target`` (a path or a binary stream)."""
+        import soundfile
+
+        soundfile.write(target, self.samples, self.sample_rate, **WAV_FORMAT)
+
+    def wav(self) -> bytes:
+        """The sound as the bytes of a WAV file."""
+        import io
+
+        buffer = io.BytesIO()
+        self.write_wav(buffer)
+        return buffer.getvalue()
+
+
 class Sink(Protocol):
     """A recorder. ``open`` once, ``write`` every step, ``close`` once with the run's status
     (``completed``, ``interrupted`` or ``failed``). A sink never changes the simulation.
-    ``draws``: it needs the frames' particle drawings (else the runner draws none)."""
+    ``draws``: it needs the frames' particle drawings (else the runner draws none).
+
+    Two optional parts, looked up with ``getattr`` (absent means no), hand the run's sound from
+    the sink that makes it to those that embed it, without one reading another's file: a sink
+    with a ``sound`` attribute (:class:`Sound` or None) makes it, by the end of its ``close``;
+    a sink with ``embeds_audio = True`` gets it through ``embed_audio(sound)`` before its own
+    ``close`` (only if a sound was made). The runner closes the makers first."""
 
     name: str
     draws: bool

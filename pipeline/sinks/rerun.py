@@ -11,7 +11,8 @@ Entities:
     metrics/<group>/<stat>     scalar series (send_columns); groups particles, events, mist, mass,
                                energy
     events                     TextLog of notable events
-    audio/impacts              the WAV (AssetAudio), when the audio sink ran
+    audio/impacts              the run's sound as a WAV (AssetAudio), handed over by the
+                               runner when the audio sink made it (see embed_audio)
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from pipeline.sinks.base import (
     SOLID_COLOR,
     STATE_COLORS,
     RunContext,
+    Sound,
     StepFrame,
     focus_box,
     solid_drawables,
@@ -143,10 +145,12 @@ def log_solids(rec: rr.RecordingStream, model: sim.Model) -> None:
 class RerunSink:
     name = "rerun"
     draws = True
+    embeds_audio = True
     file_name = "recording.rrd"
 
     def open(self, context: RunContext) -> None:
         self.context = context
+        self.embedded: Sound | None = None
         spec = context.run.recording
         self.arrow_radius = spec.arrow_radius
         self.mist_radius = spec.mist_display_radius
@@ -285,14 +289,18 @@ class RerunSink:
             )
             self.log_lines.clear()
 
+    def embed_audio(self, sound: Sound) -> None:
+        """Keep the run's finished ``sound`` (from the runner, before :meth:`close`) to log it
+        at the start of the timeline as the recording closes."""
+        self.embedded = sound
+
     def close(self, status: str) -> None:
         try:
             self._send_columns()
-            wav = self.context.files.get("impacts.wav")
-            if wav is not None and wav.exists():
+            if self.embedded is not None:
                 self.rec.set_time("step", sequence=0)
                 self.rec.set_time("sim_time", duration=np.timedelta64(0, "ns"))
-                self.rec.log("audio/impacts", rr.AssetAudio(contents=wav.read_bytes(), media_type="audio/wav"))
+                self.rec.log("audio/impacts", rr.AssetAudio(contents=self.embedded.wav(), media_type="audio/wav"))
             if status != "completed":
                 self.rec.log("events", rr.TextLog(f"run {status}", level=rr.TextLogLevel.WARN))
         finally:
