@@ -8,7 +8,6 @@ interrupted (Ctrl-C), 143 terminated (SIGTERM).
 from __future__ import annotations
 
 import enum
-import json
 import os
 import shutil
 import signal
@@ -510,57 +509,15 @@ def sweep_command(
 BaselineOption = Annotated[Path, typer.Option(help="Folder of baseline files (`SCENE.json`).")]
 
 
-#: What a set of runs of a scene was: (scene sha256, simulated duration s, overrides).
-Identity = tuple[str, float, tuple[str, ...]]
+def _measuring(jobs: int):
+    """The members' runner for :mod:`pipeline.regress` (with a progress bar at a terminal)."""
+    return lambda members: run_members(members, jobs, None, "check")
 
 
-def measure(
-    paths: list[Path], overrides: list[str] | None, seeds_of, jobs: int
-) -> dict[str, tuple[scenes.RunSpec | None, dict, Identity]]:
-    """scene name -> (run spec or None, {seed: measurements}, identity), running scene files
-    (stats only, in a temporary folder) and reading run folders (their stats.json)."""
-    with tempfile.TemporaryDirectory(prefix="falls-check-") as folder:
-        return _measure(paths, overrides, seeds_of, jobs, Path(folder))
-
-
-def _measure(paths, overrides, seeds_of, jobs: int, scratch: Path) -> dict:
-    results: dict[str, tuple[scenes.RunSpec | None, dict, Identity]] = {}
-    members, specs = [], {}
-    for path in paths:
-        if path.is_dir() and (path / "manifest.json").exists():
-            manifest = read_manifest(path)
-            stats_path = path / "stats.json"
-            if manifest.status != "completed":
-                raise fail(f"{path}: run is {manifest.status}, not completed")
-            if not stats_path.exists():
-                raise fail(f"{path}: damaged run folder (completed, but no stats.json)")
-            try:
-                measured = regress.measurements(files.read_json(stats_path))
-            except files.FileProblem as error:
-                raise fail(str(error)) from None
-            except (ValueError, KeyError, TypeError) as error:
-                raise fail(f"{stats_path}: damaged ({type(error).__name__}: {error})") from None
-            identity = (manifest.scene_sha256, float(manifest.steps) * float(manifest.dt), manifest.overrides)
-            entry = results.setdefault(manifest.scene, (None, {}, identity))
-            if entry[2] != identity:
-                raise fail(f"{path}: runs of {manifest.scene!r} differ in scene, duration or overrides")
-            entry[1][int(manifest.seed)] = measured
-            continue
-        for scene_path in scenes.find_scenes([path]):
-            spec = load_scene(scene_path, overrides)
-            specs[spec.scene.name] = spec
-            for seed in seeds_of(spec):
-                label = f"{spec.scene.name}_seed{seed}"
-                members.append(batch.Member.of(label, scene_path, scratch / label, tuple(overrides or ()), seed, ()))
-    for member, row in zip(members, run_members(members, jobs, None, "check")):
-        if row["status"] != "completed":
-            raise fail(f"{member.scene}: run {row['status']}: {row['error']}", 1)
-        stats = json.loads((Path(member.out_dir) / "stats.json").read_text())
-        name = row["scene"]
-        spec = specs[name]
-        identity = (spec.source_hash, spec.scene.step_count * spec.scene.dt, tuple(overrides or ()))
-        results.setdefault(name, (spec, {}, identity))[1][int(member.seed)] = regress.measurements(stats)
-    return results
+def _refusals():
+    """The errors :mod:`pipeline.regress` raises for what it cannot measure or compare (each
+    one line; a :class:`~pipeline.regress.CheckError` carries its exit code)."""
+    return (regress.CheckError, regress.BaselineError, ManifestError, scenes.SceneError)
 
 
 @app.command("baseline")
@@ -584,21 +541,11 @@ def baseline_command(
 
         falls baseline scenes/fountain.toml --set collision.bounce_speed=3 --baseline baselines/fast
     """
-
-    def seeds_of(spec: scenes.RunSpec) -> list[int]:
-        base = spec.scene.seed
-        return [base, *sweep.member_seeds(base, seeds - 1)] if seeds > 1 else [base]
-
-    for name, (spec, runs, _) in measure(paths, set_, seeds_of, jobs).items():
-        if spec is None:
-            raise fail(f"{name}: baselines are made from scene files, not run folders")
-        duration = spec.scene.step_count * spec.scene.dt
-        document = regress.make_baseline(name, spec.source_hash, runs, duration, tuple(set_ or ()))
-        try:
-            written = regress.write_baseline(baseline, document)
-        except regress.BaselineError as error:
-            raise fail(str(error)) from None
-        typer.echo(f"wrote {written} ({len(runs)} seeds)")
+    try:
+        for written, count in regress.record(paths, baseline, seeds, set_, _measuring(jobs)):
+            typer.echo(f"wrote {written} ({count} seeds)")
+    except _refusals() as error:
+        raise fail(str(error), getattr(error, "code", 2)) from None
 
 
 @app.command("check")
@@ -637,38 +584,15 @@ def check_command(
     Runs are compared only with a baseline of the same scene text (and terrain files), duration
     and overrides; `--force` compares anyway, to see what a change moves.
     """
-    documents = {}
-
-    def baseline_of(name: str) -> dict | None:
-        try:
-            return regress.load_baseline(baseline, name)
-        except regress.BaselineError as error:
-            raise fail(str(error)) from None
-
-    def seeds_of(spec: scenes.RunSpec) -> list[int]:
-        document = baseline_of(spec.scene.name)
-        if document is None:
-            raise fail(
-                f"{baseline / (spec.scene.name + '.json')}: no baseline for {spec.scene.name!r}; run falls baseline"
-            )
-        documents[spec.scene.name] = document
-        return document["seeds"]
-
-    measured = measure(paths, set_, seeds_of, jobs)
-    differences = []
-    for name, (_, runs, identity) in measured.items():
-        document = documents.get(name) or baseline_of(name)
-        if document is None:
-            raise fail(f"{baseline / (name + '.json')}: no baseline for scene {name!r}; run falls baseline")
-        refused = regress.mismatch(document, *identity)
-        if refused and not force:
-            raise fail(f"{baseline / (name + '.json')}: cannot compare {name!r}: {refused} (--force compares anyway)")
-        differences.extend(regress.compare(document, runs))
+    try:
+        differences, scenes_compared = regress.check(paths, baseline, set_, _measuring(jobs), force=force)
+    except _refusals() as error:
+        raise fail(str(error), getattr(error, "code", 2)) from None
     failed = [d for d in differences if d.failed]
     verdict = (
         f"regression: {', '.join(sorted({f'{d.scene}:{d.statistic}' for d in failed}))}"
         if failed
-        else f"ok: {len(differences)} statistics of {len(measured)} scenes match the baselines"
+        else f"ok: {len(differences)} statistics of {scenes_compared} scenes match the baselines"
     )
     if report is not None:
         typer.echo(
@@ -679,7 +603,16 @@ def check_command(
         typer.echo(verdict, err=True)
         return
     shown = differences if show_all else [d for d in differences if d.failed or d.change]
-    table = Table(title=f"check against {baseline}: {len(failed)} regressions in {len(differences)} comparisons")
+    if shown:  # nothing to list when every statistic matched
+        console().print(comparison_table(shown, f"check against {baseline}", len(failed), len(differences)))
+    if failed:
+        raise fail(verdict, 1)
+    typer.echo(verdict)
+
+
+def comparison_table(shown: list, title: str, regressions: int, comparisons: int):
+    """The rich table of the comparisons ``shown`` (:class:`pipeline.regress.Difference`)."""
+    table = Table(title=f"{title}: {regressions} regressions in {comparisons} comparisons")
     for column in ("scene", "statistic", "mode", "seed", "baseline", "now", "change", "allowed", "verdict"):
         table.add_column(
             column, justify="left" if column in ("scene", "statistic", "mode", "seed", "verdict") else "right"
@@ -698,11 +631,7 @@ def check_command(
             f"{d.allowed:.3g}",
             mark,
         )
-    if shown:  # nothing to list when every statistic matched
-        console().print(table)
-    if failed:
-        raise fail(verdict, 1)
-    typer.echo(verdict)
+    return table
 
 
 # --- viewing and listing -----------------------------------------------------------------------

@@ -1,12 +1,17 @@
-"""Regression of event statistics against stored baselines.
+"""Regression of event statistics against stored baselines: measuring, storing, comparing.
 
 A baseline (``<dir>/<scene>.json``) holds, for a few seeds, the event statistics of the scene
-plus the platform they were measured on. ``check`` compares new measurements:
+plus the platform they were measured on (:func:`platform_fingerprint`). :func:`check` measures
+scenes (run with the baseline's seeds, statistics only) or reads finished run folders and
+compares (:func:`compare`):
 
 * same platform and seed: every statistic must match exactly (the simulation is
   deterministic; masses to 1e-9 relative, which is rounding);
 * otherwise: the mean over the measured seeds must lie within a tolerance band around the
   baseline mean: max(``sigmas`` x standard error, ``relative`` x |mean|, ``absolute``).
+
+:func:`record` makes baselines. The command line (``falls baseline``, ``falls check``) only
+parses options, calls these and prints.
 """
 
 from __future__ import annotations
@@ -15,6 +20,8 @@ import dataclasses
 import json
 import math
 import platform
+import tempfile
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,7 +29,8 @@ import numpy as np
 import scipy
 
 import sim
-from pipeline import files
+from pipeline import batch, files, scenes, sweep
+from pipeline.manifest import Manifest
 
 #: Event counts compared (their rates are count / simulated time, so they move together).
 COUNTS = sim.COUNT_NAMES
@@ -31,13 +39,52 @@ LEDGER = ("water", "mist", "removed", "emitted")
 
 
 def platform_fingerprint() -> dict[str, str]:
-    """What must be equal for same-seed runs to be bit-identical."""
+    """What must be equal for same-seed runs to be bit-identical: the machine type, system,
+    Python, numpy and scipy; the SIMD code paths numpy takes on this CPU (:func:`numpy_simd`);
+    numba and the CPU it compiles the kernels for (:func:`numba_target`). Two CPUs of one
+    architecture differ in the last bits of sums, sorts and transcendental functions when
+    their vector units differ (AVX2 against AVX-512), so a baseline made on one is compared with
+    the other by the band. A baseline made before the CPU's keys were recorded matches no
+    platform: it is compared by the band until it is made again."""
     return {
         "machine": platform.machine(),
         "system": platform.system(),
         "python": ".".join(platform.python_version_tuple()[:2]),
         "numpy": np.__version__,
         "scipy": scipy.__version__,
+        **numpy_simd(),
+        **numba_target(),
+    }
+
+
+def numpy_simd() -> dict[str, str]:
+    """numpy's SIMD code paths in this process: ``numpy_baseline``, the instruction sets it
+    was built to require, and ``numpy_dispatch``, the optimised targets it chose at import
+    for this CPU (less of them where ``NPY_DISABLE_CPU_FEATURES`` turned some off)."""
+    try:
+        from numpy._core import _multiarray_umath as umath
+    except ImportError:  # numpy 1.x
+        from numpy.core import _multiarray_umath as umath
+    available = umath.__cpu_features__
+    return {
+        "numpy_baseline": " ".join(umath.__cpu_baseline__),
+        "numpy_dispatch": " ".join(target for target in umath.__cpu_dispatch__ if available.get(target)),
+    }
+
+
+def numba_target() -> dict[str, str]:
+    """numba's version and the CPU it compiles for: the host's name and the LLVM features it
+    enables (or what ``NUMBA_CPU_NAME`` / ``NUMBA_CPU_FEATURES`` ask for instead)."""
+    import llvmlite.binding as llvm
+    import numba
+    from numba.core import config
+    from numba.core.codegen import get_host_cpu_features
+
+    features = config.CPU_FEATURES if config.CPU_FEATURES is not None else get_host_cpu_features()
+    return {
+        "numba": numba.__version__,
+        "numba_cpu": config.CPU_NAME or llvm.get_host_cpu_name(),
+        "numba_cpu_features": " ".join(sorted(f[1:] for f in features.split(",") if f.startswith("+"))),
     }
 
 
@@ -233,3 +280,122 @@ def compare(
                 )
             )
     return out
+
+
+# --- measuring ---------------------------------------------------------------------------------
+
+
+class CheckError(ValueError):
+    """A check or a baseline cannot go on; ``str()`` is one line naming the file or scene,
+    ``code`` the command's exit code (2: bad input; 1: a run failed)."""
+
+    def __init__(self, message: str, code: int = 2):
+        super().__init__(message)
+        self.code = code
+
+
+#: What a set of runs of a scene was: (scene sha256, simulated duration s, overrides).
+Identity = tuple[str, float, tuple[str, ...]]
+#: Runs members of a check (:class:`pipeline.batch.Member`) and returns their summary rows in
+#: order; the command line passes one that shows progress.
+RunMembers = Callable[[list[batch.Member]], list[dict]]
+
+
+def measure(
+    paths: list[Path],
+    overrides: list[str] | None,
+    seeds_of: Callable[[scenes.RunSpec], list[int]],
+    run_members: RunMembers,
+) -> dict[str, tuple[scenes.RunSpec | None, dict, Identity]]:
+    """scene name -> (run spec or None, {seed: measurements}, identity), running scene files
+    (with ``seeds_of`` their spec, stats only, in a temporary folder) and reading run folders
+    (their stats.json). Raises :class:`CheckError`, :class:`~pipeline.manifest.ManifestError`
+    or :class:`~pipeline.scenes.SceneError`."""
+    with tempfile.TemporaryDirectory(prefix="falls-check-") as folder:
+        return _measure(paths, overrides, seeds_of, run_members, Path(folder))
+
+
+def _measure(paths, overrides, seeds_of, run_members: RunMembers, scratch: Path) -> dict:
+    results: dict[str, tuple[scenes.RunSpec | None, dict, Identity]] = {}
+    members, specs = [], {}
+    for path in paths:
+        if path.is_dir() and (path / "manifest.json").exists():
+            manifest = Manifest.of_run(path)
+            stats_path = path / "stats.json"
+            if manifest.status != "completed":
+                raise CheckError(f"{path}: run is {manifest.status}, not completed")
+            if not stats_path.exists():
+                raise CheckError(f"{path}: damaged run folder (completed, but no stats.json)")
+            try:
+                measured = measurements(files.read_json(stats_path))
+            except files.FileProblem as error:
+                raise CheckError(str(error)) from None
+            except (ValueError, KeyError, TypeError) as error:
+                raise CheckError(f"{stats_path}: damaged ({type(error).__name__}: {error})") from None
+            identity = (manifest.scene_sha256, float(manifest.steps) * float(manifest.dt), manifest.overrides)
+            entry = results.setdefault(manifest.scene, (None, {}, identity))
+            if entry[2] != identity:
+                raise CheckError(f"{path}: runs of {manifest.scene!r} differ in scene, duration or overrides")
+            entry[1][int(manifest.seed)] = measured
+            continue
+        for scene_path in scenes.find_scenes([path]):
+            spec = scenes.load(scene_path, tuple(overrides or ()))
+            specs[spec.scene.name] = spec
+            for seed in seeds_of(spec):
+                label = f"{spec.scene.name}_seed{seed}"
+                members.append(batch.Member.of(label, scene_path, scratch / label, tuple(overrides or ()), seed, ()))
+    for member, row in zip(members, run_members(members) if members else []):
+        if row["status"] != "completed":
+            raise CheckError(f"{member.scene}: run {row['status']}: {row['error']}", 1)
+        stats = json.loads((Path(member.out_dir) / "stats.json").read_text())
+        name = row["scene"]
+        spec = specs[name]
+        identity = (spec.source_hash, spec.scene.step_count * spec.scene.dt, tuple(overrides or ()))
+        results.setdefault(name, (spec, {}, identity))[1][int(member.seed)] = measurements(stats)
+    return results
+
+
+def record(
+    paths: list[Path], folder: Path, seeds: int, overrides: list[str] | None, run_members: RunMembers
+) -> Iterator[tuple[Path, int]]:
+    """Make and write the baselines of the scenes in ``paths`` into ``folder``: each run with
+    ``seeds`` seeds (its own, then spawned ones) and ``overrides``; yields (file written,
+    seeds) as each is written. Raises :class:`CheckError` and :class:`BaselineError`."""
+
+    def seeds_of(spec: scenes.RunSpec) -> list[int]:
+        base = spec.scene.seed
+        return [base, *sweep.member_seeds(base, seeds - 1)] if seeds > 1 else [base]
+
+    for name, (spec, runs, _) in measure(paths, overrides, seeds_of, run_members).items():
+        if spec is None:
+            raise CheckError(f"{name}: baselines are made from scene files, not run folders")
+        duration = spec.scene.step_count * spec.scene.dt
+        document = make_baseline(name, spec.source_hash, runs, duration, tuple(overrides or ()))
+        yield write_baseline(folder, document), len(runs)
+
+
+def check(
+    paths: list[Path], folder: Path, overrides: list[str] | None, run_members: RunMembers, *, force: bool = False
+) -> tuple[list[Difference], int]:
+    """Compare the scenes and run folders in ``paths`` with their baselines in ``folder``:
+    (every comparison, the number of scenes). Runs whose scene, duration or overrides differ
+    from their baseline's are refused (:class:`CheckError`) unless ``force``."""
+    documents: dict[str, dict] = {}
+
+    def required(name: str, what: str) -> dict:
+        document = documents.get(name) or load_baseline(folder, name)
+        if document is None:
+            raise CheckError(f"{folder / (name + '.json')}: no baseline for {what}{name!r}; run falls baseline")
+        documents[name] = document
+        return document
+
+    measured = measure(paths, overrides, lambda spec: required(spec.scene.name, "")["seeds"], run_members)
+    differences = []
+    for name, (_, runs, identity) in measured.items():
+        document = required(name, "scene ")
+        refused = mismatch(document, *identity)
+        if refused and not force:
+            where = folder / (name + ".json")
+            raise CheckError(f"{where}: cannot compare {name!r}: {refused} (--force compares anyway)")
+        differences.extend(compare(document, runs))
+    return differences, len(measured)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import shutil
 import socket
 import subprocess
@@ -392,6 +393,60 @@ def test_baseline_then_check_a_run_folder_exactly_and_elsewhere_by_band(tmp_path
     assert "the baseline covers 0.3 s, these runs 0.2 s" in one_line_error(shorter)
     short.write_text(short.read_text() + "\n# an edit\n")
     assert "scene file changed" in one_line_error(falls("check", short, "--baseline", folder))
+
+
+#: What the `falls` script runs, in a fresh interpreter (for an environment of its own).
+FALLS = [sys.executable, "-c", "from pipeline.entry import main; main()"]
+
+
+def foreign_cpu() -> dict[str, str]:
+    """The environment of a run whose numpy takes other SIMD paths than this CPU's, as on a
+    CPU without its AVX-512: ``NPY_DISABLE_CPU_FEATURES`` turns off the AVX-512 dispatch
+    targets numpy uses here (on a CPU without any, every target it uses)."""
+    try:
+        from numpy._core import _multiarray_umath as umath
+    except ImportError:  # numpy 1.x
+        from numpy.core import _multiarray_umath as umath
+    used = [target for target in umath.__cpu_dispatch__ if umath.__cpu_features__.get(target)]
+    if not used:
+        pytest.skip("numpy uses no dispatched SIMD path on this CPU: no other CPU to stand in for")
+    wide = [target for target in used if "AVX512" in target or target == "X86_V4"]
+    return dict(os.environ, NPY_DISABLE_CPU_FEATURES=" ".join(wide or used))
+
+
+def test_on_a_foreign_cpu_check_compares_by_the_band_which_still_catches_a_change(tmp_path):
+    # A baseline made here compares exactly here; under another CPU's SIMD paths the
+    # fingerprint differs, so the same unchanged scene is compared by the band and passes,
+    # and the band still catches a real change of the physics.
+    folder, short = tmp_path / "baselines", ("--set", "duration=0.3")
+    made = falls("baseline", SCENES / "fountain.toml", "--baseline", folder, "--seeds", 2, *short)
+    assert made.exit_code == 0, made.output
+    here = falls("check", SCENES / "fountain.toml", "--baseline", folder, *short, "--all")
+    assert here.exit_code == 0 and "exact" in here.stdout and "band" not in here.stdout, here.output
+    env = foreign_cpu()
+    probe = "import json; from pipeline import regress; print(json.dumps(regress.platform_fingerprint()))"
+    elsewhere = json.loads(
+        subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, check=True).stdout
+    )
+    recorded = json.loads((folder / "fountain.json").read_text())["platform"]
+    assert elsewhere["numpy_dispatch"] != recorded["numpy_dispatch"]
+    assert {k: v for k, v in elsewhere.items() if k != "numpy_dispatch"} == {
+        k: v for k, v in recorded.items() if k != "numpy_dispatch"
+    }
+
+    def check(*args: str) -> subprocess.CompletedProcess:
+        command = [*FALLS, "check", str(SCENES / "fountain.toml"), "--baseline", str(folder), *short, *args]
+        return subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+
+    banded = check("--all")
+    assert banded.returncode == 0, banded.stderr
+    assert "band" in banded.stdout and "exact" not in banded.stdout
+    assert banded.stdout.strip().endswith("match the baselines")
+    moved = check("--set", "collision.enabled=false", "--force")
+    assert moved.returncode == 1, moved.stderr
+    (line,) = moved.stderr.strip().splitlines()
+    assert line.startswith("falls: regression:") and "fountain:coalescences" in line
+    assert "REGRESSION" in moved.stdout and "band" in moved.stdout
 
 
 def test_baseline_with_overrides_is_checked_with_the_same_overrides(tmp_path):

@@ -1,0 +1,38 @@
+"""Which comparison `falls check` makes: exact only where the platform decides the same bits."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+from pipeline import regress
+
+RUNS = {3: {"impacts": 100.0, "mass_water": 0.5}, 4: {"impacts": 110.0, "mass_water": 0.52}}
+
+
+def test_the_fingerprint_names_the_simd_paths_and_the_kernels_target():
+    try:
+        from numpy._core import _multiarray_umath as umath
+    except ImportError:  # numpy 1.x
+        from numpy.core import _multiarray_umath as umath
+    fingerprint = regress.platform_fingerprint()
+    used = [target for target in umath.__cpu_dispatch__ if umath.__cpu_features__.get(target)]
+    assert fingerprint["numpy_dispatch"].split() == used
+    assert fingerprint["numpy_baseline"].split() == list(umath.__cpu_baseline__)
+    assert fingerprint["numba_cpu"] and fingerprint["numba"]
+    # numba's target follows NUMBA_CPU_NAME (as its compiler does), so a build for another CPU differs.
+    probe = "import json; from pipeline import regress; print(json.dumps(regress.numba_target()))"
+    env = dict(os.environ, NUMBA_CPU_NAME="generic", NUMBA_CPU_FEATURES="")
+    other = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    assert '"numba_cpu": "generic"' in other.stdout and '"numba_cpu_features": ""' in other.stdout
+
+
+def test_exact_on_the_same_platform_band_elsewhere_and_for_baselines_without_the_cpu_keys():
+    baseline = regress.make_baseline("s", "hash", RUNS, 1.0)
+    assert {d.mode for d in regress.compare(baseline, RUNS)} == {"exact"}
+    elsewhere = baseline | {"platform": baseline["platform"] | {"numpy_dispatch": "X86_V3"}}
+    assert {d.mode for d in regress.compare(elsewhere, RUNS)} == {"band"}
+    made_before = {key: value for key, value in baseline["platform"].items() if not key.startswith(("numpy_", "numba"))}
+    differences = regress.compare(baseline | {"platform": made_before}, RUNS)
+    assert {d.mode for d in differences} == {"band"} and not any(d.failed or d.change for d in differences)
