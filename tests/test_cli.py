@@ -6,6 +6,7 @@ import csv
 import json
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -535,13 +536,52 @@ def free_port() -> int:
         return probe.getsockname()[1]
 
 
+class Processes:
+    """The processes a test starts, each the leader of a process group of its own; what is
+    still running in any of those groups when the test ends is ended with it (SIGTERM, which
+    lets falls close its files and end what it started, then SIGKILL), pass or fail."""
+
+    def __init__(self) -> None:
+        self.started: list[subprocess.Popen] = []
+
+    def start(self, command: list[str], **popen) -> subprocess.Popen:
+        process = subprocess.Popen(command, start_new_session=True, **popen)
+        self.started.append(process)
+        return process
+
+    def stop(self, process: subprocess.Popen, grace: float = 30.0) -> None:
+        """End ``process`` and everything in its group."""
+        try:
+            os.killpg(process.pid, signal.SIGTERM)
+            process.wait(timeout=grace)
+        except ProcessLookupError:  # the group is gone already
+            pass
+        except subprocess.TimeoutExpired:
+            pass
+        try:
+            os.killpg(process.pid, signal.SIGKILL)  # whatever outlived the leader
+        except ProcessLookupError:
+            pass
+        process.wait()
+
+
+@pytest.fixture
+def processes():
+    started = Processes()
+    try:
+        yield started
+    finally:
+        for process in started.started:
+            started.stop(process)
+
+
 @pytest.mark.parametrize("recording", ["recording.rrd", "recording.mcap"])
-def test_view_serves_the_web_viewer_without_a_display(tmp_path, recording):
+def test_view_serves_the_web_viewer_without_a_display(tmp_path, recording, processes):
     out = tmp_path / "run"
     assert falls("run", SCENES / "obstacle.toml", *TINY, "--out", out).exit_code == 0
     port, grpc = free_port(), free_port()
     env = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}  # no DISPLAY
-    viewer = subprocess.Popen(
+    viewer = processes.start(
         [
             sys.executable,
             "-m",
@@ -639,11 +679,12 @@ def rerun_binary() -> str:
     return str(Path(sys.executable).with_name("rerun"))
 
 
-def test_connect_streams_the_run_to_a_running_viewer_server(tmp_path):
+def test_connect_streams_the_run_to_a_running_viewer_server(tmp_path, processes):
     """`--connect URL` streams to a Rerun server (here `rerun --save`, Rerun's own CLI, which
     writes what it receives) while the run still writes its own complete .rrd."""
     port = free_port()
-    server = subprocess.Popen([rerun_binary(), "--port", str(port), "--save", str(tmp_path / "live.rrd")])
+    # The `rerun` script runs the binary as its child: only ending the group ends the server.
+    server = processes.start([rerun_binary(), "--port", str(port), "--save", str(tmp_path / "live.rrd")])
     try:
         wait_for_port(port)
         url = f"rerun+http://127.0.0.1:{port}/proxy"
@@ -662,14 +703,13 @@ def test_connect_streams_the_run_to_a_running_viewer_server(tmp_path):
         assert result.exit_code == 0, result.output
     finally:
         time.sleep(1.0)
-        server.terminate()
-        server.wait(timeout=30)
+        processes.stop(server)
     live = readers.rrd_summary(tmp_path / "live.rrd")  # a stream saved by the server: no footer
     assert live["/world/water"]["rows"] == readers.rrd_summary(tmp_path / "r" / "recording.rrd")["/world/water"]["rows"]
     assert readers.verify_rrd(tmp_path / "r" / "recording.rrd")[0]
 
 
-def test_serve_streams_a_run_that_viewers_can_watch_while_it_goes(tmp_path):
+def test_serve_streams_a_run_that_viewers_can_watch_while_it_goes(tmp_path, processes):
     """`--serve` hosts a gRPC server and the web viewer: the page loads, and a viewer client
     (Rerun's CLI, connected while the run goes) receives the recording."""
     web, grpc = free_port(), free_port()
@@ -685,21 +725,18 @@ def test_serve_streams_a_run_that_viewers_can_watch_while_it_goes(tmp_path):
         "--out",
         str(tmp_path / "r"),
     ]
-    run = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        wait_for_port(grpc, 60)
-        wait_for_port(web, 60)
-        page = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10).read().decode()
-        assert "<html" in page.lower()
-        client = subprocess.run(
-            [rerun_binary(), f"rerun+http://127.0.0.1:{grpc}/proxy", "--save", str(tmp_path / "watched.rrd")],
-            timeout=120,
-            capture_output=True,
-        )
-        assert client.returncode == 0, client.stderr[-2000:]
-        _, err = run.communicate(timeout=120)
-    finally:
-        run.kill()
+    run = processes.start(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_for_port(grpc, 60)
+    wait_for_port(web, 60)
+    page = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10).read().decode()
+    assert "<html" in page.lower()
+    client = processes.start(
+        [rerun_binary(), f"rerun+http://127.0.0.1:{grpc}/proxy", "--save", str(tmp_path / "watched.rrd")],
+        stderr=subprocess.PIPE,
+    )
+    _, client_err = client.communicate(timeout=120)
+    assert client.returncode == 0, client_err[-2000:]
+    _, err = run.communicate(timeout=120)
     assert run.returncode == 0, err
     assert f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy" in err
     watched = readers.rrd_summary(tmp_path / "watched.rrd")
