@@ -10,8 +10,6 @@ from __future__ import annotations
 import enum
 import os
 import shutil
-import signal
-import subprocess
 import sys
 import tempfile
 import urllib.parse
@@ -25,10 +23,9 @@ from rich.console import Console
 from rich.table import Table
 
 import sim
-from pipeline import batch, files, frames, interrupts, regress, runner, scenes, sweep
+from pipeline import batch, files, frames, interrupts, regress, runner, scenes, sweep, viewer
 from pipeline.defaults import DEFAULT_SINKS, MAX_STEPS, SinkName
 from pipeline.manifest import Manifest, ManifestError
-from pipeline.memory import total_memory
 
 try:  # typer >= 0.17 carries its own copy of click, whose exceptions it raises
     from typer._click import exceptions as click_errors
@@ -135,6 +132,13 @@ SetOption = Annotated[
     typer.Option("--set", "-s", help="Override a scene field, PATH=VALUE (repeatable), e.g. `winds.0.speed=12`."),
 ]
 SeedOption = Annotated[int | None, typer.Option(help="Random seed (default: the scene's `seed`).", min=0)]
+BindOption = Annotated[
+    str,
+    typer.Option(
+        help="Address the web viewer and its gRPC server listen on (0.0.0.0: every interface, reachable from "
+        "other machines).",
+    ),
+]
 
 
 @app.command("run")
@@ -175,11 +179,14 @@ def run_command(
     serve: Annotated[
         bool, typer.Option("--serve", help="Also serve the run live to a browser (Rerun web viewer on --web-port).")
     ] = False,
-    web_port: Annotated[int, typer.Option(min=1, max=65535, help="Web viewer port for --serve.")] = 9090,
-    grpc_port: Annotated[int, typer.Option(min=1, max=65535, help="gRPC port for --serve and --spawn.")] = 9876,
-    max_steps: Annotated[
-        int, typer.Option(min=1, help="Refuse a run of more steps than this (duration / dt).")
-    ] = MAX_STEPS,
+    web_port: Annotated[int, typer.Option(min=1, max=65535, help="Web viewer port for --serve.")] = viewer.WEB_PORT,
+    grpc_port: Annotated[
+        int, typer.Option(min=1, max=65535, help="gRPC port for --serve and --spawn.")
+    ] = viewer.GRPC_PORT,
+    bind: BindOption = viewer.DEFAULT_BIND,
+    max_steps: Annotated[int, typer.Option(min=1, help="Refuse a run of more steps than this (duration / dt).")] = (
+        MAX_STEPS
+    ),
     max_memory: Annotated[
         float | None,
         typer.Option(min=0.001, help="Refuse a run that may need more GB than this (default: 80 % of the RAM)."),
@@ -188,7 +195,8 @@ def run_command(
     """Simulate one scene and record it: `recording.rrd`, `recording.mcap`, `impacts.wav`, `stats.json`.
 
     `--spawn`, `--connect` and `--serve` stream the run to a viewer while it goes, as well as
-    writing the files.
+    writing the files. `--serve` listens on 127.0.0.1 (this machine only) unless `--bind`
+    names another address.
 
     Examples:
 
@@ -199,8 +207,10 @@ def run_command(
         falls run scenes/veil.toml --sink rerun --fps 250
 
         falls run scenes/horseshoe.toml --serve
+
+        falls run scenes/horseshoe.toml --serve --bind 0.0.0.0
     """
-    live = live_view(spawn, connect, serve, web_port, grpc_port)
+    live = live_view(spawn, connect, serve, web_port, grpc_port, bind)
     overrides = list(set_ or [])
     if fps is not None:
         overrides.append(f"recording.fps={fps}")
@@ -257,28 +267,37 @@ def run_command(
         raise fail(f"run failed: {result.error}", 1)
 
 
-def live_view(spawn: bool, connect: str | None, serve: bool, web_port: int, grpc_port: int):
+def live_view(
+    spawn: bool, connect: str | None, serve: bool, web_port: int, grpc_port: int, bind: str = viewer.DEFAULT_BIND
+) -> viewer.Live | None:
     """The live view asked for on the command line (at most one), or None."""
-    from pipeline.sinks.rerun import DEFAULT_GRPC, Live, LiveMode
-
     asked = [name for name, on in (("--spawn", spawn), ("--connect", connect is not None), ("--serve", serve)) if on]
     if len(asked) > 1:
         raise fail(f"choose one of {', '.join(asked)}")
     if spawn:
-        if not has_display():
+        if not viewer.has_display():
             raise fail("--spawn needs a display; use --serve (a browser) or --connect (a viewer elsewhere)")
-        return Live(LiveMode.SPAWN, grpc_port=grpc_port)
+        return viewer.Live(viewer.LiveMode.SPAWN, grpc_port=grpc_port)
     if connect is not None:
-        address = DEFAULT_GRPC if connect == "default" else connect
+        address = viewer.DEFAULT_GRPC if connect == "default" else connect
         parsed, port = address_port(address)
         if parsed.scheme not in ("rerun", "rerun+http", "rerun+https") or not parsed.hostname or port is None:
             raise fail(f"--connect: expected rerun+http://HOST:PORT/proxy (or `default`), got {connect!r}")
-        return Live(LiveMode.CONNECT, address=address)
+        return viewer.Live(viewer.LiveMode.CONNECT, address=address)
     if serve:
         if web_port == grpc_port:
             raise fail("--web-port and --grpc-port must differ")
-        return Live(LiveMode.SERVE, grpc_port=grpc_port, web_port=web_port)
+        return viewer.Live(viewer.LiveMode.SERVE, serve=web_serve(bind, web_port, grpc_port))
     return None
+
+
+def web_serve(bind: str, web_port: int, grpc_port: int) -> viewer.WebServe:
+    """Where ``--bind``, ``--web-port`` and ``--grpc-port`` say to serve the web viewer (exit 2
+    for an address that is not one)."""
+    try:
+        return viewer.WebServe(viewer.bind_address(bind), web_port, grpc_port)
+    except ValueError as error:
+        raise fail(str(error)) from None
 
 
 # --- batch and sweep ---------------------------------------------------------------------------
@@ -650,31 +669,6 @@ def recording_of(target: Path) -> Path:
     return target
 
 
-#: The Rerun web viewer's server keeps at most this much of a recording by default (rerun 0.41).
-SERVER_DEFAULT_MEMORY = 1 << 30
-#: Recordings grow when loaded (decoded chunks, indexes): memory asked per byte of file.
-MEMORY_PER_FILE_BYTE = 2.0
-
-
-def viewer_memory(file_size: int, ram: int) -> tuple[int, str | None]:
-    """(bytes of memory for the viewer and its server, a warning or None): enough to hold the
-    whole recording (its file size x MEMORY_PER_FILE_BYTE, at least the viewer's default), but
-    no more than 3/4 of the RAM; a recording that does not fit gets a warning saying what to do."""
-    wanted = max(SERVER_DEFAULT_MEMORY, int(file_size * MEMORY_PER_FILE_BYTE))
-    allowed = int(0.75 * ram)
-    if wanted <= allowed:
-        return wanted, None
-    return allowed, (
-        f"the recording ({file_size / 1e9:.1f} GB) may not fit in {allowed / 1e9:.1f} GB of memory: the viewer "
-        "drops the oldest data past that; record fewer frames (recording.fps, recording.mist_fps) or a subset "
-        "(recording.stride, recording.fraction, recording.region_min/max)"
-    )
-
-
-def has_display() -> bool:
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform in ("darwin", "win32")
-
-
 WebOption = Annotated[bool, typer.Option(help="Serve the web viewer even if a display is available.")]
 WebPortOption = Annotated[int, typer.Option(min=1, max=65535, help="HTTP port of the web viewer.")]
 ViewerGrpcOption = Annotated[
@@ -682,64 +676,34 @@ ViewerGrpcOption = Annotated[
 ]
 
 
+def show(path: Path, web: bool, serve: viewer.WebServe) -> None:
+    """Open ``path`` in the viewer until it closes (see :func:`pipeline.viewer.open_viewer`)."""
+    code = viewer.open_viewer(path, web, serve)
+    if code:
+        raise fail(f"the Rerun viewer exited with code {code}", 1)
+
+
 @app.command("view")
 def view_command(
     target: Annotated[Path, typer.Argument(help="A run folder, a .rrd or a .mcap file.")],
     web: WebOption = False,
-    port: WebPortOption = 9090,
-    grpc_port: ViewerGrpcOption = 9876,
+    port: WebPortOption = viewer.WEB_PORT,
+    grpc_port: ViewerGrpcOption = viewer.GRPC_PORT,
+    bind: BindOption = viewer.DEFAULT_BIND,
 ) -> None:
     """Open a recording in the Rerun viewer; without a display, serve the web viewer on
-    127.0.0.1 and print its address (Ctrl-C stops it).
+    127.0.0.1 (or the address `--bind` names) and print its address (Ctrl-C stops it).
 
     Examples:
 
         falls view outputs/fountain/20261213-101500-seed7
 
         falls view recording.mcap --web --port 8080
+
+        falls view outputs/fountain/20261213-101500-seed7 --web --bind 0.0.0.0
     """
-    open_viewer(recording_of(target), web, port, grpc_port)
-
-
-def open_viewer(path: Path, web: bool, port: int, grpc_port: int) -> None:
-    """Open ``path`` in the Rerun viewer (the web viewer if asked or without a display) and
-    wait for it to close (Ctrl-C or SIGTERM stops it)."""
-    if path.name.endswith(".partial"):  # rerun picks its loader by extension
-        link = path.with_name(
-            f"{path.name.removesuffix('.partial')}.view{Path(path.name.removesuffix('.partial')).suffix}"
-        )
-        link.unlink(missing_ok=True)
-        link.symlink_to(path.name)
-        path = link
-    memory, warning = viewer_memory(path.stat().st_size, total_memory())
-    if warning:
-        typer.echo(f"falls: warning: {warning}", err=True)
-    limit = f"{max(memory >> 20, 1)}MiB"
-    command = [sys.executable, "-m", "rerun", str(path), "--memory-limit", limit]
-    if web or not has_display():
-        command += ["--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(port), "--port", str(grpc_port)]
-        command += ["--server-memory-limit", limit]  # its default (1 GiB) drops a long run's start
-        proxy = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
-        typer.echo(
-            f"web viewer: http://127.0.0.1:{port}/?url={proxy}  (Ctrl-C to stop; keeps up to {memory / 1e9:.1f} GB)"
-        )
-    # Its own process group: `python -m rerun` starts a child viewer that must stop with us.
-    viewer = subprocess.Popen(command, start_new_session=True)
-
-    def stop(*_) -> None:
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, stop)
-    try:
-        code = viewer.wait()
-    except KeyboardInterrupt:
-        os.killpg(viewer.pid, signal.SIGTERM)
-        viewer.wait(timeout=10)
-        return
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-    if code:
-        raise fail(f"the Rerun viewer exited with code {code}", 1)
+    serve = web_serve(bind, port, grpc_port)
+    show(recording_of(target), web, serve)
 
 
 @app.command("preview")
@@ -750,8 +714,9 @@ def preview_command(
     out: Annotated[Path | None, typer.Option(help="Preview file (default: `outputs/SCENE/preview.rrd`).")] = None,
     view: Annotated[bool, typer.Option(help="Open the preview in the viewer once written.")] = True,
     web: WebOption = False,
-    port: WebPortOption = 9090,
-    grpc_port: ViewerGrpcOption = 9876,
+    port: WebPortOption = viewer.WEB_PORT,
+    grpc_port: ViewerGrpcOption = viewer.GRPC_PORT,
+    bind: BindOption = viewer.DEFAULT_BIND,
 ) -> None:
     """Show a scene's set-up without simulating it: solids, bounds, sample launches of each
     emitter with their drag-free paths, and the winds over the run.
@@ -762,6 +727,7 @@ def preview_command(
 
         falls preview scenes/fountain.toml --set emitters.0.spread_deg=20 --no-view --out aim.rrd
     """
+    serve = web_serve(bind, port, grpc_port)
     from pipeline import preview
 
     run_spec = load_scene(scene, list(set_ or []))
@@ -772,7 +738,7 @@ def preview_command(
         raise fail(f"{path}: cannot write the preview there: {error.strerror or error}") from None
     typer.echo(f"preview: {run_spec.scene.name} -> {path}")
     if view:
-        open_viewer(path, web, port, grpc_port)
+        show(path, web, serve)
 
 
 @app.command("scenes")

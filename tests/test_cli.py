@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import ipaddress
 import json
 import os
 import shutil
@@ -21,6 +22,7 @@ from typer.testing import CliRunner
 from pipeline import batch, cli, frames, readers, scenes, sweep
 from pipeline.cli import app
 from pipeline.runner import available_cores
+from pipeline.viewer import SERVER_DEFAULT_MEMORY, viewer_memory
 
 #: End-to-end: real runs of bundled scenes and the CLI (``pytest -m 'not slow'`` skips them).
 pytestmark = pytest.mark.slow
@@ -501,9 +503,9 @@ def test_info_summarises_a_run(tmp_path):
 def test_the_viewer_is_given_memory_for_the_whole_recording():
     # At least the viewer's default (1 GiB), 2x the file otherwise; past 3/4 of the RAM a warning
     # says how to make the recording smaller.
-    assert cli.viewer_memory(10_000_000, 16 << 30) == (cli.SERVER_DEFAULT_MEMORY, None)
-    assert cli.viewer_memory(3 << 30, 16 << 30) == (6 << 30, None)
-    memory, warning = cli.viewer_memory(20 << 30, 16 << 30)
+    assert viewer_memory(10_000_000, 16 << 30) == (SERVER_DEFAULT_MEMORY, None)
+    assert viewer_memory(3 << 30, 16 << 30) == (6 << 30, None)
+    memory, warning = viewer_memory(20 << 30, 16 << 30)
     assert memory == 12 << 30 and "recording.fps" in warning and "oldest" in warning
 
 
@@ -575,6 +577,20 @@ def processes():
             started.stop(process)
 
 
+def listening(port: int) -> set[str]:
+    """The addresses on which a socket listens at TCP ``port`` on this machine, as the kernel
+    lists them (/proc/net/tcp and tcp6: what was bound, whoever bound it)."""
+    found = set()
+    for table in ("tcp", "tcp6"):
+        for line in Path(f"/proc/net/{table}").read_text().splitlines()[1:]:
+            local, state = line.split()[1], line.split()[3]
+            address, _, hex_port = local.partition(":")
+            if state == "0A" and int(hex_port, 16) == port:  # 0A: LISTEN
+                raw = bytes.fromhex(address)  # 32-bit words in the host's (little-endian) order
+                found.add(str(ipaddress.ip_address(b"".join(raw[k : k + 4][::-1] for k in range(0, len(raw), 4)))))
+    return found
+
+
 @pytest.mark.parametrize("recording", ["recording.rrd", "recording.mcap"])
 def test_view_serves_the_web_viewer_without_a_display(tmp_path, recording, processes):
     out = tmp_path / "run"
@@ -621,12 +637,36 @@ def test_view_serves_the_web_viewer_without_a_display(tmp_path, recording, proce
                 continue
         rerun = [c for c in commands if b"--serve-web" in c and str(grpc).encode() in c]
         assert rerun and all(c[c.index(b"--server-memory-limit") + 1] == b"1024MiB" for c in rerun)
+        # This machine only, as the address printed says (and the README).
+        wait_for_port(grpc)
+        assert listening(port) == listening(grpc) == {"127.0.0.1"}
     finally:
         viewer.terminate()
         viewer.wait(timeout=30)
     time.sleep(1)
     with socket.socket() as probe:  # the viewer process it started is gone too
         assert probe.connect_ex(("127.0.0.1", port)) != 0
+
+
+def test_view_binds_every_interface_only_when_asked(tmp_path, processes):
+    out = tmp_path / "run"
+    made = falls("run", SCENES / "fountain.toml", "--set", "duration=0.02", "--sink", "rerun", "--out", out)
+    assert made.exit_code == 0, made.output
+    port, grpc = free_port(), free_port()
+    command = [sys.executable, "-m", "pipeline.cli", "view", str(out), "--web", "--bind", "0.0.0.0"]
+    view = processes.start(
+        [*command, "--port", str(port), "--grpc-port", str(grpc)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    address = view.stdout.readline()  # other machines reach it by this one's name
+    host = socket.gethostname()
+    assert address.startswith(f"web viewer: http://{host}:{port}/?url=rerun%2Bhttp%3A%2F%2F{host}%3A{grpc}")
+    wait_for_port(port)
+    wait_for_port(grpc)
+    assert listening(port) == listening(grpc) == {"0.0.0.0"}
 
 
 def test_version_completion_and_help_defaults_that_print():
@@ -728,6 +768,8 @@ def test_serve_streams_a_run_that_viewers_can_watch_while_it_goes(tmp_path, proc
     run = processes.start(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     wait_for_port(grpc, 60)
     wait_for_port(web, 60)
+    # The page and the recording's server listen on this machine only (the address printed).
+    assert listening(web) == listening(grpc) == {"127.0.0.1"}
     page = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10).read().decode()
     assert "<html" in page.lower()
     client = processes.start(
@@ -738,6 +780,7 @@ def test_serve_streams_a_run_that_viewers_can_watch_while_it_goes(tmp_path, proc
     assert client.returncode == 0, client_err[-2000:]
     _, err = run.communicate(timeout=120)
     assert run.returncode == 0, err
+    assert not listening(web)  # the page ended with the run
     assert f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy" in err
     watched = readers.rrd_summary(tmp_path / "watched.rrd")
     assert watched["/world/water"]["rows"] > 10
@@ -748,6 +791,8 @@ def test_live_view_errors_are_one_line():
     assert "choose one of" in one_line_error(falls("run", scene, "--serve", "--connect", "default"))
     assert "--connect: expected" in one_line_error(falls("run", scene, "--connect", "http://x"))
     assert "keep the rerun sink" in one_line_error(falls("run", scene, "--serve", "--sink", "mcap"))
+    assert "--bind: expected an IP address" in one_line_error(falls("run", scene, "--serve", "--bind", "my-host"))
+    assert "--bind: expected an IP address" in one_line_error(falls("view", "x.rrd", "--web", "--bind", "1.2.3"))
 
 
 @pytest.mark.parametrize(

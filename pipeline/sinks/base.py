@@ -48,7 +48,7 @@ class RunContext:
     recording_id: str
     metadata: dict[str, str]
     files: dict[str, Path] = field(default_factory=dict)
-    #: Stream the Rerun recording to a viewer too (see :class:`pipeline.sinks.rerun.Live`).
+    #: Stream the Rerun recording to a viewer too (see :class:`pipeline.viewer.Live`).
     live: object | None = None
 
     def partial_path(self, name: str) -> Path:

@@ -17,11 +17,7 @@ Entities:
 
 from __future__ import annotations
 
-import enum
-import sys
 import threading
-import urllib.parse
-from dataclasses import dataclass
 
 import numpy as np
 import rerun as rr
@@ -63,48 +59,6 @@ MARKER_RADIUS = -3.0
 CLOSE_TIMEOUT = 120.0
 #: Scalar and text columns are sent in batches of this many steps (keeps partial files useful).
 COLUMN_BATCH = 200
-
-
-class LiveMode(enum.StrEnum):
-    """Where a run streams besides its file: a viewer it starts, one it connects to, or a gRPC
-    server with the web viewer that a browser opens."""
-
-    SPAWN = "spawn"
-    CONNECT = "connect"
-    SERVE = "serve"
-
-
-#: Rerun's default gRPC address (a native viewer started with `rerun` listens there).
-DEFAULT_GRPC = "rerun+http://127.0.0.1:9876/proxy"
-
-
-@dataclass(frozen=True)
-class Live:
-    """Live viewing of a run, as Rerun's own examples offer it: ``spawn`` starts a native viewer
-    on ``grpc_port`` and streams to it; ``connect`` streams to the viewer or server at
-    ``address``; ``serve`` hosts a gRPC server on ``grpc_port`` and the web viewer on
-    ``web_port`` (127.0.0.1), whose ``url`` a browser opens. The .rrd file is written as usual."""
-
-    mode: LiveMode
-    address: str = DEFAULT_GRPC
-    grpc_port: int = 9876
-    web_port: int = 9090
-
-    def sink(self):
-        """The Rerun sink that streams there (starting the viewer or the servers it needs)."""
-        if self.mode is LiveMode.CONNECT:
-            return rr.GrpcSink(self.address)
-        if self.mode is LiveMode.SPAWN:
-            rr.spawn(port=self.grpc_port, connect=False)
-            return rr.GrpcSink(f"rerun+http://127.0.0.1:{self.grpc_port}/proxy")
-        server = rr.GrpcServerSink("127.0.0.1", self.grpc_port)
-        rr.serve_web_viewer(web_port=self.web_port, open_browser=False, connect_to=server.uri)
-        print(f"falls: watch the run live at {self.url(server.uri)}", file=sys.stderr, flush=True)
-        return server
-
-    def url(self, grpc: str | None = None) -> str:
-        grpc = grpc or f"rerun+http://127.0.0.1:{self.grpc_port}/proxy"
-        return f"http://127.0.0.1:{self.web_port}/?url={urllib.parse.quote(grpc, safe='')}"
 
 
 def recording_name(context: RunContext) -> str:
@@ -151,6 +105,14 @@ class RerunSink:
     def open(self, context: RunContext) -> None:
         self.context = context
         self.embedded: Sound | None = None
+        self.live = None
+        try:
+            self._open(context)
+        except BaseException:
+            self._stop_live()
+            raise
+
+    def _open(self, context: RunContext) -> None:
         spec = context.run.recording
         self.arrow_radius = spec.arrow_radius
         self.mist_radius = spec.mist_display_radius
@@ -158,8 +120,9 @@ class RerunSink:
         self.rec = rr.RecordingStream("falls", recording_id=context.recording_id)
         self.rec.set_log_time_enabled(False)  # only simulation timelines: reproducible files
         sinks = [rr.FileSink(str(context.partial_path(self.file_name)))]
-        if context.live is not None:
-            sinks.append(context.live.sink())
+        if context.live is not None:  # a pipeline.viewer.Live
+            self.live = context.live.start()
+            sinks.append(self.live.sink)
         self.rec.set_sinks(*sinks, default_blueprint=self._blueprint())
         # The viewer's recording list tells runs apart by name; the properties say what ran.
         self.rec.send_recording_name(recording_name(context))
@@ -304,10 +267,19 @@ class RerunSink:
             if status != "completed":
                 self.rec.log("events", rr.TextLog(f"run {status}", level=rr.TextLogLevel.WARN))
         finally:
-            # A file writer that died (a full disk) makes flush wait forever: bounded here.
-            self.rec.flush(timeout_sec=CLOSE_TIMEOUT)
-            closing = threading.Thread(target=self.rec.disconnect, name="rerun-close", daemon=True)
-            closing.start()  # disconnect writes the footer
-            closing.join(CLOSE_TIMEOUT)
-            if closing.is_alive():
-                raise RuntimeError(f"the .rrd writer did not finish within {CLOSE_TIMEOUT:g} s")
+            try:
+                # A file writer that died (a full disk) makes flush wait forever: bounded here.
+                self.rec.flush(timeout_sec=CLOSE_TIMEOUT)
+                closing = threading.Thread(target=self.rec.disconnect, name="rerun-close", daemon=True)
+                closing.start()  # disconnect writes the footer (and shuts a served gRPC server down)
+                closing.join(CLOSE_TIMEOUT)
+                if closing.is_alive():
+                    raise RuntimeError(f"the .rrd writer did not finish within {CLOSE_TIMEOUT:g} s")
+            finally:
+                self._stop_live()
+
+    def _stop_live(self) -> None:
+        """End what the live view started for this run (the web viewer's page)."""
+        if self.live is not None:
+            self.live.stop()
+            self.live = None
