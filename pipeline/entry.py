@@ -1,9 +1,11 @@
-"""The ``falls`` command's entry point: signals are handled before anything heavy is imported.
+"""The ``falls`` command's entry point: signals are handled before anything else is imported.
 
-Importing the CLI loads numpy, scipy and the recording SDKs (about a second); a Ctrl-C or a
-SIGTERM in that time must end the command as cleanly as one during a run: one line and exit
-130 (143 for SIGTERM), no traceback, even when the import it cut short reports it as an
-ImportError (as compiled extension modules do).
+The command line itself (:mod:`pipeline.commands`) imports only typer, so that ``--help`` and
+shell completion answer at once; a command imports numpy, scipy, numba and the recording SDKs
+when it begins (a second or more). A Ctrl-C or a SIGTERM at any of these moments must end the
+command as cleanly as one during a run: one line and exit 130 (143 for SIGTERM), no traceback,
+even when the import it cut short reports it as an ImportError (as compiled extension modules
+do; the command group handles those in a command, :class:`pipeline.commands.common.OneLineErrors`).
 """
 
 from __future__ import annotations
@@ -21,12 +23,12 @@ def main() -> None:
 
             warmup.start()
         try:
-            from pipeline import cli
+            from pipeline import commands
         except Exception:  # an extension module turns the signal into "ImportError: initialization failed"
             interrupts.stop_if_received()
             raise
         interrupts.stop_if_received()  # a signal an imported library swallowed
-        cli.main()
+        commands.main()
     except KeyboardInterrupt:
         print("falls: interrupted", file=sys.stderr)
         sys.exit(130)

@@ -19,8 +19,9 @@ import pytest
 from conftest import ROOT, SCENES, one_line_error
 from typer.testing import CliRunner
 
-from pipeline import batch, cli, frames, readers, scenes, sweep
-from pipeline.cli import app
+from pipeline import batch, frames, readers, scenes, sweep
+from pipeline.commands import app
+from pipeline.commands import run as run_commands
 from pipeline.runner import available_cores
 from pipeline.viewer import SERVER_DEFAULT_MEMORY, viewer_memory
 
@@ -521,7 +522,7 @@ def test_a_run_that_may_write_a_huge_recording_says_so_first(tmp_path, monkeypat
     assert manifest["recording_bytes_at_most"] == frames.largest_recording(spec.recording, spec.scene)
     info = falls("info", tmp_path / "small")
     assert "kB a frame" in info.output
-    monkeypatch.setattr(cli, "LARGE_RECORDING", manifest["recording_bytes_at_most"] - 1)
+    monkeypatch.setattr(run_commands, "LARGE_RECORDING", manifest["recording_bytes_at_most"] - 1)
     loud = falls("run", SCENES / "fountain.toml", *TINY, "--out", tmp_path / "loud")
     assert loud.exit_code == 0 and "may reach" in loud.output and "recording.fps" in loud.output
 

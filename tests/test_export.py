@@ -13,7 +13,7 @@ from pxr import Usd, UsdGeom, UsdValidation
 from typer.testing import CliRunner
 
 from pipeline import readers, runner, scenes
-from pipeline.cli import app
+from pipeline.commands import app
 from pipeline.sinks.mcap import MIST_DTYPE, WATER_DTYPE
 
 # The README's quick-start scene, shortened.

@@ -11,7 +11,7 @@ from conftest import SCENES, one_line_error
 from typer.testing import CliRunner
 
 from pipeline import scenes
-from pipeline.cli import app
+from pipeline.commands import app
 
 runner = CliRunner()
 FOUNTAIN = (SCENES / "fountain.toml").read_text()

@@ -24,7 +24,7 @@ from typer.testing import CliRunner
 
 import sim
 from pipeline import scenes
-from pipeline.cli import app
+from pipeline.commands import app
 
 settings.register_profile(
     "ci", max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True

@@ -476,7 +476,7 @@ def test_preview_shows_the_set_up_without_simulating(tmp_path):
     from typer.testing import CliRunner
 
     from pipeline import preview
-    from pipeline.cli import app
+    from pipeline.commands import app
 
     out = tmp_path / "aim.rrd"
     scene = SCENES / "horseshoe.toml"

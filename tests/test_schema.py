@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 import sim
 from pipeline import scenes, schema
-from pipeline.cli import app
+from pipeline.commands import app
 
 BUNDLED = sorted(SCENES.glob("*.toml")) + sorted((SCENES / "large").glob("*.toml"))
 

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 import sim
 from pipeline import scenes, terrain
-from pipeline.cli import app
+from pipeline.commands import app
 
 SCENE = """
 name = "terrain"

@@ -1,0 +1,178 @@
+"""``falls run``: one scene, simulated and recorded, optionally watched live."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from pipeline import viewer
+from pipeline.commands.common import (
+    BindOption,
+    SeedOption,
+    SetOption,
+    address_port,
+    app,
+    fail,
+    interactive,
+    load_scene,
+    web_serve,
+)
+from pipeline.defaults import DEFAULT_SINKS, MAX_STEPS, SinkName
+
+#: A run whose recordings can pass this many bytes says so before it starts.
+LARGE_RECORDING = 2e9
+
+
+@app.command("run")
+def run_command(
+    scene: Annotated[Path, typer.Argument(help="Scene file (.toml).")],
+    set_: SetOption = None,
+    seed: SeedOption = None,
+    out: Annotated[Path | None, typer.Option(help="Run folder (default: `outputs/SCENE/TIME-seedSEED`).")] = None,
+    sink: Annotated[
+        list[SinkName] | None,
+        typer.Option(
+            help="Recorder to write (repeatable; default rerun, mcap, audio; also usd, ply). stats.json always."
+        ),
+    ] = None,
+    fps: Annotated[
+        float | None,
+        typer.Option(
+            min=0.001,
+            help="Recorded frames per second of simulated time (overrides `recording.fps`; >= 1/dt: every step).",
+        ),
+    ] = None,
+    threads: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            max=1024,
+            help="Threads for the step (default: the cores available); results are identical for any count.",
+        ),
+    ] = None,
+    spawn: Annotated[bool, typer.Option("--spawn", help="Also stream to a native Rerun viewer started now.")] = False,
+    connect: Annotated[
+        str | None,
+        typer.Option(
+            "--connect",
+            help="Also stream to a running Rerun viewer or server (`rerun+http://HOST:PORT/proxy`, or `default`).",
+        ),
+    ] = None,
+    serve: Annotated[
+        bool, typer.Option("--serve", help="Also serve the run live to a browser (Rerun web viewer on --web-port).")
+    ] = False,
+    web_port: Annotated[int, typer.Option(min=1, max=65535, help="Web viewer port for --serve.")] = viewer.WEB_PORT,
+    grpc_port: Annotated[
+        int, typer.Option(min=1, max=65535, help="gRPC port for --serve and --spawn.")
+    ] = viewer.GRPC_PORT,
+    bind: BindOption = viewer.DEFAULT_BIND,
+    max_steps: Annotated[int, typer.Option(min=1, help="Refuse a run of more steps than this (duration / dt).")] = (
+        MAX_STEPS
+    ),
+    max_memory: Annotated[
+        float | None,
+        typer.Option(min=0.001, help="Refuse a run that may need more GB than this (default: 80 % of the RAM)."),
+    ] = None,
+) -> None:
+    """Simulate one scene and record it: `recording.rrd`, `recording.mcap`, `impacts.wav`, `stats.json`.
+
+    `--spawn`, `--connect` and `--serve` stream the run to a viewer while it goes, as well as
+    writing the files. `--serve` listens on 127.0.0.1 (this machine only) unless `--bind`
+    names another address.
+
+    Examples:
+
+        falls run scenes/fountain.toml
+
+        falls run scenes/horseshoe.toml --set winds.0.speed=6 --seed 3 --out outputs/windy
+
+        falls run scenes/veil.toml --sink rerun --fps 250
+
+        falls run scenes/horseshoe.toml --serve
+
+        falls run scenes/horseshoe.toml --serve --bind 0.0.0.0
+    """
+    live = live_view(spawn, connect, serve, web_port, grpc_port, bind)
+    import sim
+    from pipeline import frames, interrupts, runner, scenes
+
+    overrides = list(set_ or [])
+    if fps is not None:
+        overrides.append(f"recording.fps={fps}")
+    run_spec = load_scene(scene, overrides)
+    limits = scenes.Limits(steps=max_steps, memory=1e9 * max_memory if max_memory else 0.0)
+    try:
+        scenes.check_work(run_spec, limits)
+    except scenes.SceneError as error:
+        raise fail(str(error)) from None
+    seed = run_spec.scene.seed if seed is None else seed
+    out_dir = out if out is not None else runner.default_run_dir(run_spec, seed)
+    chosen = [s.value for s in sink] if sink else list(DEFAULT_SINKS)
+    if live is not None and "rerun" not in chosen:
+        raise fail("--spawn, --connect and --serve stream the Rerun recording: keep the rerun sink")
+    largest = frames.largest_recording(run_spec.recording, run_spec.scene, tuple(chosen))
+    if largest > LARGE_RECORDING:
+        typer.echo(
+            f"falls: note: the recordings may reach {largest / 1e9:.1f} GB (every frame full to max_particles); "
+            "lower recording.fps / recording.mist_fps or record a subset (recording.stride, recording.fraction)",
+            err=True,
+        )
+    try:
+        threads = runner.available_cores() if threads is None else threads
+        result = runner.run(
+            run_spec,
+            out_dir,
+            seed=seed,
+            sinks=chosen,
+            progress=interactive(),
+            threads=threads,
+            live=live,
+            limits=limits,
+            hold_signals=True,
+        )
+    except OSError as error:  # the output folder cannot be made or written
+        raise fail(f"{out_dir}: cannot write the run there: {error.strerror or error}") from None
+    except runner.FolderBusy as error:
+        raise fail(str(error)) from None
+    except interrupts.Interrupted as stop:  # before the run began
+        raise fail("interrupted", stop.exit_code) from None
+    totals, manifest = result.stats["totals"], result.manifest
+    mist = sum(totals[f"mist_{cause.name.lower()}"] for cause in sim.MistCause)
+    typer.echo(
+        f"{result.status}: {run_spec.scene.name} seed {seed}, {manifest.steps_done} steps in "
+        f"{manifest.wall_time:.1f} s; impacts {totals['impacts']}, splits {totals['splits']}, "
+        f"coalescences {totals['coalescences']}, mist {mist}"
+    )
+    typer.echo(f"  -> {result.out_dir}")
+    if result.status == "interrupted" or manifest.signal:
+        code = interrupts.exit_code(manifest.signal)
+        kept = "its files were complete first" if result.status == "completed" else "partial files kept as *.partial"
+        raise fail(f"interrupted ({manifest.signal or 'SIGINT'}); {kept}", code)
+    if result.status == "failed":
+        raise fail(f"run failed: {result.error}", 1)
+
+
+def live_view(
+    spawn: bool, connect: str | None, serve: bool, web_port: int, grpc_port: int, bind: str = viewer.DEFAULT_BIND
+) -> viewer.Live | None:
+    """The live view asked for on the command line (at most one), or None."""
+    asked = [name for name, on in (("--spawn", spawn), ("--connect", connect is not None), ("--serve", serve)) if on]
+    if len(asked) > 1:
+        raise fail(f"choose one of {', '.join(asked)}")
+    if spawn:
+        if not viewer.has_display():
+            raise fail("--spawn needs a display; use --serve (a browser) or --connect (a viewer elsewhere)")
+        return viewer.Live(viewer.LiveMode.SPAWN, grpc_port=grpc_port)
+    if connect is not None:
+        address = viewer.DEFAULT_GRPC if connect == "default" else connect
+        parsed, port = address_port(address)
+        if parsed.scheme not in ("rerun", "rerun+http", "rerun+https") or not parsed.hostname or port is None:
+            raise fail(f"--connect: expected rerun+http://HOST:PORT/proxy (or `default`), got {connect!r}")
+        return viewer.Live(viewer.LiveMode.CONNECT, address=address)
+    if serve:
+        if web_port == grpc_port:
+            raise fail("--web-port and --grpc-port must differ")
+        return viewer.Live(viewer.LiveMode.SERVE, serve=web_serve(bind, web_port, grpc_port))
+    return None
