@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import csv
+import ipaddress
 import json
+import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -16,9 +19,11 @@ import pytest
 from conftest import ROOT, SCENES, one_line_error
 from typer.testing import CliRunner
 
-from pipeline import batch, cli, frames, readers, scenes, sweep
-from pipeline.cli import app
+from pipeline import batch, frames, readers, scenes, sweep
+from pipeline.commands import app
+from pipeline.commands import run as run_commands
 from pipeline.runner import available_cores
+from pipeline.viewer import SERVER_DEFAULT_MEMORY, viewer_memory
 
 #: End-to-end: real runs of bundled scenes and the CLI (``pytest -m 'not slow'`` skips them).
 pytestmark = pytest.mark.slow
@@ -394,6 +399,60 @@ def test_baseline_then_check_a_run_folder_exactly_and_elsewhere_by_band(tmp_path
     assert "scene file changed" in one_line_error(falls("check", short, "--baseline", folder))
 
 
+#: What the `falls` script runs, in a fresh interpreter (for an environment of its own).
+FALLS = [sys.executable, "-c", "from pipeline.entry import main; main()"]
+
+
+def foreign_cpu() -> dict[str, str]:
+    """The environment of a run whose numpy takes other SIMD paths than this CPU's, as on a
+    CPU without its AVX-512: ``NPY_DISABLE_CPU_FEATURES`` turns off the AVX-512 dispatch
+    targets numpy uses here (on a CPU without any, every target it uses)."""
+    try:
+        from numpy._core import _multiarray_umath as umath
+    except ImportError:  # numpy 1.x
+        from numpy.core import _multiarray_umath as umath
+    used = [target for target in umath.__cpu_dispatch__ if umath.__cpu_features__.get(target)]
+    if not used:
+        pytest.skip("numpy uses no dispatched SIMD path on this CPU: no other CPU to stand in for")
+    wide = [target for target in used if "AVX512" in target or target == "X86_V4"]
+    return dict(os.environ, NPY_DISABLE_CPU_FEATURES=" ".join(wide or used))
+
+
+def test_on_a_foreign_cpu_check_compares_by_the_band_which_still_catches_a_change(tmp_path):
+    # A baseline made here compares exactly here; under another CPU's SIMD paths the
+    # fingerprint differs, so the same unchanged scene is compared by the band and passes,
+    # and the band still catches a real change of the physics.
+    folder, short = tmp_path / "baselines", ("--set", "duration=0.3")
+    made = falls("baseline", SCENES / "fountain.toml", "--baseline", folder, "--seeds", 2, *short)
+    assert made.exit_code == 0, made.output
+    here = falls("check", SCENES / "fountain.toml", "--baseline", folder, *short, "--all")
+    assert here.exit_code == 0 and "exact" in here.stdout and "band" not in here.stdout, here.output
+    env = foreign_cpu()
+    probe = "import json; from pipeline import regress; print(json.dumps(regress.platform_fingerprint()))"
+    elsewhere = json.loads(
+        subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, check=True).stdout
+    )
+    recorded = json.loads((folder / "fountain.json").read_text())["platform"]
+    assert elsewhere["numpy_dispatch"] != recorded["numpy_dispatch"]
+    assert {k: v for k, v in elsewhere.items() if k != "numpy_dispatch"} == {
+        k: v for k, v in recorded.items() if k != "numpy_dispatch"
+    }
+
+    def check(*args: str) -> subprocess.CompletedProcess:
+        command = [*FALLS, "check", str(SCENES / "fountain.toml"), "--baseline", str(folder), *short, *args]
+        return subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+
+    banded = check("--all")
+    assert banded.returncode == 0, banded.stderr
+    assert "band" in banded.stdout and "exact" not in banded.stdout
+    assert banded.stdout.strip().endswith("match the baselines")
+    moved = check("--set", "collision.enabled=false", "--force")
+    assert moved.returncode == 1, moved.stderr
+    (line,) = moved.stderr.strip().splitlines()
+    assert line.startswith("falls: regression:") and "fountain:coalescences" in line
+    assert "REGRESSION" in moved.stdout and "band" in moved.stdout
+
+
 def test_baseline_with_overrides_is_checked_with_the_same_overrides(tmp_path):
     folder = tmp_path / "baselines"
     short = tmp_path / "fountain.toml"
@@ -445,9 +504,9 @@ def test_info_summarises_a_run(tmp_path):
 def test_the_viewer_is_given_memory_for_the_whole_recording():
     # At least the viewer's default (1 GiB), 2x the file otherwise; past 3/4 of the RAM a warning
     # says how to make the recording smaller.
-    assert cli.viewer_memory(10_000_000, 16 << 30) == (cli.SERVER_DEFAULT_MEMORY, None)
-    assert cli.viewer_memory(3 << 30, 16 << 30) == (6 << 30, None)
-    memory, warning = cli.viewer_memory(20 << 30, 16 << 30)
+    assert viewer_memory(10_000_000, 16 << 30) == (SERVER_DEFAULT_MEMORY, None)
+    assert viewer_memory(3 << 30, 16 << 30) == (6 << 30, None)
+    memory, warning = viewer_memory(20 << 30, 16 << 30)
     assert memory == 12 << 30 and "recording.fps" in warning and "oldest" in warning
 
 
@@ -463,7 +522,7 @@ def test_a_run_that_may_write_a_huge_recording_says_so_first(tmp_path, monkeypat
     assert manifest["recording_bytes_at_most"] == frames.largest_recording(spec.recording, spec.scene)
     info = falls("info", tmp_path / "small")
     assert "kB a frame" in info.output
-    monkeypatch.setattr(cli, "LARGE_RECORDING", manifest["recording_bytes_at_most"] - 1)
+    monkeypatch.setattr(run_commands, "LARGE_RECORDING", manifest["recording_bytes_at_most"] - 1)
     loud = falls("run", SCENES / "fountain.toml", *TINY, "--out", tmp_path / "loud")
     assert loud.exit_code == 0 and "may reach" in loud.output and "recording.fps" in loud.output
 
@@ -480,13 +539,66 @@ def free_port() -> int:
         return probe.getsockname()[1]
 
 
+class Processes:
+    """The processes a test starts, each the leader of a process group of its own; what is
+    still running in any of those groups when the test ends is ended with it (SIGTERM, which
+    lets falls close its files and end what it started, then SIGKILL), pass or fail."""
+
+    def __init__(self) -> None:
+        self.started: list[subprocess.Popen] = []
+
+    def start(self, command: list[str], **popen) -> subprocess.Popen:
+        process = subprocess.Popen(command, start_new_session=True, **popen)
+        self.started.append(process)
+        return process
+
+    def stop(self, process: subprocess.Popen, grace: float = 30.0) -> None:
+        """End ``process`` and everything in its group."""
+        try:
+            os.killpg(process.pid, signal.SIGTERM)
+            process.wait(timeout=grace)
+        except ProcessLookupError:  # the group is gone already
+            pass
+        except subprocess.TimeoutExpired:
+            pass
+        try:
+            os.killpg(process.pid, signal.SIGKILL)  # whatever outlived the leader
+        except ProcessLookupError:
+            pass
+        process.wait()
+
+
+@pytest.fixture
+def processes():
+    started = Processes()
+    try:
+        yield started
+    finally:
+        for process in started.started:
+            started.stop(process)
+
+
+def listening(port: int) -> set[str]:
+    """The addresses on which a socket listens at TCP ``port`` on this machine, as the kernel
+    lists them (/proc/net/tcp and tcp6: what was bound, whoever bound it)."""
+    found = set()
+    for table in ("tcp", "tcp6"):
+        for line in Path(f"/proc/net/{table}").read_text().splitlines()[1:]:
+            local, state = line.split()[1], line.split()[3]
+            address, _, hex_port = local.partition(":")
+            if state == "0A" and int(hex_port, 16) == port:  # 0A: LISTEN
+                raw = bytes.fromhex(address)  # 32-bit words in the host's (little-endian) order
+                found.add(str(ipaddress.ip_address(b"".join(raw[k : k + 4][::-1] for k in range(0, len(raw), 4)))))
+    return found
+
+
 @pytest.mark.parametrize("recording", ["recording.rrd", "recording.mcap"])
-def test_view_serves_the_web_viewer_without_a_display(tmp_path, recording):
+def test_view_serves_the_web_viewer_without_a_display(tmp_path, recording, processes):
     out = tmp_path / "run"
     assert falls("run", SCENES / "obstacle.toml", *TINY, "--out", out).exit_code == 0
     port, grpc = free_port(), free_port()
     env = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}  # no DISPLAY
-    viewer = subprocess.Popen(
+    viewer = processes.start(
         [
             sys.executable,
             "-m",
@@ -526,12 +638,36 @@ def test_view_serves_the_web_viewer_without_a_display(tmp_path, recording):
                 continue
         rerun = [c for c in commands if b"--serve-web" in c and str(grpc).encode() in c]
         assert rerun and all(c[c.index(b"--server-memory-limit") + 1] == b"1024MiB" for c in rerun)
+        # This machine only, as the address printed says (and the README).
+        wait_for_port(grpc)
+        assert listening(port) == listening(grpc) == {"127.0.0.1"}
     finally:
         viewer.terminate()
         viewer.wait(timeout=30)
     time.sleep(1)
     with socket.socket() as probe:  # the viewer process it started is gone too
         assert probe.connect_ex(("127.0.0.1", port)) != 0
+
+
+def test_view_binds_every_interface_only_when_asked(tmp_path, processes):
+    out = tmp_path / "run"
+    made = falls("run", SCENES / "fountain.toml", "--set", "duration=0.02", "--sink", "rerun", "--out", out)
+    assert made.exit_code == 0, made.output
+    port, grpc = free_port(), free_port()
+    command = [sys.executable, "-m", "pipeline.cli", "view", str(out), "--web", "--bind", "0.0.0.0"]
+    view = processes.start(
+        [*command, "--port", str(port), "--grpc-port", str(grpc)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    address = view.stdout.readline()  # other machines reach it by this one's name
+    host = socket.gethostname()
+    assert address.startswith(f"web viewer: http://{host}:{port}/?url=rerun%2Bhttp%3A%2F%2F{host}%3A{grpc}")
+    wait_for_port(port)
+    wait_for_port(grpc)
+    assert listening(port) == listening(grpc) == {"0.0.0.0"}
 
 
 def test_version_completion_and_help_defaults_that_print():
@@ -584,11 +720,12 @@ def rerun_binary() -> str:
     return str(Path(sys.executable).with_name("rerun"))
 
 
-def test_connect_streams_the_run_to_a_running_viewer_server(tmp_path):
+def test_connect_streams_the_run_to_a_running_viewer_server(tmp_path, processes):
     """`--connect URL` streams to a Rerun server (here `rerun --save`, Rerun's own CLI, which
     writes what it receives) while the run still writes its own complete .rrd."""
     port = free_port()
-    server = subprocess.Popen([rerun_binary(), "--port", str(port), "--save", str(tmp_path / "live.rrd")])
+    # The `rerun` script runs the binary as its child: only ending the group ends the server.
+    server = processes.start([rerun_binary(), "--port", str(port), "--save", str(tmp_path / "live.rrd")])
     try:
         wait_for_port(port)
         url = f"rerun+http://127.0.0.1:{port}/proxy"
@@ -607,14 +744,13 @@ def test_connect_streams_the_run_to_a_running_viewer_server(tmp_path):
         assert result.exit_code == 0, result.output
     finally:
         time.sleep(1.0)
-        server.terminate()
-        server.wait(timeout=30)
+        processes.stop(server)
     live = readers.rrd_summary(tmp_path / "live.rrd")  # a stream saved by the server: no footer
     assert live["/world/water"]["rows"] == readers.rrd_summary(tmp_path / "r" / "recording.rrd")["/world/water"]["rows"]
     assert readers.verify_rrd(tmp_path / "r" / "recording.rrd")[0]
 
 
-def test_serve_streams_a_run_that_viewers_can_watch_while_it_goes(tmp_path):
+def test_serve_streams_a_run_that_viewers_can_watch_while_it_goes(tmp_path, processes):
     """`--serve` hosts a gRPC server and the web viewer: the page loads, and a viewer client
     (Rerun's CLI, connected while the run goes) receives the recording."""
     web, grpc = free_port(), free_port()
@@ -630,22 +766,22 @@ def test_serve_streams_a_run_that_viewers_can_watch_while_it_goes(tmp_path):
         "--out",
         str(tmp_path / "r"),
     ]
-    run = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        wait_for_port(grpc, 60)
-        wait_for_port(web, 60)
-        page = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10).read().decode()
-        assert "<html" in page.lower()
-        client = subprocess.run(
-            [rerun_binary(), f"rerun+http://127.0.0.1:{grpc}/proxy", "--save", str(tmp_path / "watched.rrd")],
-            timeout=120,
-            capture_output=True,
-        )
-        assert client.returncode == 0, client.stderr[-2000:]
-        _, err = run.communicate(timeout=120)
-    finally:
-        run.kill()
+    run = processes.start(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_for_port(grpc, 60)
+    wait_for_port(web, 60)
+    # The page and the recording's server listen on this machine only (the address printed).
+    assert listening(web) == listening(grpc) == {"127.0.0.1"}
+    page = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10).read().decode()
+    assert "<html" in page.lower()
+    client = processes.start(
+        [rerun_binary(), f"rerun+http://127.0.0.1:{grpc}/proxy", "--save", str(tmp_path / "watched.rrd")],
+        stderr=subprocess.PIPE,
+    )
+    _, client_err = client.communicate(timeout=120)
+    assert client.returncode == 0, client_err[-2000:]
+    _, err = run.communicate(timeout=120)
     assert run.returncode == 0, err
+    assert not listening(web)  # the page ended with the run
     assert f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy" in err
     watched = readers.rrd_summary(tmp_path / "watched.rrd")
     assert watched["/world/water"]["rows"] > 10
@@ -656,6 +792,8 @@ def test_live_view_errors_are_one_line():
     assert "choose one of" in one_line_error(falls("run", scene, "--serve", "--connect", "default"))
     assert "--connect: expected" in one_line_error(falls("run", scene, "--connect", "http://x"))
     assert "keep the rerun sink" in one_line_error(falls("run", scene, "--serve", "--sink", "mcap"))
+    assert "--bind: expected an IP address" in one_line_error(falls("run", scene, "--serve", "--bind", "my-host"))
+    assert "--bind: expected an IP address" in one_line_error(falls("view", "x.rrd", "--web", "--bind", "1.2.3"))
 
 
 @pytest.mark.parametrize(
