@@ -82,7 +82,7 @@ def main() -> int:
     for path in paths:
         name = Path(path).stem
 
-        def rates(label: str, rate: str) -> np.ndarray:
+        def rates(label: str, rate: str, path: str = path) -> np.ndarray:
             return np.array([results[path, label, s][rate] / results[path, label, s]["duration"] for s in seeds])
 
         for rate in RATES:

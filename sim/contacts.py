@@ -23,14 +23,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim import events, impacts, pairs
+from sim import events, impacts, pairs, vec
 from sim.events import ImpactEvents, PairEvents, SplitEvents
 from sim.impacts import SolidHits, Struck
 from sim.model import Model
 from sim.pairs import Met, Touches
 from sim.paths import Paths
 from sim.search import StepSearch, unique_pairs
-from sim.solids import first_hits
+from sim.solids import CONTACT_GAP, first_hits
 from sim.state import State
 
 #: Rounds of contacts per step; a drop takes part in at most one contact per round.
@@ -156,10 +156,8 @@ class _Log:
             impacts=impact_events,
             splits=split_events,
             pairs=pair_events,
-            impact_rows=np.concatenate([s.impact_rows for s in self.struck]) if self.struck else np.zeros(0, np.intp),
-            split_rows=np.concatenate([s.split_rows for s in self.struck])
-            if self.struck
-            else np.zeros((0, 2), np.intp),
+            impact_rows=np.concatenate([np.zeros(0, np.intp), *(s.impact_rows for s in self.struck)]),
+            split_rows=np.concatenate([np.zeros((0, 2), np.intp), *(s.split_rows for s in self.struck)]),
             counts=counts,
             rounds=rounds,
         )
@@ -167,8 +165,10 @@ class _Log:
 
 def resolve(model: Model, state: State, paths: Paths, search: StepSearch, dt: float, *, rng) -> Contacts:
     """Resolve the water's contacts of the step in time order (in place on ``state.water``),
-    from the paths the motion left (the flights' chords); ``search`` supplies the candidate pairs. Leaves every drop
-    at its position at the end of the step and its displacement the vector from its flight's
+    from the paths the motion left (the flights' chords); ``search`` supplies the candidate
+    pairs. A drop meets its first contact with its velocity of that moment, and after its last
+    one gravity acts on it for the rest of the step (:func:`_fall_on`). Leaves every drop at
+    its position at the end of the step and its displacement the vector from its flight's
     start."""
     water = state.water
     n = water.count
@@ -182,20 +182,31 @@ def resolve(model: Model, state: State, paths: Paths, search: StepSearch, dt: fl
     )
     touches = _touches(found, paths, radius)
     moved = np.zeros(0, dtype=np.intp)  # rows whose paths are no longer the ones searched
+    stopped = np.zeros(0, dtype=np.intp)
     rounds = deferred = capped = 0
     while len(hits.rows) or len(touches):
         if rounds == MAX_ROUNDS and len(touches):  # the pairs left wait for the next step
             deferred, touches = len(touches), Touches.empty()
         if rounds == MAX_SOLID_ROUNDS:  # no drop may pass through a solid meanwhile
-            capped = len(hits.rows)
-            log.struck.append(impacts.strike(model, state, paths, hits, dt, rng=rng, round=rounds, final=True))
+            _arrive(paths, water, hits.rows, hits.time, moved)
+            final = impacts.strike(model, state, paths, hits, dt, rng=rng, round=rounds, final=True)
+            capped, stopped = len(hits.rows), np.r_[hits.rows, final.split_rows.ravel()]
+            log.struck.append(final)
             break
         # The contacts that come first for every drop they involve happen now ...
         take_hit, take_pair = earliest(
             hits.rows, hits.time, touches.i, touches.j, touches.time, water.id[: water.count]
         )
-        struck = impacts.strike(model, state, paths, hits.take(take_hit), dt, rng=rng, round=rounds)
-        met = pairs.meet(model, state, paths, touches.take(take_pair), dt, rng=rng, round=rounds)
+        struck_now, meeting = hits.take(take_hit), touches.take(take_pair)
+        _arrive(
+            paths,
+            water,
+            np.r_[struck_now.rows, meeting.i, meeting.j],
+            np.r_[struck_now.time, meeting.time, meeting.time],
+            moved,
+        )
+        struck = impacts.strike(model, state, paths, struck_now, dt, rng=rng, round=rounds)
+        met = pairs.meet(model, state, paths, meeting, dt, rng=rng, round=rounds)
         rounds += 1
         log.struck.append(struck)
         log.met.append(met)
@@ -208,9 +219,76 @@ def resolve(model: Model, state: State, paths: Paths, search: StepSearch, dt: fl
             kept = ~take_pair & ~np.isin(touches.i, changed) & ~np.isin(touches.j, changed)
             fresh = _candidates_near(search, paths, radius, changed[paths.active(changed)], moved)
             touches = touches.take(kept).join(_touches(fresh, paths, radius))
+    _fall_on(model, water, paths, log, np.setdiff1d(moved, stopped), dt)
     count = water.count
     water.displacement[:count] = water.position[:count] - paths.start[:count]
     return log.contacts(rounds, deferred, capped)
+
+
+def _arrive(paths: Paths, water, rows: np.ndarray, time: np.ndarray, moved: np.ndarray) -> None:
+    """Drops ``rows`` meet a contact at step fractions ``time`` (K,): those still on their
+    flight (not in ``moved``) meet it with their velocity of that moment, between the flight's
+    start and end velocities in proportion to the time flown (exact under gravity), not with
+    the velocity the whole step would have given them."""
+    flying = ~np.isin(rows, moved)
+    rows, time = rows[flying], time[flying]
+    if len(rows) == 0:
+        return
+    launch = paths.launch[rows]
+    flown = np.clip((time - launch) / np.maximum(1.0 - launch, 1e-300), 0.0, 1.0)
+    start = paths.launch_velocity[rows]
+    water.velocity[rows] = start + flown[:, None] * (water.velocity[rows] - start)
+
+
+def _fall_on(model: Model, water, paths: Paths, log: _Log, rows: np.ndarray, dt: float) -> None:
+    """Gravity over the rest of the step for the drops ``rows`` whose paths a contact changed:
+    a drop leaving its last contact at fraction t moved straight on from there (the contacts
+    are found on straight paths), so it gains g (1 - t) dt of velocity and falls
+    g ((1 - t) dt)^2 / 2 further, swept against the solids (it stops at a surface it would
+    reach; the next step answers the contact). A drop whose last contact was a slide rests on
+    that surface: the surface takes the part of gravity into it, with Coulomb friction, as in
+    :func:`sim.impacts.slide`, and it moves only along it."""
+    rows = rows[~paths.merged[rows] & ~paths.absorbed[rows]]
+    if len(rows) == 0 or not np.any(model.gravity):
+        return
+    rest = (1.0 - paths.begin[rows]) * dt
+    velocity = water.velocity[rows] + rest[:, None] * model.gravity
+    fall = (0.5 * rest * rest)[:, None] * model.gravity
+    last, normal, solid = _last_slides(log, rows)
+    if len(last):
+        n = normal
+        velocity[last] = impacts.slide(velocity[last], n, model.materials.friction[solid])
+        fall[last] -= np.minimum(vec.dot(fall[last], n), 0.0)[:, None] * n
+    end = water.position[rows]
+    hits = first_hits(model.solids, end, fall, water.radius[rows]) if model.solids.count else None
+    moved_to = end + fall
+    if hits is not None and len(hits.rows):
+        moved_to[hits.rows] = hits.contact + CONTACT_GAP * hits.normal
+    water.position[rows] = moved_to
+    water.velocity[rows] = velocity
+
+
+def _last_slides(log: _Log, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Of ``rows`` (K,), ascending: the indices of those whose last contact of the step was a
+    slide, with that surface's unit normal (S, 3) and solid."""
+    entries, slid, normals, solids = [np.zeros(0, np.intp)], [np.zeros(0, bool)], [np.zeros((0, 3))], []
+    solids.append(np.zeros(0, np.int32))
+    for k, struck in enumerate(log.struck):  # in round order; a row takes one contact a round
+        others = struck.changed[~np.isin(struck.changed, struck.slid)]
+        met = log.met[k].changed if k < len(log.met) else np.zeros(0, np.intp)
+        for group, sliding in ((struck.slid, True), (others, False), (met, False)):
+            entries.append(group)
+            slid.append(np.full(len(group), sliding))
+        normals += [struck.slid_normal, np.zeros((len(others) + len(met), 3))]
+        solids += [struck.slid_solid.astype(np.int32), np.zeros(len(others) + len(met), np.int32)]
+    every = np.concatenate(entries)
+    if len(every) == 0:
+        return np.zeros(0, np.intp), np.zeros((0, 3)), np.zeros(0, np.int32)
+    order = np.lexsort((np.arange(len(every)), every))  # by row, then in the order of the rounds
+    grouped = every[order]
+    last = order[np.r_[grouped[1:] != grouped[:-1], True]]  # each row's last contact
+    last = last[np.concatenate(slid)[last] & np.isin(every[last], rows)]
+    return np.searchsorted(rows, every[last]), np.concatenate(normals)[last], np.concatenate(solids)[last]
 
 
 def _candidates_near(

@@ -215,8 +215,9 @@ class SolidHits:
 class Struck:
     """What a round's solid contacts did: the ``impacts`` (sliding contacts are none), the
     water row of each (``impact_rows``), the ``splits`` and their children's rows
-    (``split_rows``, (S, 2)), the splits the capacity ``refused``, and the rows whose paths
-    ``changed`` (split children included)."""
+    (``split_rows``, (S, 2)), the splits the capacity ``refused``, the rows whose paths
+    ``changed`` (split children included), and the rows that ``slid`` (not impacts: they rest
+    on the surface of unit ``slid_normal`` (L, 3) of solids ``slid_solid``)."""
 
     impacts: ImpactEvents
     impact_rows: np.ndarray
@@ -224,6 +225,9 @@ class Struck:
     split_rows: np.ndarray
     refused: int
     changed: np.ndarray
+    slid: np.ndarray
+    slid_normal: np.ndarray
+    slid_solid: np.ndarray
 
 
 #: What :func:`strike` draws, keyed by drop, step and contact round (see :func:`sim.streams.purpose`).
@@ -239,7 +243,8 @@ def strike(
     drop (its id, the step, the round), so they do not depend on where drops are stored."""
     rows = hits.rows
     if len(rows) == 0:
-        return Struck(ImpactEvents.empty(), rows, SplitEvents.empty(), np.zeros((0, 2), np.intp), 0, rows)
+        none = np.zeros((0, 2), np.intp)
+        return Struck(ImpactEvents.empty(), rows, SplitEvents.empty(), none, 0, rows, rows, np.zeros((0, 3)), rows)
     water, materials = state.water, model.materials
     incoming = water.velocity[rows]
     ids = water.id[rows]
@@ -286,7 +291,9 @@ def strike(
             moment = np.repeat(hits.time[split_at], 2)  # children are (row, new row) per split
             paths.stop(every, paths.at(every, moment), moment)
         changed.append(children.ravel())
-    return Struck(impacts, rows[hit], splits, children, refused, np.concatenate(changed))
+    sliding = response.sliding
+    slid = (rows[sliding], hits.normal[sliding], hits.solid[sliding])
+    return Struck(impacts, rows[hit], splits, children, refused, np.concatenate(changed), *slid)
 
 
 def split(
