@@ -30,10 +30,17 @@ OVERFLOW_EMISSION = events.count(
 class Emitter(Protocol):
     """Samples launch positions and velocities; ``rate`` drops/s inside [start, stop)."""
 
-    rate: float
-    start: float
-    stop: float
-    drops: DropSizeSpec
+    @property
+    def rate(self) -> float: ...
+
+    @property
+    def start(self) -> float: ...
+
+    @property
+    def stop(self) -> float: ...
+
+    @property
+    def drops(self) -> DropSizeSpec: ...
 
     def sample(self, n: int, *, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """(n, 3) positions m and (n, 3) velocities m/s at the moment of launch."""
@@ -69,7 +76,7 @@ class Nozzle:
     cos_spread: float
     nozzle_radius: float
 
-    def sample(self, n, *, rng):
+    def sample(self, n: int, *, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         w, u, v = self.basis
         # Uniform on the spherical cap of half-angle spread about w.
         cos_theta = 1.0 - rng.random(n) * (1.0 - self.cos_spread)
@@ -100,7 +107,7 @@ class Lip:
     jitter: float
     thickness: float
 
-    def sample(self, n, *, rng):
+    def sample(self, n: int, *, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         segment = np.minimum(np.searchsorted(self.segment_cdf, rng.random(n), side="right"), len(self.segment_cdf) - 1)
         along = rng.random(n)[:, None]
         positions = self.segment_start[segment] + along * self.segment_vector[segment]
@@ -120,7 +127,7 @@ class Area:
     velocity: np.ndarray
     jitter: float
 
-    def sample(self, n, *, rng):
+    def sample(self, n: int, *, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         offsets = (rng.random((n, 2)) - 0.5) * self.size
         positions = np.repeat(self.center[None, :], n, axis=0)
         positions[:, :2] += offsets
@@ -129,10 +136,12 @@ class Area:
 
 def compile_emitter(spec: EmitterSpec) -> Emitter:
     """Turn an emitter spec into its sampler with precomputed arrays."""
-    common = dict(rate=spec.rate, start=spec.start, stop=spec.stop, drops=spec.drops)
     if isinstance(spec, NozzleSpec):
         return Nozzle(
-            **common,
+            rate=spec.rate,
+            start=spec.start,
+            stop=spec.stop,
+            drops=spec.drops,
             position=np.array(spec.position),
             basis=orthonormal_basis(np.array(spec.direction)),
             speed=spec.speed,
@@ -147,7 +156,10 @@ def compile_emitter(spec: EmitterSpec) -> Emitter:
         outward = np.cross(vectors, [0.0, 0.0, 1.0])
         outward /= np.linalg.norm(outward, axis=1, keepdims=True)
         return Lip(
-            **common,
+            rate=spec.rate,
+            start=spec.start,
+            stop=spec.stop,
+            drops=spec.drops,
             segment_start=points[:-1],
             segment_vector=vectors,
             segment_cdf=np.cumsum(lengths) / lengths.sum(),
@@ -159,7 +171,10 @@ def compile_emitter(spec: EmitterSpec) -> Emitter:
         )
     if isinstance(spec, AreaSpec):
         return Area(
-            **common,
+            rate=spec.rate,
+            start=spec.start,
+            stop=spec.stop,
+            drops=spec.drops,
             center=np.array(spec.center),
             size=np.array(spec.size),
             velocity=np.array(spec.velocity),

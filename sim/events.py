@@ -12,8 +12,10 @@ from __future__ import annotations
 import dataclasses
 import enum
 import importlib
+import typing
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -126,14 +128,16 @@ class _EventArrays:
         parts = [p for p in parts if p is not None]
         if not parts:
             return cls.empty()
-        return cls(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(cls)})
+        fields = dataclasses.fields(typing.cast(Any, cls))
+        return cls(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields})
 
     def take(self, order: np.ndarray):
         """The events in ``order`` (K,)."""
-        return type(self)(**{f.name: getattr(self, f.name)[order] for f in dataclasses.fields(self)})
+        fields = dataclasses.fields(typing.cast(Any, self))
+        return type(self)(**{f.name: getattr(self, f.name)[order] for f in fields})
 
     def __len__(self) -> int:
-        return len(getattr(self, dataclasses.fields(self)[0].name))
+        return len(getattr(self, dataclasses.fields(typing.cast(Any, self))[0].name))
 
 
 @dataclass(frozen=True)

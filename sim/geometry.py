@@ -107,7 +107,7 @@ def triangulate_polygon(vertices: np.ndarray) -> np.ndarray:
             break
         if not clipped:
             raise GeometryError("polygon could not be triangulated (degenerate shape)")
-    triangles.append(tuple(remaining))
+    triangles.append((remaining[0], remaining[1], remaining[2]))
     return np.array(triangles, dtype=np.int64)
 
 

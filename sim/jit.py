@@ -15,11 +15,11 @@ import functools
 import importlib
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import numba
 from numba import boolean, float64, int64, void
-from numba.types import UniTuple
+from numba.types import UniTuple  # type: ignore[attr-defined]
 
 #: Argument types: arrays of any layout (C, Fortran or strided views) of one and two axes.
 F1, F2 = float64[:], float64[:, :]
@@ -81,8 +81,12 @@ def kernel(signature) -> Callable[[Callable], Kernel]:
     return wrap
 
 
-#: A helper of kernels (inlined into them): compiled with its callers.
-helper = functools.partial(numba.njit, cache=True, nogil=True, inline="always")
+Function = TypeVar("Function", bound=Callable[..., Any])
+
+
+def helper(function: Function) -> Function:
+    """A helper of kernels (inlined into them): compiled with its callers."""
+    return numba.njit(cache=True, nogil=True, inline="always")(function)  # type: ignore[return-value]
 
 
 def compile_all(reverse: bool = False) -> list[str]:

@@ -91,7 +91,9 @@ class _Requests:
         self.room = int(free)
         self.ids = ids
         self.overflow = 0
-        self.parents, self.causes, self.away = [], [], []
+        self.parents: list[np.ndarray] = []
+        self.causes: list[np.ndarray] = []
+        self.away: list[np.ndarray] = []
 
     def add(self, rows: np.ndarray, counts, cause: MistCause, away: np.ndarray | None = None) -> None:
         counts = np.broadcast_to(np.asarray(counts, dtype=np.int64), rows.shape)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar, Self
 
 import numpy as np
 
@@ -75,15 +75,14 @@ class Particles:
     DTYPES: ClassVar[dict[str, type]] = {"state": np.uint8, "id": np.int64, "parent_id": np.int64}
 
     @classmethod
-    def empty(cls, capacity: int) -> Particles:
-        return cls(
-            **{
-                name: vec.zero_rows(capacity)
-                if name in cls.VECTORS
-                else np.zeros(capacity, dtype=cls.DTYPES.get(name, np.float64))
-                for name in cls.FIELDS
-            }
-        )
+    def empty(cls, capacity: int) -> Self:
+        fields: dict[str, Any] = {
+            name: vec.zero_rows(capacity)
+            if name in cls.VECTORS
+            else np.zeros(capacity, dtype=cls.DTYPES.get(name, np.float64))
+            for name in cls.FIELDS
+        }
+        return cls(**fields)
 
     @property
     def capacity(self) -> int:
@@ -93,11 +92,11 @@ class Particles:
         """View of the live rows of field ``name``."""
         return getattr(self, name)[: self.count]
 
-    def copy(self, order: np.ndarray | None = None, fresh: tuple[str, ...] = ()) -> Particles:
+    def copy(self, order: np.ndarray | None = None, fresh: tuple[str, ...] = ()) -> Self:
         """A new instance with the live rows copied (row k from row ``order[k]`` if ``order``
         (count,) is given) and the spare capacity left uninitialised; so are the live rows of
         the ``fresh`` fields, which the caller is about to rewrite."""
-        out = {}
+        out: dict[str, Any] = {}
         for name in self.FIELDS:
             src = getattr(self, name)
             dst = np.empty_like(src)

@@ -144,8 +144,8 @@ def count_in_wind_cells(points: np.ndarray, direction: np.ndarray, width: float,
     u /= np.linalg.norm(u)
     v = np.cross(direction, u)
     counts = np.empty(len(points), dtype=np.int64)
-    along = (vec.along(points, axis / size) for axis, size in ((direction, depth), (u, width), (v, width)))
-    cell_counts(*along, counts)
+    a, b, c = (vec.along(points, axis / size) for axis, size in ((direction, depth), (u, width), (v, width)))
+    cell_counts(a, b, c, counts)
     return counts
 
 

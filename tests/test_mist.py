@@ -8,7 +8,7 @@ import pytest
 from conftest import run, scene, spawn
 
 import sim
-from sim import drag
+from sim import drag, shedding
 
 G = 9.81
 STILL = {
@@ -149,6 +149,21 @@ def test_a_parent_gives_at_most_its_share_of_mass_per_step():
     _, state, events = run(spec, 1, state, model)
     assert causes(events, sim.MistCause.SPEED) == 6
     assert np.allclose(state.water.live("mass"), np.array([8, 16]) * model.mist_mass, rtol=1e-12)
+
+
+@pytest.mark.parametrize("ulps", [-4, -1, 0, 1, 4])
+def test_a_share_of_whole_puffs_counts_whole_at_the_last_bits(ulps):
+    """A share of 2 puff masses counts 2 puffs whatever its last bits (CPUs differ there:
+    numpy's cbrt of 10 is 0x1.13c484138704fp+1 with AVX-512 and ...04ep+1 without, and the
+    share of a drop of 10 puff masses came out 1.9999999999999996 or 2.0000000000000004).
+    Within a relative 1e-9 below a whole number it is that number; further below, one less."""
+    puff = 4.18e-12  # kg, a 10 um droplet
+    share = 2 * puff
+    for _ in range(abs(ulps)):
+        share = np.nextafter(share, np.inf if ulps > 0 else 0.0)
+    assert shedding.whole_puffs(np.array([share]), puff)[0] == 2
+    assert shedding.whole_puffs(np.array([2 * puff * (1 - 1e-7)]), puff)[0] == 1
+    assert shedding.whole_puffs(np.array([0.0, 0.999 * puff, 3.5 * puff]), puff).tolist() == [0, 0, 3]
 
 
 def test_a_puff_inherits_its_share_of_the_parent_velocity():

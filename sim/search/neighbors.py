@@ -291,6 +291,7 @@ class StepSearch:
             self._begin_build(points, reach, ids)
             listed = self._finish_build()
             view = listed.view(points, reach, listed.ids, 0, 1.0, None, policy)
+            assert view is not None  # a limit of 1 takes any strays
         self.view = view
         return view.pairs()
 

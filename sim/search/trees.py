@@ -9,6 +9,7 @@ sorted, so no result depends on how a search was cut.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -83,6 +84,7 @@ def pair_tasks(
     if count < 2:
         return []
     uniform = np.ndim(reach) == 0
+    far: np.ndarray | None
     if uniform:  # one reach for all: no far-reaching points, no distance test (no reach read)
         longest = shared = float(reach)
         reach, far = np.zeros(0), None
@@ -99,7 +101,7 @@ def pair_tasks(
         local_reach = reach if rows is None or uniform else reach[rows]
         tree = build_tree(local)
         pairs = tree.query_pairs(2.0 * shared, output_type="ndarray")
-        seekers = np.zeros(0, dtype=np.intp) if uniform else np.flatnonzero(far if rows is None else far[rows])
+        seekers = np.zeros(0, dtype=np.intp) if far is None else np.flatnonzero(far if rows is None else far[rows])
         if len(seekers):
             balls = tree.query_ball_point(local[seekers], local_reach[seekers] + longest, return_sorted=False)
             i, j = flatten(seekers, balls)
@@ -124,7 +126,10 @@ def pair_tasks(
         rows = np.flatnonzero((coordinate >= low) & (coordinate < high + 2.0 * longest))
         return search(rows, owned=coordinate[rows] < high)
 
-    return [lambda low=low, high=high: slab(low, high) for low, high in itertools.pairwise(cuts)]
+    tasks: list[Callable[[], SearchPart]] = [
+        functools.partial(slab, low, high) for low, high in itertools.pairwise(cuts)
+    ]
+    return tasks
 
 
 def within(

@@ -133,7 +133,7 @@ def parse(tp: Any, value: Any, path: str) -> Any:
     if origin in (Union, types.UnionType):
         return _parse_kinded(tp, value, path)
     if dataclasses.is_dataclass(tp):
-        return _parse_dataclass(tp, value, path)
+        return _parse_dataclass(typing.cast(type, tp), value, path)
     if origin is Literal:
         choices = typing.get_args(tp)
         if value not in choices:
