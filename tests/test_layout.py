@@ -86,30 +86,26 @@ def test_keyed_draws_have_their_distributions(mean):
     assert capped.max() <= 2 and np.array_equal(capped, np.minimum(counts, 2))
 
 
-def test_the_earliest_contacts_tie_by_id_not_by_row(rng):
-    """Contacts at the same moment: solid contacts first, then by the ids involved. Storing
-    the drops in another order picks the same contacts (by id)."""
-    count = 40
-    ids = rng.permutation(1000)[:count]
-    hit_rows = np.arange(0, count, 4)
-    pairs = np.array([(i, i + 1) for i in range(1, count - 1, 2)])
-    hit_time = np.full(len(hit_rows), 0.25)
-    pair_time = np.where(rng.random(len(pairs)) < 0.5, 0.25, 0.5)
+def test_the_earliest_contacts_tie_by_id_not_by_row():
+    """Contacts at the same moment go solids first, then by the ids involved (a pair by its
+    lower id, then its higher): drop 5 touched by drops 9 and 2 at once meets 2 first; drop 7
+    meets its solid before drop 4, and drop 4's pair with 8, ranked after its pair with 7,
+    waits for the next round. Storing the drops in other rows changes nothing."""
+    ids = np.array([9, 5, 2, 7, 4, 8])
+    hit_rows, hit_time = np.array([3]), np.array([0.5])
+    pairs = np.array([[0, 1], [1, 2], [3, 4], [4, 5]])  # (9, 5), (5, 2), (7, 4), (4, 8)
+    pair_time = np.array([0.5, 0.5, 0.5, 0.5])
     take_hit, take_pair = contacts.earliest(hit_rows, hit_time, pairs[:, 0], pairs[:, 1], pair_time, ids)
-    chosen = {("hit", ids[r]) for r in hit_rows[take_hit]} | {
-        ("pair", *sorted(ids[p])) for p in pairs[take_pair].tolist()
-    }
-    assert take_hit.all()  # solids first, and each hit drop takes part in nothing else
-    row_of = rng.permutation(count)  # the drops stored elsewhere
-    moved_ids = np.empty(count, dtype=ids.dtype)
-    moved_ids[row_of] = ids
-    moved = contacts.earliest(
-        row_of[hit_rows], hit_time, row_of[pairs[:, 0]], row_of[pairs[:, 1]], pair_time, moved_ids
-    )
-    again = {("hit", moved_ids[r]) for r in row_of[hit_rows][moved[0]]} | {
-        ("pair", *sorted(moved_ids[p])) for p in np.column_stack([row_of[pairs[:, 0]], row_of[pairs[:, 1]]])[moved[1]]
-    }
-    assert again == chosen
+    assert take_hit.tolist() == [True]  # drop 7's solid contact before its pair with 4
+    assert take_pair.tolist() == [False, True, False, False]  # (5, 2) before (9, 5); (4, 8) waits
+    for seed in range(5):
+        row_of = np.random.default_rng(seed).permutation(len(ids))  # drop k stored in row row_of[k]
+        moved_ids = np.empty_like(ids)
+        moved_ids[row_of] = ids
+        moved = contacts.earliest(
+            row_of[hit_rows], hit_time, row_of[pairs[:, 0]], row_of[pairs[:, 1]], pair_time, moved_ids
+        )
+        assert moved[0].tolist() == take_hit.tolist() and moved[1].tolist() == take_pair.tolist()
 
 
 @pytest.mark.parametrize("box", ["table", "sorted search"])
@@ -208,3 +204,47 @@ def test_a_policy_changes_the_work_not_the_candidates():
     for _ in range(30):
         kept.step()
     assert kept.neighbors.service is not None
+
+
+def ties(order: np.ndarray):
+    """A scene of exact ties, its drops stored in ``order``: rows of identical drops meeting
+    head-on at the same moment (blobs of equal masses), triples whose middle drop is met by
+    both neighbours at once (which pair goes first is a tie), and a row of drops striking a
+    plate at once, fast enough to split (several splits in one round). Each drop keeps its
+    id wherever it is stored."""
+    spec = scene(
+        duration=0.2,
+        max_particles=400,
+        physics={"gravity": [0, 0, 0], "drag": False},
+        collision={"bounce_speed": 1.0, "restitution": 0.5},
+        mist={"enabled": False},
+        materials={"plate": {"split_speed": 3.0, "roughness": 0.0, "restitution": "constant"}},
+        solids=[{"kind": "plane", "point": [0, 0, -0.05], "normal": [0, 0, 1], "material": "plate"}],
+    )
+    position, velocity = [], []
+    for k in range(10):
+        x = 0.05 * k
+        position += [[x, -0.01, 0.2], [x, 0.01, 0.2]]  # a pair closing at 0.4 m/s: coalescence
+        velocity += [[0, 0.2, 0], [0, -0.2, 0]]
+        position += [[x, -0.012, 0.5], [x, 0.0, 0.5], [x, 0.012, 0.5]]  # a triple, met at once
+        velocity += [[0, 3.0, 0], [0, 0, 0], [0, -3.0, 0]]
+        position += [[x, 0.0, -0.04]]  # a drop striking the plate at 5 m/s: it splits
+        velocity += [[0, 0, -5.0]]
+    model, state = sim.build(spec, rng=np.random.default_rng(0))
+    state = sim.spawn_water(model, state, np.array(position), np.array(velocity), 3e-3)
+    state.water.reorder(order)
+    simulation = sim.Simulation(model, state, sim.Streams.from_seed(4), sort_interval=0)
+    events = [simulation.step().events for _ in range(spec.step_count)]
+    return simulation.state, events
+
+
+def test_exact_ties_are_broken_by_id_whatever_the_rows():
+    """Exact ties everywhere (equal masses, equal moments, several splits in one round): the
+    same blobs, children and ids whichever rows the drops are stored in."""
+    count = 60
+    state, events = ties(np.arange(count))
+    assert sum(e["coalescences"] for e in events) >= 10 and sum(e["bounces"] for e in events) >= 10
+    assert max(e["splits"] for e in events) >= 5  # splits in one step
+    for seed in (1, 2):
+        shuffled = np.random.default_rng(seed).permutation(count)
+        assert_same_steps((state, events), ties(shuffled))

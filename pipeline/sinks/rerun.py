@@ -8,8 +8,8 @@ Entities:
                                at the drop's position; colour by particle state
     world/mist                 flat-shaded Points3D per recorded frame, sized by the puffs' swelling
     world/events/{impacts,splits,coalescences}   Points3D of the event sites, every step
-    metrics/<group>/<stat>     scalar series (send_columns); groups particles, events, mist, mass,
-                               energy
+    metrics/<group>/<stat>     scalar series (send_columns) of every declared statistic, by its
+                               group (particles, events, mist, removed, overflow, mass, energy, ...)
     events                     TextLog of notable events
     audio/impacts              the run's sound as a WAV (AssetAudio), handed over by the
                                runner when the audio sink made it (see embed_audio)
@@ -37,14 +37,26 @@ from pipeline.sinks.base import (
     time_ns,
 )
 
-#: Scalar series by panel.
-SERIES = {
-    "particles": ("water_count", "mist_count", "struck_count"),
-    "events": ("impacts", "splits", "bounces", "coalescences", "removed_absorbed"),
-    "mist": sim.events.names(group="mist"),
-    "mass": ("water_mass", "removed_mass", "emitted_mass", "mist_mass"),
-    "energy": ("kinetic_energy",),
+#: Titles of the plots of the statistics' groups (a group declared later is plotted too,
+#: under its own name).
+TITLES = {
+    "particles": "Particles",
+    "events": "Events per step",
+    "mist": "Mist shed per step, by cause",
+    "removed": "Removed per step, by cause",
+    "overflow": "Refused at capacity per step",
+    "mass": "Mass (kg)",
+    "energy": "Kinetic energy (J)",
 }
+
+
+def series() -> dict[str, tuple[str, ...]]:
+    """The scalar series of every declared statistic (:mod:`sim.events`), by group: each group
+    is one plot, the particles' first."""
+    groups = sorted(sim.events.groups(), key=lambda group: group != "particles")
+    return {group: sim.events.names(group=group) for group in groups}
+
+
 #: Distinct line colours within a panel (matplotlib's tab10).
 SERIES_COLORS = np.array(
     [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75], [227, 119, 194],
@@ -130,8 +142,9 @@ class RerunSink:
         self.rec.send_property("falls", rr.AnyValues(**context.metadata))
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         log_solids(self.rec, context.model)
-        self.group = {name: group for group, names in SERIES.items() for name in names}
-        for group, names in SERIES.items():
+        plotted = series()
+        self.group = {name: group for group, names in plotted.items() for name in names}
+        for group, names in plotted.items():
             for k, name in enumerate(names):
                 style = rr.SeriesLines(names=name, colors=SERIES_COLORS[k % len(SERIES_COLORS)])
                 self.rec.log(f"metrics/{group}/{name}", style, static=True)
@@ -152,19 +165,16 @@ class RerunSink:
                 kind=rrb.Eye3DKind.Orbital, position=eye, look_target=center, eye_up=(0, 0, 1)
             ),
         )
+        plots = [
+            rrb.TimeSeriesView(origin=f"metrics/{group}", name=TITLES.get(group, group.replace("_", " ").capitalize()))
+            for group in series()
+        ]
+        rows = [plots[0], *(rrb.Horizontal(*plots[k : k + 2]) for k in range(1, len(plots), 2))]
         side = rrb.Vertical(
-            rrb.TimeSeriesView(origin="metrics/particles", name="Particles"),
-            rrb.Horizontal(
-                rrb.TimeSeriesView(origin="metrics/events", name="Events per step"),
-                rrb.TimeSeriesView(origin="metrics/mist", name="Mist shed per step, by cause"),
-            ),
-            rrb.Horizontal(
-                rrb.TimeSeriesView(origin="metrics/mass", name="Mass (kg)"),
-                rrb.TimeSeriesView(origin="metrics/energy", name="Kinetic energy (J)"),
-            ),
+            *rows,
             rrb.TextLogView(origin="events", name="Event log"),
             rrb.AudioView(origin="audio", name="Impact sound"),
-            row_shares=[2, 3, 2, 2, 1],
+            row_shares=[2, *(2 for _ in rows[1:]), 2, 1],
         )
         # Audio plays only on a duration timeline: make simulated time the active one.
         return rrb.Blueprint(
