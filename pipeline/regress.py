@@ -29,12 +29,9 @@ from pathlib import Path
 import numpy as np
 import scipy
 
-import sim
 from pipeline import batch, files, scenes, sweep
 from pipeline.manifest import Manifest
 
-#: Event counts compared (their rates are count / simulated time, so they move together).
-COUNTS = sim.COUNT_NAMES
 FINALS = ("water_count", "mist_count")
 LEDGER = ("water", "mist", "removed", "emitted")
 
@@ -90,8 +87,10 @@ def numba_target() -> dict[str, str]:
 
 
 def measurements(stats: dict) -> dict[str, float]:
-    """The compared statistics of one run, from its ``stats.json`` content."""
-    values: dict[str, float] = {name: stats["totals"][name] for name in COUNTS}
+    """The compared statistics of one run, from its ``stats.json`` content: every count it
+    totals (whatever the mechanisms declared; their rates are count / simulated time, so they
+    move together), four rates, the final populations and the mass ledger."""
+    values: dict[str, float] = dict(stats["totals"])
     values |= {f"rate_{name}": stats["rates"][name] for name in ("impacts", "splits", "coalescences", "bounces")}
     values |= {f"final_{name}": stats["final"][name] for name in FINALS}
     values |= {f"mass_{name}": stats["mass_ledger"][name] for name in LEDGER}

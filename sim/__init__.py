@@ -126,14 +126,12 @@ if TYPE_CHECKING:
 
 
 def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name]), name)
-    elif name in _DERIVED:
-        importlib.import_module("sim.stepping")  # every mechanism has declared its statistics
+    if name in _DERIVED:  # not kept: a statistic declared later joins them
         from sim.events import Kind, names
 
-        value = {"COUNT_NAMES": names(Kind.COUNT), "LEVEL_NAMES": names(Kind.LEVEL), "STAT_NAMES": names()}[name]
-    else:
+        return {"COUNT_NAMES": names(Kind.COUNT), "LEVEL_NAMES": names(Kind.LEVEL), "STAT_NAMES": names()}[name]
+    if name not in _EXPORTS:
         raise AttributeError(f"module 'sim' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
     globals()[name] = value
     return value

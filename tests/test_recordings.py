@@ -498,3 +498,29 @@ def test_preview_shows_the_set_up_without_simulating(tmp_path):
     assert len(times) > 10 and len({float(np.abs(a).sum()) for a in arrows}) > 1  # gusts change the air
     box = readers.rrd_static(out, "/world/bounds", "Boxes3D:half_sizes")
     assert np.all(box > 0)
+
+
+def test_a_mechanisms_new_count_reaches_stats_the_check_and_the_plots(tmp_path, monkeypatch):
+    """A mechanism declares a count and reports it; nothing else is edited: ``stats.json``
+    totals it, ``falls check`` compares it, and the recording plots it in its group."""
+    from pipeline import regress, runner, scenes
+    from sim import events, removal
+
+    monkeypatch.setitem(
+        events.STATISTICS, "probe_count", events.Statistic("probe_count", events.Kind.COUNT, "a probe", "probe")
+    )
+    remove = removal.remove
+
+    def probing(model, state, paths):  # the removal, reporting one probe a step
+        counts, masses = remove(model, state, paths)
+        return counts | {"probe_count": 1}, masses
+
+    monkeypatch.setattr(removal, "remove", probing)
+    run_spec = scenes.load(SCENES / "fountain.toml", ("duration=0.04",))
+    result = runner.run(run_spec, tmp_path / "run", sinks=("rerun",))
+    stats = json.loads((tmp_path / "run" / "stats.json").read_text())
+    steps = run_spec.scene.step_count
+    assert stats["totals"]["probe_count"] == steps and stats["series"]["probe_count"] == [1.0] * steps
+    assert regress.measurements(stats)["probe_count"] == steps
+    entities = {chunk.entity_path for chunk in rr.chunk.RrdReader(str(result.out_dir / "recording.rrd")).stream()}
+    assert "/metrics/probe/probe_count" in entities
