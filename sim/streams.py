@@ -67,6 +67,57 @@ def _unit(high, low):
     return (float(high >> _S5) * 67108864.0 + float(low >> _S6)) * (1.0 / 9007199254740992.0)
 
 
+@helper
+def _open_unit(high, low):
+    """A double in (0, 1): the 53 bits of :func:`_unit`, centred in their interval."""
+    return (float(high >> _S5) * 67108864.0 + float(low >> _S6) + 0.5) * (1.0 / 9007199254740992.0)
+
+
+#: Wichura's (1988) AS 241 (PPND16) coefficients, numerator then denominator, highest first:
+#: the central region |p - 1/2| <= 0.425, the tails to r = sqrt(-log(min(p, 1 - p))) = 5, and beyond.
+_CENTRAL = (
+    (2.5090809287301226727e3, 3.3430575583588128105e4, 6.7265770927008700853e4, 4.5921953931549871457e4,
+     1.3731693765509461125e4, 1.9715909503065514427e3, 1.3314166789178437745e2, 3.3871328727963666080e0),
+    (5.2264952788528545610e3, 2.8729085735721942674e4, 3.9307895800092710610e4, 2.1213794301586595867e4,
+     5.3941960214247511077e3, 6.8718700749205790830e2, 4.2313330701600911252e1, 1.0),
+)  # fmt: skip
+_NEAR = (
+    (7.74545014278341407640e-4, 2.27238449892691845833e-2, 2.41780725177450611770e-1, 1.27045825245236838258e0,
+     3.64784832476320460504e0, 5.76949722146069140550e0, 4.63033784615654529590e0, 1.42343711074968357734e0),
+    (1.05075007164441684324e-9, 5.47593808499534494600e-4, 1.51986665636164571966e-2, 1.48103976427480074590e-1,
+     6.89767334985100004550e-1, 1.67638483018380384940e0, 2.05319162663775882187e0, 1.0),
+)  # fmt: skip
+_FAR = (
+    (2.01033439929228813265e-7, 2.71155556874348757815e-5, 1.24266094738807843860e-3, 2.65321895265761230930e-2,
+     2.96560571828504891230e-1, 1.78482653991729133580e0, 5.46378491116411436990e0, 6.65790464350110377720e0),
+    (2.04426310338993978564e-15, 1.42151175831644588870e-7, 1.84631831751005468180e-5, 7.86869131145613259100e-4,
+     1.48753612908506148525e-2, 1.36929880922735805310e-1, 5.99832206555887937690e-1, 1.0),
+)  # fmt: skip
+
+
+@helper
+def _ratio(r, coefficients):
+    """A rational function of r: Horner's rule on each polynomial, from its highest term."""
+    top, bottom = coefficients
+    numerator, denominator = top[0], bottom[0]
+    for k in range(1, 8):
+        numerator = numerator * r + top[k]
+        denominator = denominator * r + bottom[k]
+    return numerator / denominator
+
+
+@helper
+def _quantile(p):
+    """The standard normal quantile of p in (0, 1) (AS 241, relative error ~1e-16): one
+    uniform, one normal, and only the 15 % of draws in the tails take a log and a root."""
+    q = p - 0.5
+    if abs(q) <= 0.425:
+        return q * _ratio(0.180625 - q * q, _CENTRAL)
+    r = math.sqrt(-math.log(p if q < 0 else 1.0 - p))
+    value = _ratio(r - 1.6, _NEAR) if r <= 5.0 else _ratio(r - 5.0, _FAR)
+    return -value if q < 0 else value
+
+
 @kernel(void(I1, I1, int64, int64, F2))
 def _uniforms(key, particles, step, purpose, out) -> None:
     """``out[k, j]`` uniform in [0, 1): the j-th of ``purpose`` for ``particles[k]``."""
@@ -81,16 +132,15 @@ def _uniforms(key, particles, step, purpose, out) -> None:
 
 @kernel(void(I1, I1, int64, int64, F2))
 def _normals(key, particles, step, purpose, out) -> None:
-    """``out[k, j]`` standard normal: Box-Muller of the two uniforms of one block per two."""
+    """``out[k, j]`` standard normal: the normal quantile (:func:`_quantile`) of a uniform in
+    (0, 1), two per block."""
     count = out.shape[1]
     for k in range(len(particles)):
         for j in range(0, count, 2):
             a, b, c, d = _block(key, particles[k], step, purpose, j // 2)
-            radius = math.sqrt(-2.0 * math.log(1.0 - _unit(a, b)))  # 1 - u in (0, 1]
-            angle = 2.0 * math.pi * _unit(c, d)
-            out[k, j] = radius * math.cos(angle)
+            out[k, j] = _quantile(_open_unit(a, b))
             if j + 1 < count:
-                out[k, j + 1] = radius * math.sin(angle)
+                out[k, j + 1] = _quantile(_open_unit(c, d))
 
 
 @kernel(void(I1, I1, int64, int64, F1, I1, I1))

@@ -40,6 +40,24 @@ def test_philox_gives_the_published_known_answers(counter, key, expected):
     assert tuple(int(w) for w in words) == expected
 
 
+@numba.njit
+def _quantiles(p, out):
+    for k in range(len(p)):
+        out[k] = streams._quantile(p[k])
+
+
+def test_normal_draws_are_the_normal_quantiles_of_uniform_ones(rng):
+    """Normals are Wichura's AS 241 quantiles of uniforms in (0, 1): within a relative 1e-14
+    of scipy's ndtri across the central region, both tails and the far tails (to p = 1e-300)."""
+    from scipy.special import ndtri
+
+    p = np.r_[rng.random(100_000), 10.0 ** -np.arange(1, 300, 7.0), 1 - 10.0 ** -np.arange(1, 16, 1.0)]
+    out = np.empty_like(p)
+    _quantiles(p, out)
+    expected = ndtri(p)
+    assert np.all(np.abs(out - expected) <= 1e-14 * np.abs(expected) + 1e-300)
+
+
 def test_a_particles_draws_are_its_own_whatever_the_order_and_company(rng):
     """A draw is a function of (key, step, id, purpose): shuffling the ids, drawing for a
     subset, or for other particles alongside gives each particle the same numbers; another
