@@ -188,9 +188,9 @@ def resolve(model: Model, state: State, paths: Paths, search: StepSearch, dt: fl
         if rounds == MAX_ROUNDS and len(touches):  # the pairs left wait for the next step
             deferred, touches = len(touches), Touches.empty()
         if rounds == MAX_SOLID_ROUNDS:  # no drop may pass through a solid meanwhile
-            _arrive(paths, water, hits.rows, hits.time, moved)
+            _arrive(paths, water, hits.rows, hits.time)
             final = impacts.strike(model, state, paths, hits, dt, rng=rng, round=rounds, final=True)
-            capped, stopped = len(hits.rows), np.r_[hits.rows, final.split_rows.ravel()]
+            capped, stopped = len(hits.rows), np.concatenate([hits.rows, final.split_rows.ravel()])
             log.struck.append(final)
             break
         # The contacts that come first for every drop they involve happen now ...
@@ -198,13 +198,9 @@ def resolve(model: Model, state: State, paths: Paths, search: StepSearch, dt: fl
             hits.rows, hits.time, touches.i, touches.j, touches.time, water.id[: water.count]
         )
         struck_now, meeting = hits.take(take_hit), touches.take(take_pair)
-        _arrive(
-            paths,
-            water,
-            np.r_[struck_now.rows, meeting.i, meeting.j],
-            np.r_[struck_now.time, meeting.time, meeting.time],
-            moved,
-        )
+        _arrive(paths, water, struck_now.rows, struck_now.time)
+        _arrive(paths, water, meeting.i, meeting.time)
+        _arrive(paths, water, meeting.j, meeting.time)
         struck = impacts.strike(model, state, paths, struck_now, dt, rng=rng, round=rounds)
         met = pairs.meet(model, state, paths, meeting, dt, rng=rng, round=rounds)
         rounds += 1
@@ -213,6 +209,7 @@ def resolve(model: Model, state: State, paths: Paths, search: StepSearch, dt: fl
         # ... and the drops they sent on new paths are tested again, against solids and drops.
         changed = np.unique(np.concatenate([struck.changed, met.changed]))
         moved = np.union1d(moved, changed)
+        paths.moved[changed] = True
         kept = ~take_hit & ~np.isin(hits.rows, changed)
         hits = hits.take(kept).join(_solid_hits(model, paths, changed, radius))
         if rounds < MAX_ROUNDS:
@@ -225,12 +222,12 @@ def resolve(model: Model, state: State, paths: Paths, search: StepSearch, dt: fl
     return log.contacts(rounds, deferred, capped)
 
 
-def _arrive(paths: Paths, water, rows: np.ndarray, time: np.ndarray, moved: np.ndarray) -> None:
+def _arrive(paths: Paths, water, rows: np.ndarray, time: np.ndarray) -> None:
     """Drops ``rows`` meet a contact at step fractions ``time`` (K,): those still on their
-    flight (not in ``moved``) meet it with their velocity of that moment, between the flight's
-    start and end velocities in proportion to the time flown (exact under gravity), not with
-    the velocity the whole step would have given them."""
-    flying = ~np.isin(rows, moved)
+    flight (not ``paths.moved``) meet it with their velocity of that moment, between the
+    flight's start and end velocities in proportion to the time flown (exact under gravity),
+    not with the velocity the whole step would have given them."""
+    flying = ~paths.moved[rows]
     rows, time = rows[flying], time[flying]
     if len(rows) == 0:
         return
@@ -302,7 +299,7 @@ def _candidates_near(
     centre, reach = search.frame(*paths.lines(changed), radius[changed])
     near = search.near(centre, reach)
     mine, other = changed[near[:, 0]], near[:, 1]
-    keep = ~np.isin(other, moved) & paths.active(other)
+    keep = ~paths.moved[other] & paths.active(other)
     found = [np.column_stack([mine[keep], other[keep]])]
     moving = moved[paths.active(moved)]
     if len(moving) > 1:

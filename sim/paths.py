@@ -40,6 +40,7 @@ class Paths:
             drops (where braking is sudden); summed over the drops a blob merged.
         merged, absorbed, struck: (C,) bool: vanished into a blob, taken by an absorbing
             solid, touched a solid (an impact, not sliding) this step.
+        moved: (C,) bool: a contact changed the drop's path this step (it left its flight).
     """
 
     launch_position: np.ndarray
@@ -52,6 +53,7 @@ class Paths:
     merged: np.ndarray
     absorbed: np.ndarray
     struck: np.ndarray
+    moved: np.ndarray
     count: int = 0
     launched: int = 0
 
@@ -74,6 +76,7 @@ class Paths:
             merged=np.zeros(capacity, dtype=bool),
             absorbed=np.zeros(capacity, dtype=bool),
             struck=np.zeros(capacity, dtype=bool),
+            moved=np.zeros(capacity, dtype=bool),
             count=n,
             launched=n,
         )
@@ -140,7 +143,7 @@ class Paths:
 
     def copy_rows(self, source: np.ndarray, target: np.ndarray) -> None:
         """Rows ``target`` (new drops: split children) take the paths of rows ``source``."""
-        for array in (self.origin, self.end, self.begin, self.start, self.launch, self.braked, self.struck):
+        for array in (self.origin, self.end, self.begin, self.start, self.launch, self.braked, self.struck, self.moved):
             array[target] = array[source]
         self.merged[target] = False
         self.absorbed[target] = False
