@@ -133,10 +133,19 @@ def test_impacts_and_splits_shed_their_counts():
         mist={**STILL, "impact_speed": 2.0, "impact_count": 3, "split_count": 5, "speed_rate": 0.0},
     )
     model, state = spawn(spec, [[0, 0, 0.003], [1, 0, 0.0015]], [[0, 0, -8.0], [0, 0, -1.0]], 1e-3)
+    fast, slow = state.water.live("id").tolist()
     _, _, events = run(spec, 1, state, model)
-    assert len(events[0].impacts) == 2 and len(events[0].splits) == 1
+    impacts, splits, mist = events[0].impacts, events[0].splits, events[0].mist
+    assert sorted(impacts.particle_id.tolist()) == sorted([fast, slow]) and splits.parent_id.tolist() == [fast]
     assert causes(events, sim.MistCause.IMPACT) == 3
     assert causes(events, sim.MistCause.SPLIT) == 5
+    # Per parent: every puff is the fast drop's (shed by it or by its split halves, which carry
+    # their own ids), none the slow drop's; totals alone would not see the two swap their puffs.
+    drop_of = {fast: fast, slow: slow, **{int(child): fast for child in splits.child_id[0]}}
+    shed = {}
+    for parent, cause in zip(mist.parent_id.tolist(), mist.cause.tolist(), strict=True):
+        shed.setdefault(drop_of[parent], []).append(sim.MistCause(cause).name)
+    assert {drop: sorted(names) for drop, names in shed.items()} == {fast: ["IMPACT"] * 3 + ["SPLIT"] * 5}
 
 
 def test_a_parent_gives_at_most_its_share_of_mass_per_step():
