@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import os
+import signal
+import subprocess
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +73,62 @@ def spawn(spec: sim.SceneSpec, position, velocity, radius, seed: int = 0) -> tup
     """The model of ``spec`` and a state holding water drops at ``position``, ``velocity``, ``radius``."""
     model, state = sim.build(spec, rng=np.random.default_rng(seed))
     return model, sim.spawn_water(model, state, position, velocity, radius)
+
+
+def wait_for(condition: Callable[[], object], what: str, timeout: float = 120.0, process=None):
+    """Poll ``condition`` until it is true (and return its value): a readiness condition, never
+    a fixed delay. ``timeout`` s is only the bound on a wait that never ends; with ``process``,
+    the wait fails at once (with its stderr) if that process ends first."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = condition()
+        if value:
+            return value
+        if process is not None and process.poll() is not None:
+            raise AssertionError(f"the process ended (exit {process.returncode}) before {what}: {_available(process)}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"not seen in {timeout:g} s: {what}")
+        time.sleep(0.05)  # the poll's period, not a synchronisation
+
+
+def _available(process: subprocess.Popen) -> str:
+    """What ``process`` wrote to its stderr pipe so far, without waiting for more (processes it
+    started may hold the pipe open)."""
+    if process.stderr is None:
+        return ""
+    os.set_blocking(process.stderr.fileno(), False)
+    try:
+        return process.stderr.read() or ""
+    except (OSError, TypeError):
+        return ""
+
+
+def kill_group(process: subprocess.Popen) -> None:
+    """SIGKILL ``process``'s process group (it leads one: started by :func:`processes`), so that
+    nothing it started (pool workers, the kernels' warm-up, a viewer's server) is left, and reap it."""
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
+    for stream in (process.stdin, process.stdout, process.stderr):
+        if stream is not None:
+            stream.close()
+
+
+@pytest.fixture
+def processes():
+    """``processes(args, **popen_kwargs)`` starts a subprocess that cannot outlive its test: in a
+    process group of its own (``start_new_session``), killed with everything it started when the
+    test ends, however it ends. Signals a test sends go to the process alone, as before."""
+    started: list[subprocess.Popen] = []
+
+    def start(args, **kwargs) -> subprocess.Popen:
+        process = subprocess.Popen(args, start_new_session=True, **kwargs)
+        started.append(process)
+        return process
+
+    yield start
+    for process in started:
+        kill_group(process)
 
 
 def one_line_error(result, code: int = 2) -> str:
