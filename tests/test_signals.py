@@ -4,41 +4,39 @@ Rerun's and MCAP's own checkers read, and one line on stderr, never a traceback.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import subprocess
 import sys
-import time
+from pathlib import Path
 
 import pytest
-from conftest import ROOT, SCENES
+from conftest import ROOT, SCENES, wait_for
 
 from pipeline import readers, runner, scenes
 
 FALLS = [sys.executable, "-c", "from pipeline.entry import main; main()"]  # what the `falls` script runs
 
 
-def start(*args, out=None):
-    """``falls ARGS`` in a subprocess with SIGINT at its default (a shell's background job
-    would ignore it; a person's Ctrl-C never is)."""
-    return subprocess.Popen(
-        [*FALLS, *map(str, args), *(["--out", str(out)] if out else [])],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-    )
+@pytest.fixture
+def start(processes):
+    """``start(ARGS..., out=DIR)``: ``falls ARGS`` in a subprocess with SIGINT at its default (a
+    shell's background job would ignore it; a person's Ctrl-C never is), in a process group that
+    is killed when the test ends (:func:`conftest.processes`)."""
 
+    def start(*args, out=None):
+        return processes(
+            [*FALLS, *map(str, args), *(["--out", str(out)] if out else [])],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )
 
-def wait_for(predicate, timeout=120.0):
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        if predicate():
-            return
-        time.sleep(0.05)
-    raise AssertionError("timed out")
+    return start
 
 
 def stepping(out):
@@ -57,10 +55,10 @@ def finish(process, code):
 
 
 @pytest.mark.parametrize(("signum", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["int", "term"])
-def test_a_signal_while_stepping_ends_the_run_with_readable_partials(tmp_path, signum, code):
+def test_a_signal_while_stepping_ends_the_run_with_readable_partials(start, tmp_path, signum, code):
     out = tmp_path / "run"
     process = start("run", SCENES / "horseshoe.toml", out=out)
-    wait_for(lambda: stepping(out))
+    wait_for(lambda: stepping(out), "the run stepping", process=process)
     process.send_signal(signum)
     finish(process, code)
     manifest = json.loads((out / "manifest.json").read_text())
@@ -70,27 +68,74 @@ def test_a_signal_while_stepping_ends_the_run_with_readable_partials(tmp_path, s
     assert readers.check_mcap(out / "recording.mcap.partial", recover=True)[0]
 
 
-@pytest.mark.parametrize("delay", [0.3, 0.6, 1.0])
+def caught(pid: int) -> int:
+    """The mask of signals process ``pid`` has handlers for (``SigCgt`` in /proc; bit n-1 is signal n)."""
+    for line in (Path("/proc") / str(pid) / "status").read_text().splitlines():
+        if line.startswith("SigCgt:"):
+            return int(line.split()[1], 16)
+    return 0
+
+
+def handling_signals(pid: int) -> bool:
+    """True once falls' own handlers are installed (its entry point's first act): Python alone
+    catches SIGINT, never SIGTERM, so a handler for SIGTERM is falls'."""
+    try:
+        return bool(caught(pid) >> (signal.SIGTERM - 1) & 1)
+    except OSError:
+        return False
+
+
+def loaded(pid: int, library: str) -> bool:
+    """True once process ``pid`` has mapped a shared library whose path holds ``library`` (an
+    extension module being imported, or imported)."""
+    try:
+        return library in (Path("/proc") / str(pid) / "maps").read_text()
+    except OSError:
+        return False
+
+
+#: Moments of a run's start-up, each as the test sees it from outside: falls' handlers are in
+#: place (its imports begin), numpy's core is loaded (an extension module's import, early),
+#: rerun's bindings are loaded (the recording SDK's Python part, late in the imports), the run
+#: has written its manifest (the scene is built next: its kernels loaded or compiled), the
+#: sinks are opening (the Rerun file is made; the statistics' sink opened before it). Only the
+#: first looks at the handlers: the others are reached whether or not falls has installed any.
+START_UP = {
+    "handlers": lambda pid, out: handling_signals(pid),
+    "numpy": lambda pid, out: loaded(pid, "_multiarray_umath"),
+    "rerun": lambda pid, out: loaded(pid, "rerun_bindings"),
+    "manifest": lambda pid, out: (out / "manifest.json").exists(),
+    "sinks": lambda pid, out: (out / "recording.rrd.partial").exists(),
+}
+
+
+@pytest.mark.parametrize("moment", list(START_UP))
 @pytest.mark.parametrize(("signum", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["int", "term"])
-def test_a_signal_during_start_up_is_one_line_and_its_exit_code(tmp_path, signum, code, delay):
+def test_a_signal_during_start_up_is_one_line_and_its_exit_code(start, tmp_path, signum, code, moment):
     # Imports, scene loading and the sinks' opening take about a second: a signal at any of
     # these moments ends the command cleanly; a manifest, if one was written, is not "running".
+    # The signal goes once the process has demonstrably reached the moment (before falls'
+    # handlers are in place, while Python itself starts, the signal is Python's to answer).
     out = tmp_path / "run"
     process = start("run", SCENES / "fountain.toml", out=out)
-    time.sleep(delay)
+    wait_for(lambda: START_UP[moment](process.pid, out), f"start-up moment {moment!r}", process=process)
     process.send_signal(signum)
     finish(process, code)
+    if moment in ("manifest", "sinks"):
+        assert (out / "manifest.json").exists()
     if (out / "manifest.json").exists():
         assert json.loads((out / "manifest.json").read_text())["status"] in ("interrupted", "completed")
 
 
-def test_a_second_ctrl_c_while_closing_waits_for_the_files(tmp_path):
+def test_a_second_ctrl_c_while_closing_waits_for_the_files(start, tmp_path):
     out = tmp_path / "run"
     process = start("run", SCENES / "horseshoe.toml", out=out)
-    wait_for(lambda: stepping(out))
+    wait_for(lambda: stepping(out), "the run stepping", process=process)
     process.send_signal(signal.SIGINT)
-    for _ in range(5):  # more Ctrl-C while the sinks close
-        time.sleep(0.05)
+    # More Ctrl-C while the sinks close, each once the closing has demonstrably got that far:
+    # the statistics are written (the first to close), then the sound (before the recordings).
+    for closed in ("stats.json.partial", "impacts.wav.partial"):
+        wait_for(lambda: (out / closed).exists() or process.poll() is not None, f"{closed} written")  # noqa: B023
         if process.poll() is None:
             process.send_signal(signal.SIGINT)
     finish(process, 130)
@@ -112,8 +157,9 @@ class SignalOn:
 
     def _send(self):
         for _ in range(self.repeat):
+            # The run opens and closes its sinks on the main thread, as this one: the handler
+            # runs at the interpreter's next check, before the next kill (never two in one).
             os.kill(os.getpid(), self.signum)
-            time.sleep(0.01)  # let the handler run
 
     def open(self, context):
         if self.moment == "open":
@@ -146,11 +192,11 @@ def test_signals_while_a_completed_run_closes_leave_it_complete(tmp_path):
     assert not list(tmp_path.glob("*.partial"))
 
 
-def test_a_second_writer_into_the_same_run_folder_is_refused(tmp_path):
+def test_a_second_writer_into_the_same_run_folder_is_refused(start, tmp_path):
     out = tmp_path / "run"
     first = start("run", SCENES / "horseshoe.toml", out=out)
     try:
-        wait_for(lambda: stepping(out))
+        wait_for(lambda: stepping(out), "the first run stepping", process=first)
         second = subprocess.run(
             [*FALLS, "run", str(SCENES / "fountain.toml"), "--out", str(out)],
             cwd=ROOT,
@@ -178,7 +224,7 @@ def small_disk(tmp_path):
 
 
 @pytest.mark.parametrize("duration", ["0.5", "1", "3"])
-def test_a_full_disk_fails_the_run_without_hanging_or_renaming(small_disk, duration):
+def test_a_full_disk_fails_the_run_without_hanging_or_renaming(start, small_disk, duration):
     # The writers hit ENOSPC at different moments (stepping, closing): the run never hangs,
     # no file gets its final name, and the manifest (room for it was kept aside) says failed.
     out = small_disk / "run"
@@ -204,9 +250,12 @@ class PeekAt:
         self.path = context.out_dir / "recording.mcap.partial"
 
     def write(self, frame):
-        if frame.index == self.step:
-            time.sleep(0.5)  # the MCAP sink writes on its own thread
-            self.messages = readers.mcap_messages(self.path, recover=True)
+        if frame.index == self.step:  # the run waits here while the MCAP sink's own thread writes
+            self.messages = wait_for(self.read, "an MCAP chunk on disk a few steps in")
+
+    def read(self):
+        messages = readers.mcap_messages(self.path, recover=True)
+        return messages if messages.get("/solids") and messages.get("/stats") else None
 
     def close(self, status):
         pass
@@ -217,22 +266,32 @@ def test_a_run_cut_short_early_leaves_a_readable_mcap(tmp_path):
     # a recovering reader gets (with 1 MB chunks from the start it held none for many steps).
     spec = scenes.load(SCENES / "fountain.toml", ("duration=0.2",))
     peek = PeekAt(5)
-    runner.run(spec, tmp_path, extra_sinks=[peek])
+    result = runner.run(spec, tmp_path, extra_sinks=[peek])
+    assert result.status == "completed", result.error  # the peek's wait for a chunk on disk ended
     assert peek.messages["/solids"] and peek.messages["/stats"]
 
 
 @pytest.mark.parametrize(("signum", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["int", "term"])
-def test_a_signal_to_a_sweep_stops_its_members_and_never_hangs(tmp_path, signum, code):
+def test_a_signal_to_a_sweep_stops_its_members_and_never_hangs(start, tmp_path, signum, code):
     # The pool's members get SIGTERM and close their files; the queued ones never start; the
-    # sweep exits with the signal's code instead of waiting on its pool.
+    # sweep exits with the signal's code instead of waiting on its pool (finish() waits 120 s
+    # at most; the members it stopped say "interrupted", where waiting would let them complete).
     out = tmp_path / "sweep"
     process = start("sweep", SCENES / "fountain.toml", "--set", "seed=1,2,3,4,5,6", "--set", "duration=2",
                     "-j", "2", "--stats-only", out=out)  # fmt: skip
-    wait_for(lambda: len(list(out.glob("*/manifest.json"))) >= 2)
-    time.sleep(1.0)
-    begin = time.monotonic()
+    running = wait_for(lambda: members_running(out), "two members running at once", process=process)
     process.send_signal(signum)
     finish(process, code)
-    assert time.monotonic() - begin < 60
-    statuses = [json.loads(p.read_text())["status"] for p in out.glob("*/manifest.json")]
-    assert statuses and "running" not in statuses and len(statuses) < 6, statuses
+    statuses = {p.parent.name: json.loads(p.read_text())["status"] for p in out.glob("*/manifest.json")}
+    assert statuses and "running" not in statuses.values() and len(statuses) < 6, statuses
+    assert all(statuses[member] == "interrupted" for member in running), statuses
+
+
+def members_running(out) -> list[str] | None:
+    """The sweep members in ``out`` whose manifests say "running", if two are (both pool workers busy)."""
+    running = []
+    for manifest in out.glob("*/manifest.json"):
+        with contextlib.suppress(OSError, ValueError):  # not there yet, or being replaced
+            if json.loads(manifest.read_text())["status"] == "running":
+                running.append(manifest.parent.name)
+    return running if len(running) >= 2 else None
