@@ -9,11 +9,11 @@ import shutil
 import socket
 import subprocess
 import sys
-import time
+import threading
 
 import crashing
 import pytest
-from conftest import SCENES, one_line_error
+from conftest import SCENES, kill_group, one_line_error, wait_for
 from typer.testing import CliRunner
 
 from pipeline import batch
@@ -79,36 +79,35 @@ def free_port() -> int:
         return probe.getsockname()[1]
 
 
+def listening(port: int) -> bool:
+    with socket.socket() as probe:
+        return probe.connect_ex(("127.0.0.1", port)) == 0
+
+
 @pytest.fixture
-def scheduler(tmp_path):
-    pytest.importorskip("distributed")
+def scheduler(tmp_path, processes):
+    """A Dask scheduler as a separate process, once it answers, and a way to start workers for
+    it; every process in its own group, killed with its children (a nanny's worker) at the end."""
+    distributed = pytest.importorskip("distributed")
     port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
     dask = shutil.which("dask", path=os.path.dirname(sys.executable)) or "dask"
-    process = subprocess.Popen(
-        [dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    started = []
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    scheduler_ = processes([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"], **quiet)
+    wait_for(lambda: listening(port), "the Dask scheduler listening", process=scheduler_)
+    with distributed.Client(address, timeout=120):  # it answers a client, not only accepts connections
+        pass
 
     def worker():
         folder = tmp_path / "worker_home"  # a folder with no scenes in it
         folder.mkdir(exist_ok=True)
-        started.append(
-            subprocess.Popen(
-                [dask, "worker", f"tcp://127.0.0.1:{port}", "--nworkers", "1", "--nthreads", "1", "--no-dashboard"],
-                cwd=folder,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-            )
-        )
-        return started[-1]
+        command = [dask, "worker", address, "--nworkers", "1", "--nthreads", "1", "--no-dashboard"]
+        process = processes(command, cwd=folder, **quiet)
+        with distributed.Client(address, timeout=120) as client:  # ready once the scheduler has it
+            client.wait_for_workers(1, timeout=120)
+        return process
 
-    time.sleep(1.0)
-    yield f"tcp://127.0.0.1:{port}", worker
-    for process_ in [*started, process]:
-        process_.kill()
-        process_.wait(timeout=30)
+    yield address, worker
 
 
 @pytest.mark.slow
@@ -124,11 +123,16 @@ def test_a_real_dask_cluster_runs_members_from_their_text_and_never_waits_foreve
     worker = start_worker()
     rows = batch.execute(members(tiny, tmp_path / "out", ["a", "b"]), scheduler=address)
     assert [row["status"] for row in rows] == ["completed", "completed"], rows
-    # The only worker dies mid-sweep: the members still waiting are reported, not waited for.
+    # The only worker dies mid-sweep (once it is demonstrably running a member, it and its
+    # nanny are killed): the members still waiting are reported, not waited for.
     long = [batch.Member.of(f"slow{k}", SCENES / "horseshoe.toml", tmp_path / "slow" / str(k), (), None, ())
             for k in range(3)]  # fmt: skip
-    begin = time.monotonic()
-    killer = subprocess.Popen([sys.executable, "-c", f"import time, os; time.sleep(4); os.kill({worker.pid}, 9)"])
-    rows = batch.execute(long, scheduler=address)
-    killer.wait()
-    assert any(row["status"] == "failed" for row in rows) and time.monotonic() - begin < 90
+    outcome = {}
+    sweep = threading.Thread(target=lambda: outcome.update(rows=batch.execute(long, scheduler=address)), daemon=True)
+    sweep.start()
+    wait_for(lambda: any((tmp_path / "slow").glob("*/manifest.json")), "a member running on the worker")
+    kill_group(worker)
+    sweep.join(timeout=300)  # only the bound on a hang: the watchdog gives up after NO_WORKER_TIMEOUT
+    assert not sweep.is_alive(), "the sweep waited for a worker that will never come"
+    rows = outcome["rows"]
+    assert any(row["status"] == "failed" for row in rows), rows
