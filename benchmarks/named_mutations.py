@@ -7,6 +7,10 @@ factor, a step-size assumption, a mechanism switched off). For each one the scri
 project into a temporary folder, applies the change, runs ``pytest -m "not slow"`` there and
 reports whether the tests failed (killed) or passed (survived). A survivor is a mechanism the
 tests do not specify. The full, undirected study is ``mutmut run`` (see the README).
+
+First, as a control, the same fast suite runs on an unmutated copy: if it fails, every mutation
+would read "killed" whatever it broke, so the script says so in one line and exits with 2
+without trying any. Exit codes: 0 every mutation killed, 1 some survived, 2 no report.
 """
 
 from __future__ import annotations
@@ -21,6 +25,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+
+#: What each copy of the project holds: everything the tests import or read (the benchmarks
+#: too: tests/test_benchmarks.py imports them, and without them its collection fails).
+COPIED = ("sim", "pipeline", "tests", "scenes", "baselines", "benchmarks", "pyproject.toml")
 
 #: name -> (file, original text, mutated text)
 MUTATIONS = {
@@ -143,21 +151,19 @@ def mutate(name: str, folder: Path) -> None:
     target.write_text(text.replace(original, mutated))
 
 
-def killed(name: str) -> tuple[bool, float]:
-    """(whether the fast tests fail with the mutation, seconds).
-
-    Only pytest's "tests failed" exit code (1) counts as a kill: a mutation that breaks
-    collection (exit code 2, a syntax error) is a broken script, not a caught bug.
-    """
+def fast_suite(mutation: str | None) -> tuple[subprocess.CompletedProcess, float]:
+    """Run ``pytest -m "not slow"`` on a copy of the project with ``mutation`` applied (None: the
+    unmodified copy, the control): (pytest's completed process, seconds)."""
     with tempfile.TemporaryDirectory() as scratch:
         folder = Path(scratch)
-        for part in ("sim", "pipeline", "tests", "scenes", "pyproject.toml"):
+        for part in COPIED:
             source = ROOT / part
             if source.is_dir():
                 shutil.copytree(source, folder / part, ignore=shutil.ignore_patterns("__pycache__"))
             else:
                 shutil.copy(source, folder / part)
-        mutate(name, folder)
+        if mutation is not None:
+            mutate(mutation, folder)
         env = dict(os.environ, PYTHONPATH=str(folder))
         began = time.perf_counter()
         done = subprocess.run(
@@ -167,9 +173,39 @@ def killed(name: str) -> tuple[bool, float]:
             capture_output=True,
             text=True,
         )
-        if done.returncode not in (0, 1):
-            raise SystemExit(f"{name}: pytest exited with {done.returncode}\n{done.stdout[-2000:]}")
-        return done.returncode == 1, time.perf_counter() - began
+        return done, time.perf_counter() - began
+
+
+def failures(done: subprocess.CompletedProcess) -> list[str]:
+    """The test ids pytest's short summary (``-ra``, on in pyproject.toml) lists as failed or in error."""
+    return [line.split()[1] for line in done.stdout.splitlines() if line.startswith(("FAILED ", "ERROR "))]
+
+
+def control() -> tuple[str | None, float]:
+    """Run the fast suite unmutated: (None if it passes, else one line saying why there is no
+    report; seconds)."""
+    done, seconds = fast_suite(None)
+    if done.returncode == 0:
+        return None, seconds
+    failed = failures(done)
+    named = f"{len(failed)} failed or in error, e.g. {', '.join(failed[:3])}" if failed else done.stdout.strip()[-300:]
+    line = (
+        f"named_mutations: no report: the unmutated fast suite is red (pytest exit {done.returncode}; {named}), "
+        "so every mutation would read 'killed'; make `pytest -m 'not slow'` pass first"
+    )
+    return line, seconds
+
+
+def killed(name: str) -> tuple[bool, float]:
+    """(whether the fast tests fail with the mutation, seconds).
+
+    Only pytest's "tests failed" exit code (1) counts as a kill: a mutation that breaks
+    collection (exit code 2, a syntax error) is a broken script, not a caught bug.
+    """
+    done, seconds = fast_suite(name)
+    if done.returncode not in (0, 1):
+        raise SystemExit(f"{name}: pytest exited with {done.returncode}\n{done.stdout[-2000:]}")
+    return done.returncode == 1, seconds
 
 
 def main() -> int:
@@ -184,8 +220,13 @@ def main() -> int:
     unknown = [name for name in names if name not in MUTATIONS]
     if unknown:
         raise SystemExit(f"unknown mutation {unknown[0]!r}; see --list")
+    refusal, seconds = control()
+    if refusal is not None:
+        print(refusal, file=sys.stderr)
+        return 2
     survivors = 0
     print("| mutation | result | s |\n|---|---|---|")
+    print(f"| (none: the control) | passed | {seconds:.0f} |", flush=True)
     for name in names:
         caught, seconds = killed(name)
         survivors += not caught
