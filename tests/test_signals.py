@@ -276,10 +276,12 @@ def test_a_signal_to_a_sweep_stops_its_members_and_never_hangs(start, tmp_path, 
     # The pool's members get SIGTERM and close their files; the queued ones never start; the
     # sweep exits with the signal's code instead of waiting on its pool (finish() waits 120 s
     # at most; the members it stopped say "interrupted", where waiting would let them complete).
+    # The signal goes once two members are stepping (their MCAPs show it; the start-up's
+    # moments are the case above).
     out = tmp_path / "sweep"
     process = start("sweep", SCENES / "fountain.toml", "--set", "seed=1,2,3,4,5,6", "--set", "duration=2",
-                    "-j", "2", "--stats-only", out=out)  # fmt: skip
-    running = wait_for(lambda: members_running(out), "two members running at once", process=process)
+                    "-j", "2", "--sink", "mcap", out=out)  # fmt: skip
+    running = wait_for(lambda: members_stepping(out), "two members stepping at once", process=process)
     process.send_signal(signum)
     finish(process, code)
     statuses = {p.parent.name: json.loads(p.read_text())["status"] for p in out.glob("*/manifest.json")}
@@ -287,11 +289,12 @@ def test_a_signal_to_a_sweep_stops_its_members_and_never_hangs(start, tmp_path, 
     assert all(statuses[member] == "interrupted" for member in running), statuses
 
 
-def members_running(out) -> list[str] | None:
-    """The sweep members in ``out`` whose manifests say "running", if two are (both pool workers busy)."""
+def members_stepping(out) -> list[str] | None:
+    """The sweep members in ``out`` that are stepping (manifest "running", some steps in the
+    MCAP), if two are (both pool workers busy)."""
     running = []
     for manifest in out.glob("*/manifest.json"):
         with contextlib.suppress(OSError, ValueError):  # not there yet, or being replaced
-            if json.loads(manifest.read_text())["status"] == "running":
+            if json.loads(manifest.read_text())["status"] == "running" and stepping(manifest.parent):
                 running.append(manifest.parent.name)
     return running if len(running) >= 2 else None
