@@ -157,9 +157,11 @@ class SignalOn:
 
     def _send(self):
         for _ in range(self.repeat):
-            # The run opens and closes its sinks on the main thread, as this one: the handler
-            # runs at the interpreter's next check, before the next kill (never two in one).
-            os.kill(os.getpid(), self.signum)
+            # A real signal to this thread (the run's main thread), whose handler Python runs
+            # before raise_signal returns: each one is handled before the next is sent. (With
+            # a kill() to the process and 10 ms to handle it, one run under load ended before
+            # its handler had run.)
+            signal.raise_signal(self.signum)
 
     def open(self, context):
         if self.moment == "open":
