@@ -52,17 +52,21 @@ MUTATIONS = {
         "return coulomb(along - normal_part, approach, friction) + normal_part",
         "return along",
     ),
-    "lifetime jitter": ("sim/shedding.py", "rng.uniform(-1.0, 1.0, k)", "rng.uniform(0.0, 1.0, k)"),
+    "lifetime jitter": (
+        "sim/shedding.py",
+        "jitter = 2.0 * rng.uniform(step, born, purpose(LIFETIME))[:, 0] - 1.0",
+        "jitter = rng.uniform(step, born, purpose(LIFETIME))[:, 0]",
+    ),
     "puffs born aged (the old head start)": (
         "sim/shedding.py",
         "puffs.age[rows] = 0.0",
-        "puffs.age[rows] = spec.lifetime * spec.lifetime_jitter * rng.random(k)",
+        "puffs.age[rows] = spec.lifetime * spec.lifetime_jitter * rng.uniform(step, born, 9)[:, 0]",
     ),
     "holding mist at solids": ("sim/mist.py", "    hold_at_solids(model, puffs)\n", "\n"),
     "entrainment weight": (
         "sim/mist.py",
-        "air = air + spec.entrainment * neighbors",
-        "air = air + 0.5 * spec.entrainment * neighbors",
+        "air = air + spec.entrainment * cell_mean(",
+        "air = air + 0.5 * spec.entrainment * cell_mean(",
     ),
     "O'Rourke f(gamma)": (
         "sim/pairs.py",
@@ -113,13 +117,13 @@ MUTATIONS = {
     ),
     "speed mist capped at one per step (the old cap)": (
         "sim/shedding.py",
-        "rng.poisson(spec.speed_rate * flown[fast])",
-        "np.minimum(rng.poisson(spec.speed_rate * flown[fast]), 1)",
+        "spec.speed_rate * flown[fast], allowed[fast])",
+        "spec.speed_rate * flown[fast], np.minimum(allowed[fast], 1))",
     ),
     "braking mist per braking step (the old count)": (
         "sim/shedding.py",
-        "rng.poisson(spec.deceleration_per_speed * lost)",
-        "np.ones(len(lost), dtype=np.int64)",
+        "asked = rng.poisson(\n            step, ids[braking], purpose(DECELERATION), spec.deceleration_per_speed * lost, allowed[braking]\n        )",
+        "asked = np.minimum(np.ones(len(lost), dtype=np.int64), allowed[braking])",
     ),
     "drag of a rigid sphere (no deformation)": (
         "sim/drag.py",
@@ -129,7 +133,7 @@ MUTATIONS = {
     "new drops not swept in their first flight": (
         "sim/contacts.py",
         "hits = first_hits(model.solids, start, paths.end[:n] - start, radius[:n])",
-        "hits = first_hits(model.solids, start, paths.end[:n] - start, radius[:n], np.arange(n) < flight.launched)",
+        "hits = first_hits(model.solids, start, paths.end[:n] - start, radius[:n], np.arange(n) < paths.launched)",
     ),
     "one contact round per step": ("sim/contacts.py", "MAX_ROUNDS = 16", "MAX_ROUNDS = 1"),
     "pressed drops bounce": ("sim/pairs.py", "        bounce &= ~pressed\n", "        pass\n"),
@@ -139,6 +143,31 @@ MUTATIONS = {
         "impulse = -2.0 * np.minimum(approach, 0.0)",
     ),
     "restitution smooth law": ("sim/impacts.py", "* np.cos(angle) ** 2", "* np.cos(angle)"),
+    "contacts met with the step's end velocity": (
+        "sim/contacts.py",
+        "    water.velocity[rows] = start + flown[:, None] * (water.velocity[rows] - start)\n",
+        "\n",
+    ),
+    "no gravity after the last contact": (
+        "sim/contacts.py",
+        "    _fall_on(model, water, paths, log, np.setdiff1d(moved, stopped), dt)\n",
+        "\n",
+    ),
+    "equal masses keep a row, not an id": (
+        "sim/pairs.py",
+        "((mass_i == mass_j) & (water.id[ci] < water.id[cj]))",
+        "(mass_i == mass_j)",
+    ),
+    "no pairs after the rounds of pairs, solids only capped there too": (
+        "sim/contacts.py",
+        "MAX_SOLID_ROUNDS = 256",
+        "MAX_SOLID_ROUNDS = 16",
+    ),
+    "whole puffs on the exact boundary": (
+        "sim/shedding.py",
+        "return np.floor(share / puff * (1.0 + PUFF_TOLERANCE))",
+        "return np.floor(share / puff)",
+    ),
 }
 
 

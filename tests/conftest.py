@@ -114,21 +114,40 @@ def kill_group(process: subprocess.Popen) -> None:
             stream.close()
 
 
-@pytest.fixture
-def processes():
-    """``processes(args, **popen_kwargs)`` starts a subprocess that cannot outlive its test: in a
-    process group of its own (``start_new_session``), killed with everything it started when the
-    test ends, however it ends. Signals a test sends go to the process alone, as before."""
-    started: list[subprocess.Popen] = []
+class Processes:
+    """The processes a test starts (``processes(args, **popen)`` or ``processes.start``), each
+    the leader of a process group of its own (``start_new_session``); what is still running in
+    any of those groups when the test ends is ended with it, pass or fail: SIGTERM (falls then
+    closes its files and ends what it started), then SIGKILL. Signals a test sends go to the
+    process alone."""
 
-    def start(args, **kwargs) -> subprocess.Popen:
-        process = subprocess.Popen(args, start_new_session=True, **kwargs)
-        started.append(process)
+    def __init__(self) -> None:
+        self.started: list[subprocess.Popen] = []
+
+    def start(self, args, **popen) -> subprocess.Popen:
+        process = subprocess.Popen(args, start_new_session=True, **popen)
+        self.started.append(process)
         return process
 
-    yield start
-    for process in started:
+    __call__ = start
+
+    def stop(self, process: subprocess.Popen, grace: float = 30.0) -> None:
+        """End ``process`` and everything in its group."""
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(process.pid, signal.SIGTERM)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                process.wait(timeout=grace)
         kill_group(process)
+
+
+@pytest.fixture
+def processes():
+    started = Processes()
+    try:
+        yield started
+    finally:
+        for process in started.started:
+            started.stop(process)
 
 
 def one_line_error(result, code: int = 2) -> str:

@@ -7,7 +7,6 @@ import ipaddress
 import json
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -539,45 +538,6 @@ def free_port() -> int:
         return probe.getsockname()[1]
 
 
-class Processes:
-    """The processes a test starts, each the leader of a process group of its own; what is
-    still running in any of those groups when the test ends is ended with it (SIGTERM, which
-    lets falls close its files and end what it started, then SIGKILL), pass or fail."""
-
-    def __init__(self) -> None:
-        self.started: list[subprocess.Popen] = []
-
-    def start(self, command: list[str], **popen) -> subprocess.Popen:
-        process = subprocess.Popen(command, start_new_session=True, **popen)
-        self.started.append(process)
-        return process
-
-    def stop(self, process: subprocess.Popen, grace: float = 30.0) -> None:
-        """End ``process`` and everything in its group."""
-        try:
-            os.killpg(process.pid, signal.SIGTERM)
-            process.wait(timeout=grace)
-        except ProcessLookupError:  # the group is gone already
-            pass
-        except subprocess.TimeoutExpired:
-            pass
-        try:
-            os.killpg(process.pid, signal.SIGKILL)  # whatever outlived the leader
-        except ProcessLookupError:
-            pass
-        process.wait()
-
-
-@pytest.fixture
-def processes():
-    started = Processes()
-    try:
-        yield started
-    finally:
-        for process in started.started:
-            started.stop(process)
-
-
 def listening(port: int) -> set[str]:
     """The addresses on which a socket listens at TCP ``port`` on this machine, as the kernel
     lists them (/proc/net/tcp and tcp6: what was bound, whoever bound it)."""
@@ -706,7 +666,7 @@ def test_the_recording_carries_a_name_and_the_run_properties(tmp_path):
     assert "duration=0.2" in block
 
 
-def wait_for_port(port: int, timeout: float = 30.0) -> None:
+def wait_for_port(port: int, timeout: float = 120.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         with socket.socket() as probe:

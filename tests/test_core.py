@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 
 import numpy as np
@@ -517,9 +518,9 @@ def test_horseshoe_river_bed_band_triangulates():
 
 
 def test_a_huge_capacity_costs_nothing_until_used():
-    # Arrays are sized to the capacity but only live rows may be touched each step.
-    import time
-
+    # Arrays are sized to the capacity but only live rows may be touched each step: 25 steps of
+    # ~200 drops in a capacity of 20 million grow the resident memory by far less than one
+    # touched column of it (160 MB).
     spec = scene(
         max_particles=20_000_000,
         mist={"max_particles": 20_000_000},
@@ -528,10 +529,15 @@ def test_a_huge_capacity_costs_nothing_until_used():
         materials={"pool": {"absorb": True}},
     )
     model, state = sim.build(spec, rng=np.random.default_rng(0))
-    begin = time.perf_counter()
+    run(spec, 1, state, model)  # kernels and first allocations
+
+    def resident() -> int:
+        return int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+    before = resident()
     _, state, _ = run(spec, 25, state, model)
     assert state.water.count > 0
-    assert time.perf_counter() - begin < 3.0  # 25 steps of ~200 drops; touching 20M rows takes minutes
+    assert resident() - before < 100e6
 
 
 def test_particle_vectors_stay_column_major_through_steps():

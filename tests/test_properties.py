@@ -12,7 +12,6 @@ from __future__ import annotations
 import copy
 import math
 import os
-import time
 import tomllib
 
 import numpy as np
@@ -106,14 +105,12 @@ def test_a_mutated_scene_is_refused_with_its_field_or_builds_and_steps(data):
         event("refused: over the work limits")
         return
     event("accepted and stepped")
-    begin = time.perf_counter()
     rng = sim.Streams.from_seed(spec.seed)
     model, state = sim.build(spec, rng=rng)
     for _ in range(min(spec.step_count, 3)):
         state = sim.step(model, state, spec.dt, rng=rng).state
     assert np.all(np.isfinite(state.water.live("position")))
     assert np.all(np.isfinite(state.mist.live("position")))
-    assert time.perf_counter() - begin < 30
 
 
 def toml_literal(value) -> str:

@@ -7,13 +7,12 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 import rerun as rr
 import soundfile
-from conftest import ROOT, SCENES
+from conftest import ROOT, SCENES, wait_for
 
 import sim
 from pipeline import frames, readers, runner, scenes
@@ -322,13 +321,13 @@ def test_failed_run_is_marked_failed(tmp_path):
 
 
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")
-def test_ctrl_c_on_the_cli_and_a_hard_kill_leave_readable_partials(tmp_path):
+def test_ctrl_c_on_the_cli_and_a_hard_kill_leave_readable_partials(tmp_path, processes):
     env = dict(os.environ, RERUN_STRICT="1")
     command = [sys.executable, "-m", "pipeline.cli", "run", str(SCENES / "horseshoe.toml")]
 
     def start(out):
         # A shell's background job inherits SIGINT ignored; a person's Ctrl-C is never ignored.
-        return subprocess.Popen(
+        return processes(
             [*command, "--out", str(out)],
             cwd=ROOT,
             env=env,
@@ -337,18 +336,16 @@ def test_ctrl_c_on_the_cli_and_a_hard_kill_leave_readable_partials(tmp_path):
             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
         )
 
-    def wait_for_steps(out):
-        deadline = time.time() + 120
-        while time.time() < deadline:
+    def wait_for_steps(out, process):
+        def going() -> bool:
             rrd = out / "recording.rrd.partial"
-            if (out / "recording.mcap.partial").exists() and rrd.exists() and rrd.stat().st_size > 2_000_000:
-                return
-            time.sleep(0.2)
-        raise AssertionError("run did not get going")
+            return (out / "recording.mcap.partial").exists() and rrd.exists() and rrd.stat().st_size > 2_000_000
+
+        wait_for(going, "2 MB of recording", process=process)
 
     interrupted = tmp_path / "interrupted"
     process = start(interrupted)
-    wait_for_steps(interrupted)
+    wait_for_steps(interrupted, process)
     process.send_signal(signal.SIGINT)
     _, stderr = process.communicate(timeout=120)
     assert process.returncode == 130, stderr
@@ -360,7 +357,7 @@ def test_ctrl_c_on_the_cli_and_a_hard_kill_leave_readable_partials(tmp_path):
 
     killed = tmp_path / "killed"
     process = start(killed)
-    wait_for_steps(killed)
+    wait_for_steps(killed, process)
     process.kill()
     process.communicate(timeout=60)
     assert json.loads((killed / "manifest.json").read_text())["status"] == "running"  # never looks complete
