@@ -122,8 +122,8 @@ MUTATIONS = {
     ),
     "braking mist per braking step (the old count)": (
         "sim/shedding.py",
-        "asked = rng.poisson(\n            step, ids[braking], purpose(DECELERATION), spec.deceleration_per_speed * lost,"
-        " allowed[braking]\n        )",
+        "asked = rng.poisson(\n            step, ids[braking], purpose(DECELERATION),"
+        " spec.deceleration_per_speed * lost, allowed[braking]\n        )",
         "asked = np.minimum(np.ones(len(lost), dtype=np.int64), allowed[braking])",
     ),
     "drag of a rigid sphere (no deformation)": (
