@@ -139,12 +139,15 @@ def run(
     live=None,
     limits: scenes.Limits | None = None,
     hold_signals: bool = False,
+    run_id: str | None = None,
 ) -> RunResult:
     """Simulate ``run_spec`` to its duration, recording with ``sinks`` into ``out_dir``; the
     step runs on ``threads`` threads (the results do not depend on it). A run asking for more
     work than ``limits`` raises :class:`~pipeline.scenes.SceneError` before anything is written.
     Ctrl-C and SIGTERM end the run cleanly (:mod:`pipeline.interrupts`); with ``hold_signals``
-    (a command that exits after the run) later signals are ignored instead of raised."""
+    (a command that exits after the run) later signals are ignored instead of raised.
+    ``run_id`` names the run in its manifest and recordings (default: ``out_dir``'s name; a
+    re-run into a scratch folder, as ``falls export`` makes, passes the original run's id)."""
     scenes.check_work(run_spec, limits or scenes.Limits())
     retain_freed_memory()
     spec = run_spec.scene
@@ -173,7 +176,7 @@ def run(
                 scene_sha256=run_spec.source_hash,
                 seed=seed,
                 overrides=run_spec.overrides,
-                run_id=out_dir.name,
+                run_id=run_id or out_dir.name,
                 recording_id=rid,
                 steps=spec.step_count,
                 dt=spec.dt,
@@ -256,7 +259,7 @@ def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, t
         metadata_strings["overrides"] = " ".join(run_spec.overrides)
         metadata_strings["falls"] = manifest.versions["falls"]
         context = RunContext(
-            run_spec, model, seed, out_dir, out_dir.name, manifest.recording_id, metadata_strings, live=live
+            run_spec, model, seed, out_dir, manifest.run_id, manifest.recording_id, metadata_strings, live=live
         )
         chosen: list[Sink] = [stats_sink, *(SINKS[name]() for name in SINKS if name in sinks), *extra_sinks]
         drawn = any(getattr(sink, "draws", True) for sink in chosen)

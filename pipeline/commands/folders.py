@@ -138,6 +138,7 @@ def export_command(
             seed=int(manifest.seed),
             sinks=(format.value,),
             threads=threads or runner.available_cores(),
+            run_id=manifest.run_id or run.resolve().name,  # the cache names the run, not the scratch folder
         )
         if result.status != "completed":
             raise fail(f"export failed: {result.error}", code=1)

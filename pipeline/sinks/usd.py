@@ -1,16 +1,38 @@
 """Point caches for DCC tools: an OpenUSD stage and PLY files per frame.
 
-``recording.usdc`` holds ``/World/Water`` and ``/World/Mist`` as ``UsdGeomPoints`` whose
-positions, velocities, widths (2 x radius), ids and the primvars ``state`` and ``particle_id``
-are sampled at the recorded frames, and ``/World/Solids`` as meshes and spheres. Time codes are
-the water's frame numbers (``timeCodesPerSecond`` = ``recording.fps``): the frame recorded at
-the step ending nearest simulated time k / fps has time code k (mist frames, at their lower
-rate, land on the same axis); recording every step (fps >= 1 / dt) samples at t fps instead.
-Z is up and the unit is the metre, as in the simulation.
+``recording.usdc`` holds ``/World/Water`` and ``/World/Mist`` as ``UsdGeomPoints`` sampled at
+the recorded frames, and ``/World/Solids`` as meshes and spheres. Time codes are the water's
+frame numbers (``timeCodesPerSecond`` = ``recording.fps``): the frame recorded at the step
+ending nearest simulated time k / fps has time code k (mist frames, at their lower rate, land on
+the same axis); recording every step (fps >= 1 / dt) samples at t fps instead. Z is up and the
+unit is the metre, as in the simulation. The root layer names the run (``run_id``: the run
+folder's name, also for a cache that ``falls export`` rebuilt) and its key facts.
+
+Each points prim carries the names DCC importers translate:
+
+* the schema attributes ``points``, ``velocities`` (m/s), ``widths`` (m, drawn diameter) and
+  ``ids`` (the particle id, unique over the run), which importers map to their own names
+  themselves (Houdini's ``P``, ``v``, point size and ``id``; Blender's USD importer,
+  ``usd_reader_points.cc``, to the point cloud's positions, ``velocity``, ``radius`` =
+  width / 2 and ``id``, a 32-bit int). Extra ``v`` or ``id`` primvars would only duplicate
+  them.
+* the primvars ``state`` (int32, :class:`sim.ParticleState`) and ``radius`` (float, m, the
+  physical radius). Blender copies an array primvar into a point attribute only if its type
+  has a Blender counterpart (float, int32, uint8, float3, colour, bool, quaternion ...; there
+  is no 64-bit integer attribute), and its point reader stops at the first primvar it cannot
+  convert: the int64 ``particle_id`` primvar of earlier stages dropped itself and every
+  primvar after it (``state``). So no primvar here is 64-bit; the id travels in ``ids``
+  (exact in Blender's int32 while ids stay below 2**31).
+* mist is drawn ``2 x recording.mist_display_radius`` wide (its puffs are tens of microns):
+  ``widths`` are display widths, ``primvars:radius`` the physical size.
+* ``extent``: the bounds of every point's sphere (half its width around it), as UsdGeom
+  computes it; a frame with no points gets UsdGeom's empty range (min +FLT_MAX, max -FLT_MAX),
+  which bounding-box caches read as "nothing here".
 
 ``ply/water_00042.ply`` (and ``mist_``) hold one recorded frame each: binary little-endian
-PLY vertices with x, y, z, vx, vy, vz, radius, state and id, the lowest common denominator of
-point-cloud readers.
+PLY vertices with x, y, z, vx, vy, vz (m/s), radius (physical, m), pscale (the drawn radius,
+m: Houdini's point size; the mist's display radius), state (uint8) and id (int32), the lowest
+common denominator of point-cloud readers.
 """
 
 from __future__ import annotations
@@ -60,7 +82,10 @@ class UsdSink:
         stage.SetDefaultPrim(world.GetPrim())
         layer = stage.GetRootLayer()
         layer.documentation = f"falls run {context.run_id}: scene {context.run.scene.name}, seed {context.seed}"
-        layer.customLayerData = {key: str(value) for key, value in context.metadata.items()}
+        layer.customLayerData = {key: str(value) for key, value in context.metadata.items()} | {
+            "run_id": context.run_id
+        }
+        self.mist_radius = float(context.run.recording.mist_display_radius)
         self.points = {}
         for name, color in (("Water", WATER_COLOR), ("Mist", MIST_COLOR)):
             points = UsdGeom.Points.Define(stage, f"/World/{name}")
@@ -68,7 +93,7 @@ class UsdSink:
             api = UsdGeom.PrimvarsAPI(points)
             primvars = (
                 api.CreatePrimvar("state", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.vertex),
-                api.CreatePrimvar("particle_id", Sdf.ValueTypeNames.Int64Array, UsdGeom.Tokens.vertex),
+                api.CreatePrimvar("radius", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex),
             )
             self.points[name] = (points, *primvars)
         self._define_solids()
@@ -112,22 +137,20 @@ class UsdSink:
         self.frames += 1
 
     def _sample(self, name: str, drawn: Drawn, code: float) -> None:
-        from pxr import Vt
+        from pxr import UsdGeom, Vt
 
-        points, state, particle_id = self.points[name]
-        position = np.ascontiguousarray(drawn.position, dtype=np.float32)
-        points.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(position), code)
+        points, state, radius = self.points[name]
+        position = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(drawn.position, dtype=np.float32))
+        shown = drawn.radius if name == "Water" else np.full(len(drawn), self.mist_radius)
+        widths = Vt.FloatArray.FromNumpy((2.0 * shown).astype(np.float32))
+        points.GetPointsAttr().Set(position, code)
         points.GetVelocitiesAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(drawn.velocity)), code)
-        points.GetWidthsAttr().Set(Vt.FloatArray.FromNumpy(2.0 * drawn.radius.astype(np.float32)), code)
+        points.GetWidthsAttr().Set(widths, code)
         points.GetIdsAttr().Set(Vt.Int64Array.FromNumpy(drawn.id.astype(np.int64)), code)
         state.Set(Vt.IntArray.FromNumpy(drawn.state.astype(np.int32)), code)
-        particle_id.Set(Vt.Int64Array.FromNumpy(drawn.id.astype(np.int64)), code)
-        if len(position):
-            low, high = position.min(axis=0), position.max(axis=0)
-            pad = float(drawn.radius.max())
-            points.GetExtentAttr().Set([tuple(map(float, low - pad)), tuple(map(float, high + pad))], code)
-        else:
-            points.GetExtentAttr().Set([(0.0, 0.0, 0.0), (0.0, 0.0, 0.0)], code)
+        radius.Set(Vt.FloatArray.FromNumpy(drawn.radius.astype(np.float32)), code)
+        # UsdGeom's own bounds of the points' spheres (the empty range for no points).
+        points.GetExtentAttr().Set(UsdGeom.Points.ComputeExtent(position, widths), code)
 
     def close(self, status: str) -> None:
         self.stage.GetRootLayer().customLayerData = {
@@ -153,6 +176,7 @@ class PlySink:
         self.folder.mkdir(parents=True)
         self.counts = {"water": 0, "mist": 0}
         self.fps = context.run.recording.fps
+        self.display_radius = {"water": None, "mist": float(context.run.recording.mist_display_radius)}
 
     def write(self, frame: StepFrame) -> None:
         if frame.drawing is None:
@@ -160,7 +184,7 @@ class PlySink:
         number = round(frame.time * self.fps)  # the frame number, as the stage's time code
         for name, drawn in (("water", frame.drawing.water), ("mist", frame.drawing.mist)):
             if drawn is not None:
-                write_ply(self.folder / f"{name}_{number:05d}.ply", drawn, frame.time)
+                write_ply(self.folder / f"{name}_{number:05d}.ply", drawn, frame.time, self.display_radius[name])
                 self.counts[name] += 1
 
     def close(self, status: str) -> None:
@@ -168,21 +192,23 @@ class PlySink:
 
 
 PLY_DTYPE = np.dtype(
-    [(name, "<f4") for name in ("x", "y", "z", "vx", "vy", "vz", "radius")] + [("state", "u1"), ("id", "<u4")]
+    [(name, "<f4") for name in ("x", "y", "z", "vx", "vy", "vz", "radius", "pscale")] + [("state", "u1"), ("id", "<i4")]
 )
 
 
-def write_ply(path: Path, drawn: Drawn, time: float) -> None:
-    """One frame's particles as a binary little-endian PLY file (plyfile)."""
+def write_ply(path: Path, drawn: Drawn, time: float, display_radius: float | None = None) -> None:
+    """One frame's particles as a binary little-endian PLY file (plyfile); ``pscale`` is the
+    drawn radius: ``display_radius`` m for all (mist), else each particle's own radius."""
     from plyfile import PlyData, PlyElement
 
     records = np.empty(len(drawn), dtype=PLY_DTYPE)
     for k, axis in enumerate("xyz"):
         records[axis] = drawn.position[:, k]
         records[f"v{axis}"] = drawn.velocity[:, k] if len(drawn.velocity) else 0.0
-    if len(drawn) and int(drawn.id.max()) >= 2**32:  # PLY has no 64-bit integers
-        raise ValueError("particle ids beyond 2^32 do not fit a PLY uint property; use the usd sink")
+    if len(drawn) and int(drawn.id.max()) >= 2**31:  # PLY has no 64-bit integers; DCC ids are int32
+        raise ValueError("particle ids beyond 2^31 do not fit a PLY int property; use the usd sink")
     records["radius"], records["state"], records["id"] = drawn.radius, drawn.state, drawn.id
+    records["pscale"] = drawn.radius if display_radius is None else display_radius
     element = PlyElement.describe(records, "vertex")
     PlyData([element], text=False, byte_order="<", comments=[f"falls frame at t = {time:.6f} s, Z up, metres"]).write(
         str(path)
