@@ -80,7 +80,7 @@ def test_the_stage_holds_the_recorded_frames_of_the_mcap(recorded):
             widths = np.array(points.GetWidthsAttr().Get(code))
             shown = records["radius"] if name == "Water" else spec.recording.mist_display_radius
             assert np.allclose(widths, 2 * shown) and len(widths) == len(records)
-            assert np.array_equal(np.array(primvars.GetPrimvar("radius").Get(code)), records["radius"])
+            assert np.array_equal(np.array(primvars.GetPrimvar("physical_radius").Get(code)), records["radius"])
             ids = np.array(points.GetIdsAttr().Get(code))
             assert len(ids) == len(records) and len(np.unique(ids)) == len(ids)
             state = primvars.GetPrimvar("state").Get(code)
@@ -104,7 +104,8 @@ def test_points_carry_names_dcc_importers_keep(recorded):
     for name in ("Water", "Mist"):
         points = UsdGeom.Points(stage.GetPrimAtPath(f"/World/{name}"))
         primvars = {pv.GetPrimvarName(): str(pv.GetTypeName()) for pv in UsdGeom.PrimvarsAPI(points).GetPrimvars()}
-        assert {"state", "radius"} <= set(primvars)
+        assert {"state", "physical_radius"} <= set(primvars)
+        assert not {"radius", "velocity", "id"} & set(primvars)  # what Blender's importer fills itself
         assert set(primvars.values()) <= BLENDER_PRIMVAR_TYPES, primvars
         for attribute in (points.GetVelocitiesAttr(), points.GetWidthsAttr(), points.GetIdsAttr()):
             assert attribute.GetTimeSamples() == points.GetPointsAttr().GetTimeSamples()

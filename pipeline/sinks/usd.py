@@ -16,15 +16,16 @@ Each points prim carries the names DCC importers translate:
   ``usd_reader_points.cc``, to the point cloud's positions, ``velocity``, ``radius`` =
   width / 2 and ``id``, a 32-bit int). Extra ``v`` or ``id`` primvars would only duplicate
   them.
-* the primvars ``state`` (int32, :class:`sim.ParticleState`) and ``radius`` (float, m, the
-  physical radius). Blender copies an array primvar into a point attribute only if its type
+* the primvars ``state`` (int32, :class:`sim.ParticleState`) and ``physical_radius`` (float,
+  m; not ``radius``, which Blender's importer would copy over the radius it takes from the
+  widths, shrinking the mist to its physical size). Blender copies an array primvar into a point attribute only if its type
   has a Blender counterpart (float, int32, uint8, float3, colour, bool, quaternion ...; there
   is no 64-bit integer attribute), and its point reader stops at the first primvar it cannot
   convert: the int64 ``particle_id`` primvar of earlier stages dropped itself and every
   primvar after it (``state``). So no primvar here is 64-bit; the id travels in ``ids``
   (exact in Blender's int32 while ids stay below 2**31).
 * mist is drawn ``2 x recording.mist_display_radius`` wide (its puffs are tens of microns):
-  ``widths`` are display widths, ``primvars:radius`` the physical size.
+  ``widths`` are display widths, ``primvars:physical_radius`` the physical size.
 * ``extent``: the bounds of every point's sphere (half its width around it), as UsdGeom
   computes it; a frame with no points gets UsdGeom's empty range (min +FLT_MAX, max -FLT_MAX),
   which bounding-box caches read as "nothing here".
@@ -93,7 +94,7 @@ class UsdSink:
             api = UsdGeom.PrimvarsAPI(points)
             primvars = (
                 api.CreatePrimvar("state", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.vertex),
-                api.CreatePrimvar("radius", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex),
+                api.CreatePrimvar("physical_radius", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex),
             )
             self.points[name] = (points, *primvars)
         self._define_solids()
@@ -139,7 +140,7 @@ class UsdSink:
     def _sample(self, name: str, drawn: Drawn, code: float) -> None:
         from pxr import UsdGeom, Vt
 
-        points, state, radius = self.points[name]
+        points, state, physical_radius = self.points[name]
         position = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(drawn.position, dtype=np.float32))
         shown = drawn.radius if name == "Water" else np.full(len(drawn), self.mist_radius)
         widths = Vt.FloatArray.FromNumpy((2.0 * shown).astype(np.float32))
@@ -148,7 +149,7 @@ class UsdSink:
         points.GetWidthsAttr().Set(widths, code)
         points.GetIdsAttr().Set(Vt.Int64Array.FromNumpy(drawn.id.astype(np.int64)), code)
         state.Set(Vt.IntArray.FromNumpy(drawn.state.astype(np.int32)), code)
-        radius.Set(Vt.FloatArray.FromNumpy(drawn.radius.astype(np.float32)), code)
+        physical_radius.Set(Vt.FloatArray.FromNumpy(drawn.radius.astype(np.float32)), code)
         # UsdGeom's own bounds of the points' spheres (the empty range for no points).
         points.GetExtentAttr().Set(UsdGeom.Points.ComputeExtent(position, widths), code)
 
