@@ -72,7 +72,7 @@ def available_cores() -> int:
 
 def package_versions() -> dict[str, str]:
     versions = {"python": platform.python_version()}
-    for name in ("falls", "numpy", "scipy", "rerun-sdk", "mcap", "mcap-protobuf-support", "protobuf", "soundfile"):
+    for name in ("falls", "numpy", "scipy", "rerun-sdk", "foxglove-sdk", "soundfile"):
         try:
             versions[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
@@ -140,6 +140,7 @@ def run(
     limits: scenes.Limits | None = None,
     hold_signals: bool = False,
     run_id: str | None = None,
+    foxglove=None,
 ) -> RunResult:
     """Simulate ``run_spec`` to its duration, recording with ``sinks`` into ``out_dir``; the
     step runs on ``threads`` threads (the results do not depend on it). A run asking for more
@@ -147,7 +148,9 @@ def run(
     Ctrl-C and SIGTERM end the run cleanly (:mod:`pipeline.interrupts`); with ``hold_signals``
     (a command that exits after the run) later signals are ignored instead of raised.
     ``run_id`` names the run in its manifest and recordings (default: ``out_dir``'s name; a
-    re-run into a scratch folder, as ``falls export`` makes, passes the original run's id)."""
+    re-run into a scratch folder, as ``falls export`` makes, passes the original run's id).
+    ``live`` streams the Rerun recording to a viewer (:class:`pipeline.viewer.Live`), ``foxglove``
+    serves the MCAP's channels to Foxglove (:class:`pipeline.sinks.mcap.FoxgloveServe`)."""
     scenes.check_work(run_spec, limits or scenes.Limits())
     retain_freed_memory()
     spec = run_spec.scene
@@ -206,7 +209,7 @@ def run(
                 manifest.write(out_dir / "manifest.json")
             raise
         manifest, files, summary = _simulate(
-            run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, threads, live, framer, guard
+            run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, threads, (live, foxglove), framer, guard
         )
         manifest = dataclasses.replace(
             manifest, signal=guard.signal_name, files=files, totals=summary.get("totals", {})
@@ -238,11 +241,12 @@ def _locked(out_dir: Path):
         os.close(handle)
 
 
-def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, threads, live, framer, guard):
+def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, threads, views, framer, guard):
     """Open the sinks, step the scene and close the sinks: (the manifest with how the run went,
     the files written, statistics). A signal (``guard``) or an error at any moment, opening the
     sinks included, ends the run as "interrupted" or "failed"; from the closing on, signals are
-    held until the files are closed and, only if the run completed, renamed to their final names."""
+    held until the files are closed and, only if the run completed, renamed to their final names.
+    ``views``: the live Rerun view and the Foxglove server asked for (each None if not)."""
     spec = run_spec.scene
     status, error, steps_done, trace = "completed", None, 0, None
     stats_sink = StatsSink()
@@ -258,8 +262,17 @@ def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, t
         }
         metadata_strings["overrides"] = " ".join(run_spec.overrides)
         metadata_strings["falls"] = manifest.versions["falls"]
+        live, foxglove = views
         context = RunContext(
-            run_spec, model, seed, out_dir, manifest.run_id, manifest.recording_id, metadata_strings, live=live
+            run_spec,
+            model,
+            seed,
+            out_dir,
+            manifest.run_id,
+            manifest.recording_id,
+            metadata_strings,
+            live=live,
+            foxglove=foxglove,
         )
         chosen: list[Sink] = [stats_sink, *(SINKS[name]() for name in SINKS if name in sinks), *extra_sinks]
         drawn = any(getattr(sink, "draws", True) for sink in chosen)

@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import json
 import os
+import queue
 import signal
+import socket
+import struct
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -14,6 +18,7 @@ import pytest
 import rerun as rr
 import soundfile
 from conftest import ROOT, SCENES
+from typer.testing import CliRunner
 
 import sim
 from pipeline import frames, readers, runner, scenes
@@ -144,6 +149,151 @@ def test_mcap_point_positions_match_the_rrd(recorded):
     _, vectors = readers.rrd_column(result.out_dir / "recording.rrd", "/world/water", "Arrows3D:vectors")
     tips = origins[-1].reshape(-1, 3) + vectors[-1].reshape(-1, 3)
     assert np.allclose(np.column_stack([last["x"], last["y"], last["z"]]), tips, atol=1e-5)
+
+
+def test_mcap_decodes_with_foxglove_s_own_protobuf_classes(recorded):
+    """The SDK's schemas are Foxglove's: the compiled foxglove-schemas-protobuf classes (not
+    the file's own descriptors) read the same points, log lines and solids."""
+    from foxglove_schemas_protobuf.Log_pb2 import Log
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from mcap.reader import make_reader
+
+    result = recorded["obstacle"]
+    classes = {"foxglove.PointCloud": PointCloud, "foxglove.Log": Log, "foxglove.SceneUpdate": SceneUpdate}
+    seen: dict[str, int] = {}
+    with open(result.out_dir / "recording.mcap", "rb") as stream:
+        for schema, channel, message in make_reader(stream).iter_messages():
+            if schema.name in classes:
+                decoded = classes[schema.name].FromString(message.data)
+                seen[channel.topic] = seen.get(channel.topic, 0) + 1
+                if schema.name == "foxglove.PointCloud":
+                    assert decoded.frame_id == "world" and len(decoded.data) % decoded.point_stride == 0
+    assert seen["/water"] == result.manifest["frames"] and seen["/solids"] == 1 and seen["/events/log"] > 0
+
+
+def test_mcap_carries_the_sound_as_raw_audio_equal_to_the_wav(recorded):
+    """/audio/impacts holds impacts.wav as foxglove.RawAudio: 16-bit PCM blocks, stamped with
+    their start, that join into the WAV's samples (to the 16-bit step) over its whole length."""
+    result = recorded["obstacle"]
+    wav, rate = soundfile.read(result.out_dir / "impacts.wav", dtype="float32", always_2d=True)
+    blocks = readers.mcap_messages(result.out_dir / "recording.mcap")["/audio/impacts"]
+    assert {(b.format, b.sample_rate, b.number_of_channels) for b in blocks} == {("pcm-s16", rate, wav.shape[1])}
+    pcm = np.concatenate([np.frombuffer(b.data, dtype="<i2") for b in blocks]).reshape(-1, wav.shape[1])
+    assert pcm.shape == wav.shape and np.abs(pcm).max() > 30  # the impacts are audible
+    assert np.abs(pcm / 32767.0 - wav).max() <= 0.5 / 32767 + 1e-7
+    starts = [b.timestamp.seconds * 10**9 + b.timestamp.nanos for b in blocks]
+    lengths = [len(b.data) // (2 * wav.shape[1]) for b in blocks]
+    assert starts == [round(n * 1e9 / rate) for n in np.cumsum([0, *lengths[:-1]])]  # contiguous, in order
+
+
+@pytest.mark.parametrize(("choice", "written"), [("zstd", "zstd"), ("lz4", "lz4"), ("none", "")])
+def test_mcap_chunks_are_compressed_as_the_scene_asks(tmp_path, choice, written):
+    from mcap.reader import make_reader
+
+    spec = scenes.load(SCENES / "obstacle.toml", ("duration=0.1", f'recording.mcap_compression="{choice}"'))
+    runner.run(spec, tmp_path, sinks=("mcap",))
+    with open(tmp_path / "recording.mcap", "rb") as stream:
+        chunks = make_reader(stream).get_summary().chunk_indexes
+    assert chunks and {chunk.compression for chunk in chunks} == {written}
+    assert readers.check_mcap(tmp_path / "recording.mcap")[0]
+    assert len(readers.mcap_messages(tmp_path / "recording.mcap")["/stats"]) == spec.scene.step_count
+
+
+def foxglove_client(urls: queue.Queue, topic: str, received: dict) -> None:
+    """A Foxglove WebSocket client (the `websockets` package): connect to the first address
+    put in ``urls``, subscribe to ``topic`` once advertised and keep its first message
+    (``received["message"]``: log time ns, payload) and the port; errors go to
+    ``received["error"]``. Every wait is bounded."""
+    from websockets.sync.client import connect
+
+    try:
+        url = urls.get(timeout=300)
+        received["port"] = int(url.rsplit(":", 1)[1])
+        with connect(url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], open_timeout=60) as ws:
+            for _ in range(10_000):
+                frame = ws.recv(timeout=120)
+                if isinstance(frame, str):
+                    message = json.loads(frame)
+                    chosen = [c for c in message.get("channels", []) if c["topic"] == topic]
+                    if message["op"] == "advertise" and chosen:
+                        received["channel"] = chosen[0]
+                        subscription = {"id": 7, "channelId": chosen[0]["id"]}
+                        ws.send(json.dumps({"op": "subscribe", "subscriptions": [subscription]}))
+                elif frame[0] == 1 and struct.unpack_from("<I", frame, 1)[0] == 7:  # message data, ours
+                    received["message"] = (struct.unpack_from("<Q", frame, 5)[0], bytes(frame[13:]))
+                    return
+    except BaseException as error:
+        received["error"] = error
+
+
+def test_the_live_foxglove_server_serves_the_water_and_closes_its_port(tmp_path):
+    """With a FoxgloveServe, the MCAP's channels are served over Foxglove's WebSocket
+    protocol while the run goes: a real client subscribes to /water and gets a PointCloud of
+    the first frame; when the run has returned, the port refuses connections and no thread
+    of the run is left."""
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+
+    from pipeline.sinks.mcap import FoxgloveServe
+
+    urls: queue.Queue = queue.Queue()
+    received: dict = {}
+    before = set(threading.enumerate())
+    client = threading.Thread(target=foxglove_client, args=(urls, "/water", received), daemon=True)
+    client.start()
+    spec = scenes.load(SCENES / "obstacle.toml", ("duration=0.2",))
+    served = FoxgloveServe(port=0, wait=300, announce=urls.put)  # the run starts once the client subscribed
+    result = runner.run(spec, tmp_path, sinks=("mcap",), foxglove=served)
+    client.join(timeout=300)
+    assert result.status == "completed" and "error" not in received, received.get("error")
+    assert received["channel"]["encoding"] == "protobuf" and received["channel"]["schemaName"] == "foxglove.PointCloud"
+    stamp, payload = received["message"]
+    cloud = PointCloud.FromString(payload)
+    assert cloud.point_stride == 33 and cloud.frame_id == "world" and len(cloud.data) % 33 == 0
+    first = readers.mcap_messages(tmp_path / "recording.mcap")["/water"][0]
+    assert stamp == first.timestamp.seconds * 10**9 + first.timestamp.nanos and cloud.data == first.data
+    with pytest.raises(ConnectionRefusedError):
+        socket.create_connection(("127.0.0.1", received["port"]), timeout=10).close()
+    assert set(threading.enumerate()) <= before
+
+
+def test_falls_run_foxglove_prints_the_address_and_refuses_what_cannot_serve(tmp_path):
+    from pipeline.commands import app
+
+    obstacle, short = str(SCENES / "obstacle.toml"), "duration=0.02"
+    done = CliRunner().invoke(
+        app,
+        [
+            "run",
+            obstacle,
+            "--set",
+            short,
+            "--sink",
+            "mcap",
+            "--foxglove",
+            "--foxglove-port",
+            "0",
+            "--out",
+            str(tmp_path / "a"),
+        ],
+    )
+    assert done.exit_code == 0, done.output
+    assert "ws://127.0.0.1:" in done.output and "completed: obstacle" in done.output
+    with socket.socket() as taken:  # a port something listens on already
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        cases = [
+            (["--sink", "audio", "--foxglove"], "keep the mcap sink"),
+            (["--foxglove-wait", "5"], "--foxglove-wait needs --foxglove"),
+            (["--foxglove", "--bind", "localhost"], "--bind: expected an IP address"),
+            (["--foxglove", "--foxglove-port", str(port)], f"--foxglove-port {port}: cannot listen"),
+        ]
+        for extra, message in cases:
+            done = CliRunner().invoke(app, ["run", obstacle, "--set", short, "--out", str(tmp_path / "b"), *extra])
+            assert done.exit_code == 2 and message in done.output, (extra, done.output)
+            assert len(done.output.strip().splitlines()) == 1
+    assert not (tmp_path / "b").exists()
 
 
 def test_mcap_converts_to_a_verifying_rrd_with_points_and_logs(recorded, tmp_path):
@@ -390,8 +540,8 @@ def _synth(times, energies, radii, pans, duration=1.0, seed=0):
 
 
 class Listener:
-    """A sink that embeds the run's sound, as the Rerun sink does (and an MCAP sink will, as
-    Foxglove RawAudio): it keeps what the runner hands it, and whether it had closed by then."""
+    """A sink that embeds the run's sound, as the Rerun sink (an AssetAudio) and the MCAP sink
+    (Foxglove RawAudio) do: it keeps what the runner hands it, and whether it had closed by then."""
 
     name = "listener"
     draws = False

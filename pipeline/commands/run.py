@@ -9,7 +9,6 @@ import typer
 
 from pipeline import viewer
 from pipeline.commands.common import (
-    BindOption,
     SeedOption,
     SetOption,
     address_port,
@@ -23,6 +22,8 @@ from pipeline.defaults import DEFAULT_SINKS, MAX_STEPS, SinkName
 
 #: A run whose recordings can pass this many bytes says so before it starts.
 LARGE_RECORDING = 2e9
+#: The Foxglove WebSocket server's port unless --foxglove-port says otherwise (Foxglove's default).
+FOXGLOVE_PORT = 8765
 
 
 @app.command("run")
@@ -67,7 +68,30 @@ def run_command(
     grpc_port: Annotated[
         int, typer.Option(min=1, max=65535, help="gRPC port for --serve and --spawn.")
     ] = viewer.GRPC_PORT,
-    bind: BindOption = viewer.DEFAULT_BIND,
+    foxglove: Annotated[
+        bool,
+        typer.Option(
+            "--foxglove", help="Also serve the MCAP's channels live to Foxglove (WebSocket on --foxglove-port)."
+        ),
+    ] = False,
+    foxglove_port: Annotated[
+        int, typer.Option(min=0, max=65535, help="Foxglove WebSocket port for --foxglove (0: any free port).")
+    ] = FOXGLOVE_PORT,
+    foxglove_wait: Annotated[
+        float,
+        typer.Option(
+            min=0.0,
+            max=3600.0,
+            help="With --foxglove: wait up to this many s for Foxglove to subscribe before the first step.",
+        ),
+    ] = 0.0,
+    bind: Annotated[
+        str,
+        typer.Option(
+            help="Address --serve's web viewer and gRPC server and --foxglove's server listen on (0.0.0.0: every "
+            "interface, reachable from other machines).",
+        ),
+    ] = viewer.DEFAULT_BIND,
     max_steps: Annotated[int, typer.Option(min=1, help="Refuse a run of more steps than this (duration / dt).")] = (
         MAX_STEPS
     ),
@@ -80,7 +104,9 @@ def run_command(
 
     `--spawn`, `--connect` and `--serve` stream the run to a viewer while it goes, as well as
     writing the files. `--serve` listens on 127.0.0.1 (this machine only) unless `--bind`
-    names another address.
+    names another address. `--foxglove` serves the MCAP's channels (points, log, solids,
+    statistics) to Foxglove over its WebSocket protocol on the same address and prints the
+    `ws://` address to open (Open connection > Foxglove WebSocket); it stops with the run.
 
     Examples:
 
@@ -93,8 +119,11 @@ def run_command(
         falls run scenes/horseshoe.toml --serve
 
         falls run scenes/horseshoe.toml --serve --bind 0.0.0.0
+
+        falls run scenes/horseshoe.toml --foxglove --foxglove-wait 60
     """
     live = live_view(spawn, connect, serve, web_port, grpc_port, bind)
+    fox = foxglove_view(foxglove, foxglove_port, foxglove_wait, bind, live)
     import sim
     from pipeline import frames, interrupts, runner, scenes
 
@@ -112,6 +141,8 @@ def run_command(
     chosen = [s.value for s in sink] if sink else list(DEFAULT_SINKS)
     if live is not None and "rerun" not in chosen:
         raise fail("--spawn, --connect and --serve stream the Rerun recording: keep the rerun sink")
+    if fox is not None and "mcap" not in chosen:
+        raise fail("--foxglove serves the MCAP's channels: keep the mcap sink")
     largest = frames.largest_recording(run_spec.recording, run_spec.scene, tuple(chosen))
     if largest > LARGE_RECORDING:
         typer.echo(
@@ -131,6 +162,7 @@ def run_command(
             live=live,
             limits=limits,
             hold_signals=True,
+            foxglove=fox,
         )
     except OSError as error:  # the output folder cannot be made or written
         raise fail(f"{out_dir}: cannot write the run there: {error.strerror or error}") from None
@@ -176,3 +208,31 @@ def live_view(
             raise fail("--web-port and --grpc-port must differ")
         return viewer.Live(viewer.LiveMode.SERVE, serve=web_serve(bind, web_port, grpc_port))
     return None
+
+
+def foxglove_view(on: bool, port: int, wait: float, bind: str, live: viewer.Live | None):
+    """The Foxglove server asked for (a :class:`pipeline.sinks.mcap.FoxgloveServe`), or None;
+    exit 2 for an address that is not one, or a port that something already listens on there
+    (or that --serve uses)."""
+    if not on:
+        if wait:
+            raise fail("--foxglove-wait needs --foxglove")
+        return None
+    try:
+        address = viewer.bind_address(bind)
+    except ValueError as error:
+        raise fail(str(error)) from None
+    if live is not None and live.mode is viewer.LiveMode.SERVE and port in (live.serve.web_port, live.serve.grpc_port):
+        raise fail(f"--foxglove-port {port}: --serve uses it")
+    if port:
+        import socket
+
+        family = socket.AF_INET6 if ":" in address else socket.AF_INET
+        with socket.socket(family, socket.SOCK_STREAM) as probe:
+            try:
+                probe.bind((address, port))
+            except OSError as error:
+                raise fail(f"--foxglove-port {port}: cannot listen on {address}: {error.strerror or error}") from None
+    from pipeline.sinks.mcap import FoxgloveServe
+
+    return FoxgloveServe(bind=address, port=port, wait=wait)

@@ -51,6 +51,8 @@ class RunContext:
     files: dict[str, Path] = field(default_factory=dict)
     #: Stream the Rerun recording to a viewer too (see :class:`pipeline.viewer.Live`).
     live: object | None = None
+    #: Serve the MCAP's channels to Foxglove too (see :class:`pipeline.sinks.mcap.FoxgloveServe`).
+    foxglove: object | None = None
 
     def partial_path(self, name: str) -> Path:
         """Where a sink writes ``name`` until the run completes."""

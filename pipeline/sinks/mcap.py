@@ -1,4 +1,9 @@
-"""MCAP sink: the run as ``recording.mcap``, readable by Foxglove and by Rerun's importer.
+"""MCAP sink: the run as ``recording.mcap``, readable by Foxglove and by Rerun's importer, and
+optionally served live to Foxglove while the run goes.
+
+Written with the Foxglove SDK (``foxglove-sdk``): typed channels of Foxglove's protobuf
+schemas and JSON-schema channels, logged into a context of the run's own that an MCAP writer
+(and, with ``falls run --foxglove``, the SDK's WebSocket server) reads.
 
 Topics (log time = simulation time in ns):
     /water            foxglove.PointCloud per recorded frame (see pipeline.frames); packed
@@ -9,12 +14,19 @@ Topics (log time = simulation time in ns):
                       solid, outcome (every step with impacts)
     /events/log       foxglove.Log of notable events
     /events/records   JSON (schema falls.EventRecord): per step and kind, count and summary
-    /stats            JSON (schema falls.StepStats): every statistic of every step
+    /stats            JSON (schema falls.StepStats): every declared statistic of every step
+                      (:mod:`sim.events`), each described in the schema
     /solids           foxglove.SceneUpdate, once at t = 0
+    /audio/impacts    foxglove.RawAudio: the run's sound (impacts.wav) in blocks of
+                      :data:`AUDIO_BLOCK_SECONDS`, 16-bit PCM (the one format Foxglove plays),
+                      each stamped with its start; written when the run closes, as the sound
+                      is made then (see :class:`pipeline.sinks.base.Sink`)
 Metadata ``run`` holds the manifest's key facts; the scene file is attached as ``scene.toml``.
 
-Serialisation, compression and disk writes run on a background thread (they release the GIL),
-so recording overlaps the next simulation step; message order is preserved.
+Building the messages and the SDK's writing (serialisation, chunk compression, disk writes)
+run on a background thread, so recording overlaps the next simulation step; message order is
+preserved. The first chunk is flushed after the first step, so that a run stopped within its
+first second (killed, out of memory) still leaves a readable file.
 """
 
 from __future__ import annotations
@@ -22,15 +34,12 @@ from __future__ import annotations
 import functools
 import json
 import queue
+import sys
 import threading
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
-from foxglove_schemas_protobuf.Log_pb2 import Log
-from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
-from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
-from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-from mcap.writer import CompressionType, Writer
-from mcap_protobuf.schema import build_file_descriptor_set
 
 import sim
 import sim.events
@@ -41,33 +50,18 @@ from pipeline.sinks.base import (
     SOLID_COLOR,
     STATE_COLORS,
     RunContext,
+    Sound,
     StepFrame,
     solid_drawables,
     time_ns,
 )
 
-F32, U8 = PackedElementField.FLOAT32, PackedElementField.UINT8
 WATER_DTYPE = np.dtype(
     [(name, "<f4") for name in ("x", "y", "z", "vx", "vy", "vz", "radius")]
     + [(name, "u1") for name in ("state", "red", "green", "blue", "alpha")]
 )
 MIST_DTYPE = np.dtype([(name, "<f4") for name in ("x", "y", "z", "radius")])
 IMPACT_DTYPE = np.dtype([(name, "<f4") for name in ("x", "y", "z", "speed", "angle", "mass", "solid", "outcome")])
-COMPRESSION = {
-    Compression.LZ4: CompressionType.LZ4,
-    Compression.ZSTD: CompressionType.ZSTD,
-    Compression.NONE: CompressionType.NONE,
-}
-LOG_LEVELS = {"INFO": Log.INFO, "WARN": Log.WARNING, "ERROR": Log.ERROR}
-
-STATS_SCHEMA = {
-    "title": "falls.StepStats",
-    "description": "Statistics of one simulation step (counts, kg, J); see sim.events.STAT_NAMES",
-    "type": "object",
-    "properties": {"step": {"type": "integer"}, "time": {"type": "number"}}
-    | {name: {"type": "number"} for name in sim.STAT_NAMES},
-    "required": ["step", "time", *sim.STAT_NAMES],
-}
 EVENT_KINDS = ("impact", "split", "bounce", "coalesce", "mist", "removal", "overflow")
 EVENT_SCHEMA = {
     "title": "falls.EventRecord",
@@ -89,42 +83,65 @@ EVENT_SCHEMA = {
     "required": ["step", "time", "kind", "count"],
 }
 
+#: Target size (bytes, before compression) of a chunk: big chunks compress best.
+CHUNK_BYTES = 1 << 20
+#: Seconds of sound per RawAudio message.
+AUDIO_BLOCK_SECONDS = 0.1
+#: Messages the live server queues per client before it drops the oldest: a slow client costs
+#: at most this many frames of memory.
+LIVE_BACKLOG = 64
+
+
+def stats_schema() -> dict:
+    """JSON schema of a /stats message: step, time and every declared statistic, described
+    by its declaration (:data:`sim.STATISTICS`)."""
+    names = sim.events.names()
+    properties = {"step": {"type": "integer"}, "time": {"type": "number", "description": "s simulated"}}
+    for name in names:
+        statistic = sim.STATISTICS[name]
+        unit = f" ({statistic.unit})" if statistic.unit else ""
+        properties[name] = {"type": "number", "description": f"{statistic.doc}{unit}; group {statistic.group}"}
+    return {
+        "title": "falls.StepStats",
+        "description": "Statistics of one simulation step (counts during it, levels at its end)",
+        "type": "object",
+        "properties": properties,
+        "required": ["step", "time", *names],
+    }
+
+
+def _timestamp(stamp: int):
+    from foxglove.messages import Timestamp
+
+    return Timestamp(*divmod(int(stamp), 1_000_000_000))
+
 
 @functools.cache
-def _fields(dtype: np.dtype) -> list[PackedElementField]:
-    return [
-        PackedElementField(
-            name=name, offset=dtype.fields[name][1], type=U8 if dtype.fields[name][0] == np.uint8 else F32
-        )
+def _fields(dtype: np.dtype) -> tuple:
+    from foxglove.messages import PackedElementField, PackedElementFieldNumericType
+
+    kinds = {
+        np.dtype("u1"): PackedElementFieldNumericType.Uint8,
+        np.dtype("<f4"): PackedElementFieldNumericType.Float32,
+    }
+    return tuple(
+        PackedElementField(name=name, offset=dtype.fields[name][1], type=kinds[dtype.fields[name][0]])
         for name in dtype.names
-    ]
+    )
 
 
-def _varint(value: int) -> bytes:
-    out = bytearray()
-    while True:
-        low, value = value & 0x7F, value >> 7
-        out.append(low | (0x80 if value else 0))
-        if not value:
-            return bytes(out)
+def cloud(data: np.ndarray, stamp: int):
+    """A foxglove.PointCloud of ``data`` (structured records) in the world frame at ``stamp`` ns."""
+    from foxglove.messages import PointCloud, Pose, Quaternion, Vector3
 
-
-#: Wire-format tag of PointCloud.data (field 6, length-delimited).
-_DATA_TAG = _varint(PointCloud.DESCRIPTOR.fields_by_name["data"].number << 3 | 2)
-
-
-def _cloud(data: np.ndarray, dtype: np.dtype, stamp: int) -> bytes:
-    """A serialised foxglove.PointCloud of ``data`` (structured records of ``dtype``).
-
-    The small header goes through protobuf; the point bytes are appended as field 6 directly
-    (protobuf messages are concatenations of fields), which saves two copies of the payload.
-    """
-    cloud = PointCloud(frame_id="world", point_stride=dtype.itemsize, fields=_fields(dtype))
-    cloud.timestamp.FromNanoseconds(stamp)
-    cloud.pose.position.SetInParent()  # a present (zero) translation: importers need the full pose
-    cloud.pose.orientation.w = 1.0
-    payload = memoryview(np.ascontiguousarray(data)).cast("B")
-    return b"".join([cloud.SerializeToString(), _DATA_TAG, _varint(payload.nbytes), payload])
+    return PointCloud(
+        timestamp=_timestamp(stamp),
+        frame_id="world",
+        pose=Pose(position=Vector3(x=0.0, y=0.0, z=0.0), orientation=Quaternion(w=1.0)),  # importers need it whole
+        point_stride=data.dtype.itemsize,
+        fields=list(_fields(data.dtype)),
+        data=np.ascontiguousarray(data).tobytes(),
+    )
 
 
 def water_records(water: Drawn) -> np.ndarray:
@@ -150,76 +167,167 @@ def mist_records(mist: Drawn) -> np.ndarray:
     return records
 
 
-#: Chunk size of the file: big chunks compress best. The first chunk is small, so that a run
-#: stopped within its first second (killed, out of memory) still leaves a readable file.
-CHUNK_BYTES = 1 << 20
-FIRST_CHUNK_BYTES = 16 << 10
+def pcm16(samples: np.ndarray) -> np.ndarray:
+    """Float samples in [-1, 1] as interleaved little-endian 16-bit PCM (rounded, clipped)."""
+    return np.clip(np.rint(np.asarray(samples, dtype=np.float64) * 32767.0), -32768, 32767).astype("<i2")
 
 
-def _grow_chunks(writer: Writer) -> None:
-    """Once the first chunk is on disk, use :data:`CHUNK_BYTES` chunks. The mcap Writer takes
-    its chunk size only at construction; if a later version renames the attribute, the file
-    keeps small chunks (larger, and as readable)."""
-    if getattr(writer, "_Writer__chunk_size", CHUNK_BYTES) < CHUNK_BYTES:
-        statistics = getattr(writer, "_Writer__statistics", None)
-        if statistics is not None and statistics.chunk_count >= 1:
-            writer._Writer__chunk_size = CHUNK_BYTES
+def audio_blocks(sound: Sound, block_seconds: float = AUDIO_BLOCK_SECONDS):
+    """(start ns, foxglove.RawAudio) blocks of ``sound``, in order, covering all of it."""
+    from foxglove.messages import RawAudio
+
+    pcm = pcm16(sound.samples.reshape(len(sound.samples), -1))
+    frames = max(1, round(block_seconds * sound.sample_rate))
+    for start in range(0, len(pcm), frames):
+        stamp = round(start * 1e9 / sound.sample_rate)
+        block = RawAudio(
+            timestamp=_timestamp(stamp),
+            data=pcm[start : start + frames].tobytes(),
+            format="pcm-s16",
+            sample_rate=sound.sample_rate,
+            number_of_channels=pcm.shape[1],
+        )
+        yield stamp, block
+
+
+@dataclass(frozen=True)
+class FoxgloveServe:
+    """Serve a run's MCAP channels live to Foxglove (its WebSocket protocol, the SDK's server)
+    on ``bind``:``port`` (``port`` 0: any free port), this machine only unless the user binds
+    another address (as for the Rerun web viewer, :data:`pipeline.viewer.DEFAULT_BIND`). With
+    ``wait`` > 0 the run waits up to that many s for a client to subscribe before its first step
+    (a short run is otherwise over before Foxglove connects). ``announce`` gets the address to
+    open once the server listens (default: a line on stderr). The server stops when the run's
+    files are closed."""
+
+    bind: str = "127.0.0.1"
+    port: int = 8765
+    wait: float = 0.0
+    announce: Callable[[str], None] | None = None
+
+    def url(self, port: int) -> str:
+        """``ws://HOST:PORT`` for a client (this machine's name when every interface is bound)."""
+        from pipeline.viewer import WebServe
+
+        return f"ws://{WebServe(bind=self.bind).host}:{port}"
+
+    def start(self, context, name: str):
+        """Start the server on the SDK ``context``; returns (server, the subscription Event)."""
+        import foxglove
+        from foxglove.websocket import Capability, ServerListener
+
+        subscribed = threading.Event()
+
+        class Listener(ServerListener):
+            def on_subscribe(self, client, channel) -> None:
+                subscribed.set()
+
+        server = foxglove.start_server(
+            name=name,
+            host=self.bind,
+            port=self.port,
+            context=context,
+            capabilities=[Capability.Time],
+            server_listener=Listener(),
+            message_backlog_size=LIVE_BACKLOG,
+        )
+        url = self.url(server.port)
+        if self.announce is not None:
+            self.announce(url)
+        else:
+            print(
+                f"falls: watch the run live in Foxglove: open {url} (Open connection > Foxglove WebSocket)"
+                + (f"; the run waits up to {self.wait:g} s for it" if self.wait > 0 else ""),
+                file=sys.stderr,
+                flush=True,
+            )
+        return server, subscribed
 
 
 class McapSink:
+    """``recording.mcap`` (see the module docstring); embeds the run's sound as RawAudio."""
+
     name = "mcap"
     draws = True
+    embeds_audio = True
     file_name = "recording.mcap"
 
     def open(self, context: RunContext) -> None:
+        import foxglove
+        from foxglove.channels import LogChannel, PointCloudChannel, RawAudioChannel, SceneUpdateChannel
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
         self.context = context
-        self.writer = Writer(
-            str(context.partial_path(self.file_name)),
-            chunk_size=FIRST_CHUNK_BYTES,
-            compression=COMPRESSION[context.run.recording.mcap_compression],
+        self.server = None
+        self.fox = foxglove.Context()  # the run's own: its channels reach only this run's sinks
+        compression = {
+            Compression.ZSTD: MCAPCompression.Zstd,
+            Compression.LZ4: MCAPCompression.Lz4,
+            Compression.NONE: None,
+        }[context.run.recording.mcap_compression]
+        # Chunks are compressed on the writer thread (compression_threads=0: the step uses the
+        # cores) and, with disable_seeking, built in memory and written whole: a seeking writer
+        # streams each chunk behind a placeholder length (2**64 - 1) that it fills in when the
+        # chunk ends, so a run killed mid-chunk would leave a record that mcap readers refuse.
+        options = MCAPWriteOptions(
+            compression=compression,
+            profile="",
+            chunk_size=CHUNK_BYTES,
+            compression_threads=0,
+            disable_seeking=True,
         )
-        self.writer.start(profile="", library="falls")
-        cloud = self._protobuf_schema(PointCloud)
+        self.writer = foxglove.open_mcap(
+            context.partial_path(self.file_name), allow_overwrite=True, context=self.fox, writer_options=options
+        )
+        fox = self.fox
         self.channels = {
-            topic: self.writer.register_channel(topic=topic, message_encoding="protobuf", schema_id=cloud)
-            for topic in ("/water", "/mist", "/events/impacts")
+            topic: PointCloudChannel(topic, context=fox) for topic in ("/water", "/mist", "/events/impacts")
         }
-        self.channels["/events/log"] = self.writer.register_channel(
-            topic="/events/log", message_encoding="protobuf", schema_id=self._protobuf_schema(Log)
-        )
-        self.channels["/solids"] = self.writer.register_channel(
-            topic="/solids", message_encoding="protobuf", schema_id=self._protobuf_schema(SceneUpdate)
-        )
-        for topic, schema in (("/stats", STATS_SCHEMA), ("/events/records", EVENT_SCHEMA)):
-            schema_id = self.writer.register_schema(
-                name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
-            )
-            self.channels[topic] = self.writer.register_channel(
-                topic=topic, message_encoding="json", schema_id=schema_id
-            )
-        self.writer.add_metadata("run", context.metadata)
-        self.writer.add_attachment(
-            create_time=0,
+        self.channels["/events/log"] = LogChannel("/events/log", context=fox)
+        self.channels["/solids"] = SceneUpdateChannel("/solids", context=fox)
+        self.channels["/audio/impacts"] = RawAudioChannel("/audio/impacts", context=fox)
+        for topic, schema in (("/stats", stats_schema()), ("/events/records", EVENT_SCHEMA)):
+            self.channels[topic] = foxglove.Channel(topic, schema=schema, context=fox)
+        self.stat_names = sim.events.names()
+        self.writer.write_metadata("run", context.metadata)
+        self.writer.attach(
             log_time=0,
+            create_time=0,
             name="scene.toml",
             media_type="application/toml",
             data=context.run.source_text.encode(),
         )
-        self._add("/solids", 0, self._solids())
+        live = getattr(context, "foxglove", None)
+        if live is not None:  # a FoxgloveServe: the same channels, served while the run goes
+            try:
+                self.server, subscribed = live.start(fox, f"falls {context.run.scene.name} ({context.run_id})")
+                if live.wait > 0:
+                    subscribed.wait(live.wait)
+            except BaseException:  # not opened, so never closed by the runner: end what began here
+                if self.server is not None:
+                    self.server.stop()
+                self.writer.close()
+                raise
+        self.channels["/solids"].log(self._solids(), log_time=0)
         self.last_stamp = 0
+        self.steps = 0
         self.pending: queue.Queue = queue.Queue(maxsize=8)
         self.failure: BaseException | None = None
         self.worker = threading.Thread(target=self._drain, name="mcap-writer", daemon=True)
         self.worker.start()
 
     def _drain(self) -> None:
-        """Write queued messages in order; remember the first failure."""
+        """Log queued messages in order; remember the first failure."""
         while (item := self.pending.get()) is not None:
             if self.failure is None:
                 try:
-                    for topic, stamp, payload in item:
-                        self._add(topic, stamp, payload() if callable(payload) else payload)
-                    _grow_chunks(self.writer)
+                    for topic, stamp, message in item:
+                        self.channels[topic].log(message() if callable(message) else message, log_time=stamp)
+                    self.steps += 1
+                    if self.steps == 1:
+                        self.writer.flush()  # a first chunk on disk at once
+                    if self.server is not None and item:
+                        self.server.broadcast_time(item[-1][1])  # the live clock follows the simulation
                 except BaseException as error:  # reported by write() or close()
                     self.failure = error
 
@@ -228,46 +336,55 @@ class McapSink:
             raise RuntimeError(f"MCAP writer failed: {self.failure}") from self.failure
         self.pending.put(messages)
 
-    def _protobuf_schema(self, message_type) -> int:
-        return self.writer.register_schema(
-            name=message_type.DESCRIPTOR.full_name,
-            encoding="protobuf",
-            data=build_file_descriptor_set(message_type).SerializeToString(),
+    def _solids(self):
+        from foxglove.messages import (
+            Color,
+            Point3,
+            Pose,
+            Quaternion,
+            SceneEntity,
+            SceneUpdate,
+            SpherePrimitive,
+            TriangleListPrimitive,
+            Vector3,
         )
 
-    def _add(self, topic: str, stamp: int, data: bytes) -> None:
-        self.writer.add_message(channel_id=self.channels[topic], log_time=stamp, publish_time=stamp, data=data)
-
-    def _solids(self) -> bytes:
-        update = SceneUpdate()
+        entities = []
         for item in solid_drawables(self.context.model):
-            entity = update.entities.add(frame_id="world", id=item["name"], frame_locked=True)
-            color = (POOL_COLOR if item["absorb"] else SOLID_COLOR) / 255.0
+            r, g, b, a = map(float, (POOL_COLOR if item["absorb"] else SOLID_COLOR) / 255.0)
+            color = Color(r=r, g=g, b=b, a=a)
+            spheres, triangles = [], []
             if "radius" in item:
-                sphere = entity.spheres.add()
-                sphere.pose.position.x, sphere.pose.position.y, sphere.pose.position.z = map(float, item["center"])
-                sphere.pose.orientation.w = 1.0
-                sphere.size.x = sphere.size.y = sphere.size.z = 2 * item["radius"]
-                sphere.color.r, sphere.color.g, sphere.color.b, sphere.color.a = map(float, color)
-                continue
-            triangles = entity.triangles.add()
-            triangles.pose.orientation.w = 1.0
-            for x, y, z in np.asarray(item["vertices"], dtype=float):
-                triangles.points.add(x=x, y=y, z=z)
-            triangles.indices.extend(int(i) for i in np.asarray(item["triangles"]).ravel())
-            triangles.color.r, triangles.color.g, triangles.color.b, triangles.color.a = map(float, color)
-        return update.SerializeToString()
+                x, y, z = map(float, item["center"])
+                size = 2 * float(item["radius"])
+                pose = Pose(position=Vector3(x=x, y=y, z=z), orientation=Quaternion(w=1.0))
+                spheres.append(SpherePrimitive(pose=pose, size=Vector3(x=size, y=size, z=size), color=color))
+            else:
+                points = [Point3(x=x, y=y, z=z) for x, y, z in np.asarray(item["vertices"], dtype=float).tolist()]
+                triangles.append(
+                    TriangleListPrimitive(
+                        pose=Pose(position=Vector3(), orientation=Quaternion(w=1.0)),
+                        points=points,
+                        color=color,
+                        indices=[int(i) for i in np.asarray(item["triangles"]).ravel()],
+                    )
+                )
+            entities.append(
+                SceneEntity(frame_id="world", id=item["name"], frame_locked=True, spheres=spheres, triangles=triangles)
+            )
+        return SceneUpdate(entities=entities)
 
     def write(self, frame: StepFrame) -> None:
-        stamp = self.last_stamp = time_ns(frame.time)
-        messages = []
+        from foxglove.messages import Log, LogLevel
 
-        if frame.drawing is not None:  # packed on the writer thread (the drawing is never modified)
+        stamp = self.last_stamp = time_ns(frame.time)
+        messages: list = []
+        if frame.drawing is not None:  # built on the writer thread (the drawing is never modified)
             water, mist = frame.drawing.water, frame.drawing.mist
             if water is not None:
-                messages.append(("/water", stamp, lambda: _cloud(water_records(water), WATER_DTYPE, stamp)))
+                messages.append(("/water", stamp, lambda: cloud(water_records(water), stamp)))
             if mist is not None:
-                messages.append(("/mist", stamp, lambda: _cloud(mist_records(mist), MIST_DTYPE, stamp)))
+                messages.append(("/mist", stamp, lambda: cloud(mist_records(mist), stamp)))
         impacts = frame.events.impacts
         if len(impacts):
             records = np.empty(len(impacts), dtype=IMPACT_DTYPE)
@@ -275,25 +392,43 @@ class McapSink:
                 records[name] = impacts.position[:, k]
             for name in ("speed", "angle", "mass", "solid", "outcome"):
                 records[name] = getattr(impacts, name)
-            messages.append(("/events/impacts", stamp, _cloud(records, IMPACT_DTYPE, stamp)))
+            messages.append(("/events/impacts", stamp, lambda: cloud(records, stamp)))
+        levels = {"INFO": LogLevel.Info, "WARN": LogLevel.Warning, "ERROR": LogLevel.Error}
         for level, text in frame.notes:
-            entry = Log(level=LOG_LEVELS[level], message=text, name="falls")
-            entry.timestamp.FromNanoseconds(stamp)
-            messages.append(("/events/log", stamp, entry.SerializeToString()))
+            messages.append(
+                (
+                    "/events/log",
+                    stamp,
+                    Log(timestamp=_timestamp(stamp), level=levels[level], message=text, name="falls"),
+                )
+            )
         for record in event_records(frame, self.context.model.solids.names):
             messages.append(("/events/records", stamp, json.dumps(record).encode()))
-        stats = {"step": frame.index, "time": frame.time} | {name: frame.stats[name] for name in sim.STAT_NAMES}
+        stats = {"step": frame.index, "time": frame.time} | {name: frame.stats[name] for name in self.stat_names}
         messages.append(("/stats", stamp, json.dumps(stats).encode()))
         self._enqueue(messages)
 
+    def embed_audio(self, sound: Sound) -> None:
+        """Queue the run's finished sound as RawAudio blocks (called once, before close)."""
+        self._enqueue([("/audio/impacts", stamp, block) for stamp, block in audio_blocks(sound)])
+
     def close(self, status: str) -> None:
-        if status != "completed":
-            entry = Log(level=Log.WARNING, message=f"run {status}", name="falls")
-            entry.timestamp.FromNanoseconds(self.last_stamp)
-            self.pending.put([("/events/log", self.last_stamp, entry.SerializeToString())])
-        self.pending.put(None)
-        self.worker.join()
-        self.writer.finish()
+        from foxglove.messages import Log, LogLevel
+
+        try:
+            if status != "completed":
+                stamp = self.last_stamp
+                entry = Log(timestamp=_timestamp(stamp), level=LogLevel.Warning, message=f"run {status}", name="falls")
+                self.pending.put([("/events/log", stamp, entry)])
+            self.pending.put(None)
+            self.worker.join()
+            for channel in self.channels.values():
+                channel.close()
+            self.writer.close()
+        finally:
+            if self.server is not None:  # its port is free again when stop returns
+                self.server.stop()
+                self.server = None
         if self.failure is not None:
             raise RuntimeError(f"MCAP writer failed: {self.failure}") from self.failure
 
