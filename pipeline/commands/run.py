@@ -175,7 +175,7 @@ def run_command(
     typer.echo(
         f"{result.status}: {run_spec.scene.name} seed {seed}, {manifest.steps_done} steps in "
         f"{manifest.wall_time:.1f} s; impacts {totals['impacts']}, splits {totals['splits']}, "
-        f"coalescences {totals['coalescences']}, mist {mist}"
+        f"coalescences {totals['coalescences']}, mist {mist}" + capacity_note(result.stats, run_spec.scene)
     )
     typer.echo(f"  -> {result.out_dir}")
     if result.status == "interrupted" or manifest.signal:
@@ -236,3 +236,27 @@ def foxglove_view(on: bool, port: int, wait: float, bind: str, live: viewer.Live
     from pipeline.sinks.mcap import FoxgloveServe
 
     return FoxgloveServe(bind=address, port=port, wait=wait)
+
+
+def capacity_note(stats: dict, scene) -> str:
+    """``"; capacity ran out: ..."`` for the summary line when a statistic of the "overflow"
+    group is non-zero: what was refused (each such statistic's total) and the capacity keys to
+    raise, with their values: those whose particle count peaked at the capacity (both, if the
+    peaks do not tell). Empty when nothing was refused."""
+    import sim.events
+
+    totals = stats.get("totals", {})
+    refused = {name: int(totals.get(name, 0)) for name in sim.events.names(group="overflow") if totals.get(name)}
+    if not refused:
+        return ""
+    peak = stats.get("peak", {})
+    capacities = (
+        ("max_particles", "water_count", scene.max_particles),
+        ("mist.max_particles", "mist_count", scene.mist_capacity),
+    )
+    full = [(key, value) for key, level, value in capacities if peak.get(level, 0) >= value] or [
+        (key, value) for key, _, value in capacities
+    ]
+    what = ", ".join(f"{name} {count}" for name, count in refused.items())
+    keys = ", ".join(f"{key} = {value}" for key, value in full)
+    return f"; capacity ran out, {sum(refused.values())} creations refused ({what}): raise {keys}"
