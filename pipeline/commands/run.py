@@ -229,6 +229,8 @@ def foxglove_view(on: bool, port: int, wait: float, bind: str, live: viewer.Live
 
         family = socket.AF_INET6 if ":" in address else socket.AF_INET
         with socket.socket(family, socket.SOCK_STREAM) as probe:
+            # As the server does: a port whose last connections linger (TIME_WAIT) is free.
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             try:
                 probe.bind((address, port))
             except OSError as error:
@@ -239,7 +241,7 @@ def foxglove_view(on: bool, port: int, wait: float, bind: str, live: viewer.Live
 
 
 def capacity_note(stats: dict, scene) -> str:
-    """``"; capacity ran out: ..."`` for the summary line when a statistic of the "overflow"
+    """``"; capacity ran out, ..."`` for the summary line when a statistic of the "overflow"
     group is non-zero: what was refused (each such statistic's total) and the capacity keys to
     raise, with their values: those whose particle count peaked at the capacity (both, if the
     peaks do not tell). Empty when nothing was refused."""

@@ -55,6 +55,7 @@ from pipeline.sinks.base import (
     solid_drawables,
     time_ns,
 )
+from pipeline.viewer import DEFAULT_BIND, WebServe
 
 WATER_DTYPE = np.dtype(
     [(name, "<f4") for name in ("x", "y", "z", "vx", "vy", "vz", "radius")]
@@ -200,15 +201,13 @@ class FoxgloveServe:
     open once the server listens (default: a line on stderr). The server stops when the run's
     files are closed."""
 
-    bind: str = "127.0.0.1"
+    bind: str = DEFAULT_BIND
     port: int = 8765
     wait: float = 0.0
     announce: Callable[[str], None] | None = None
 
     def url(self, port: int) -> str:
         """``ws://HOST:PORT`` for a client (this machine's name when every interface is bound)."""
-        from pipeline.viewer import WebServe
-
         return f"ws://{WebServe(bind=self.bind).host}:{port}"
 
     def start(self, context, name: str):
@@ -409,8 +408,10 @@ class McapSink:
         self._enqueue(messages)
 
     def embed_audio(self, sound: Sound) -> None:
-        """Queue the run's finished sound as RawAudio blocks (called once, before close)."""
-        self._enqueue([("/audio/impacts", stamp, block) for stamp, block in audio_blocks(sound)])
+        """Queue the run's finished sound as RawAudio blocks (called once, before close; a
+        writer that failed is reported by close, which must still run)."""
+        if self.failure is None:
+            self.pending.put([("/audio/impacts", stamp, block) for stamp, block in audio_blocks(sound)])
 
     def close(self, status: str) -> None:
         from foxglove.messages import Log, LogLevel

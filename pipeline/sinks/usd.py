@@ -18,12 +18,12 @@ Each points prim carries the names DCC importers translate:
   them.
 * the primvars ``state`` (int32, :class:`sim.ParticleState`) and ``physical_radius`` (float,
   m; not ``radius``, which Blender's importer would copy over the radius it takes from the
-  widths, shrinking the mist to its physical size). Blender copies an array primvar into a point attribute only if its type
-  has a Blender counterpart (float, int32, uint8, float3, colour, bool, quaternion ...; there
-  is no 64-bit integer attribute), and its point reader stops at the first primvar it cannot
-  convert: the int64 ``particle_id`` primvar of earlier stages dropped itself and every
-  primvar after it (``state``). So no primvar here is 64-bit; the id travels in ``ids``
-  (exact in Blender's int32 while ids stay below 2**31).
+  widths, shrinking the mist to its physical size). Blender copies an array primvar into a
+  point attribute only if its type has a Blender counterpart (float, int32, uint8, float3,
+  colour, bool, quaternion ...; there is no 64-bit integer attribute), and its point reader
+  stops at the first primvar it cannot convert: the int64 ``particle_id`` primvar of earlier
+  stages dropped itself and every primvar after it (``state``). So no primvar here is 64-bit;
+  the id travels in ``ids`` (exact in Blender's int32 while ids stay below 2**31).
 * mist is drawn ``2 x recording.mist_display_radius`` wide (its puffs are tens of microns):
   ``widths`` are display widths, ``primvars:physical_radius`` the physical size.
 * ``extent``: the bounds of every point's sphere (half its width around it), as UsdGeom
