@@ -125,6 +125,7 @@ def run_command(
     live = live_view(spawn, connect, serve, web_port, grpc_port, bind)
     fox = foxglove_view(foxglove, foxglove_port, foxglove_wait, bind, live)
     import sim
+    import sim.events
     from pipeline import frames, interrupts, runner, scenes
 
     overrides = list(set_ or [])
@@ -170,12 +171,13 @@ def run_command(
         raise fail(str(error)) from None
     except interrupts.Interrupted as stop:  # before the run began
         raise fail("interrupted", stop.exit_code) from None
-    totals, manifest = result.stats["totals"], result.manifest
-    mist = sum(totals[f"mist_{cause.name.lower()}"] for cause in sim.MistCause)
+    # A run stopped before its statistics opened has no totals: every count is then 0.
+    totals, manifest = result.stats.get("totals", {}), result.manifest
+    mist = sum(totals.get(name, 0) for name in sim.events.names(group="mist"))
     typer.echo(
         f"{result.status}: {run_spec.scene.name} seed {seed}, {manifest.steps_done} steps in "
-        f"{manifest.wall_time:.1f} s; impacts {totals['impacts']}, splits {totals['splits']}, "
-        f"coalescences {totals['coalescences']}, mist {mist}" + capacity_note(result.stats, run_spec.scene)
+        f"{manifest.wall_time:.1f} s; impacts {totals.get('impacts', 0)}, splits {totals.get('splits', 0)}, "
+        f"coalescences {totals.get('coalescences', 0)}, mist {mist}" + capacity_note(result.stats, run_spec.scene)
     )
     typer.echo(f"  -> {result.out_dir}")
     if result.status == "interrupted" or manifest.signal:
