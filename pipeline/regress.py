@@ -17,7 +17,6 @@ parses options, calls these and prints.
 from __future__ import annotations
 
 import dataclasses
-import enum
 import json
 import math
 import platform
@@ -42,8 +41,7 @@ def platform_fingerprint() -> dict[str, str]:
     numba and the CPU it compiles the kernels for (:func:`numba_target`). Two CPUs of one
     architecture differ in the last bits of sums, sorts and transcendental functions when
     their vector units differ (AVX2 against AVX-512), so a baseline made on one is compared with
-    the other by the band (see :func:`platform_match` for baselines made before the CPU's keys
-    were recorded)."""
+    the other by the band."""
     return {
         "machine": platform.machine(),
         "system": platform.system(),
@@ -232,24 +230,11 @@ class Difference:
         return self.change / abs(self.baseline) if self.baseline else (math.inf if self.change else 0.0)
 
 
-class PlatformMatch(enum.StrEnum):
-    """How a baseline's platform compares with this one: the same in every key; the same in
-    every key it records but without some of this platform's (a baseline made before falls
-    recorded the CPU's SIMD paths and numba's target); or another platform."""
-
-    SAME = "same"
-    UNRECORDED = "unrecorded"
-    OTHER = "other"
-
-
-def platform_match(recorded: dict) -> PlatformMatch:
-    """How the platform ``recorded`` in a baseline compares with this one."""
-    here = platform_fingerprint()
-    if recorded == here:
-        return PlatformMatch.SAME
-    if recorded and recorded.keys() < here.keys() and all(here[key] == value for key, value in recorded.items()):
-        return PlatformMatch.UNRECORDED
-    return PlatformMatch.OTHER
+def same_platform(recorded: dict) -> bool:
+    """Whether the platform ``recorded`` in a baseline is this one in every key that decides
+    the bits (:func:`platform_fingerprint`); a baseline missing any of them is another
+    platform's, compared by the band."""
+    return recorded == platform_fingerprint()
 
 
 def compare(
@@ -260,20 +245,9 @@ def compare(
     relative: float = 0.05,
     absolute: float = 3.0,
 ) -> list[Difference]:
-    """Differences of ``measured`` (seed -> measurements) from ``baseline``; exact where the
-    platform and seed match, else the band test on the mean.
-
-    A baseline that does not record all of what decides the bits here
-    (:attr:`PlatformMatch.UNRECORDED`) may or may not have been made on this CPU: it is
-    compared exactly if every statistic then matches (it was this CPU's, and nothing
-    changed), else by the band, as on another platform (so a CPU's other last bits pass and
-    a real change is still caught); made again, it compares exactly here only."""
-    match = platform_match(baseline["platform"])
-    if match is PlatformMatch.UNRECORDED:
-        exact = _compare(baseline, measured, True, sigmas, relative, absolute)
-        if not any(d.failed for d in exact):
-            return exact
-    return _compare(baseline, measured, match is PlatformMatch.SAME, sigmas, relative, absolute)
+    """Differences of ``measured`` (seed -> measurements) from ``baseline``: exact where the
+    platform and seed match, else the band test on the mean over seeds."""
+    return _compare(baseline, measured, same_platform(baseline["platform"]), sigmas, relative, absolute)
 
 
 def _compare(

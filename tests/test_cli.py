@@ -340,8 +340,9 @@ def test_sweep_on_a_dask_cluster_matches_the_process_pool(tmp_path):
 
 
 def test_check_passes_on_the_stored_baselines_and_refuses_other_overrides():
-    # The stored baseline of the quickest bundled scene matches exactly (CI's `falls check
-    # scenes/` covers them all); a regression is shown on a short baseline in the next test.
+    # The stored baseline of the quickest bundled scene matches (exactly on the CPU it was made
+    # on, by the band elsewhere; CI's `falls check scenes/` covers them all); a regression is
+    # shown on a short baseline in the next test.
     result = falls("check", SCENES / "fountain.toml", "--baseline", ROOT / "baselines")
     assert result.exit_code == 0, result.output
     assert result.output.strip().endswith("match the baselines")

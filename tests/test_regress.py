@@ -30,27 +30,22 @@ def test_the_fingerprint_names_the_simd_paths_and_the_kernels_target():
 
 def test_exact_on_the_same_platform_and_by_the_band_elsewhere():
     baseline = regress.make_baseline("s", "hash", RUNS, 1.0)
-    assert regress.platform_match(baseline["platform"]) is regress.PlatformMatch.SAME
+    assert regress.same_platform(baseline["platform"])
     assert {d.mode for d in regress.compare(baseline, RUNS)} == {"exact"}
-    elsewhere = baseline | {"platform": baseline["platform"] | {"numpy_dispatch": "X86_V3"}}
-    assert regress.platform_match(elsewhere["platform"]) is regress.PlatformMatch.OTHER
-    assert {d.mode for d in regress.compare(elsewhere, RUNS)} == {"band"}
-
-
-def test_a_baseline_without_the_cpus_keys_is_exact_only_while_everything_matches():
-    # Made before falls recorded the SIMD paths and numba's target: it may be this CPU's or
-    # another's. Every count equal: it was this CPU's (exact); else the band decides, which
+    # Another CPU's SIMD paths, another numba target, or a baseline that does not record
+    # them (it may have been made anywhere) is another platform: the band decides, which
     # passes another CPU's last bits and still catches a real change.
-    baseline = regress.make_baseline("s", "hash", RUNS, 1.0)
     made_before = {key: value for key, value in baseline["platform"].items() if not key.startswith(("numpy_", "numba"))}
-    old = baseline | {"platform": made_before}
-    assert regress.platform_match(made_before) is regress.PlatformMatch.UNRECORDED
-    assert {d.mode for d in regress.compare(old, RUNS)} == {"exact"}
     last_bits = {seed: dict(values, mass_water=values["mass_water"] * (1 + 1e-6)) for seed, values in RUNS.items()}
-    differences = regress.compare(old, last_bits)
-    assert {d.mode for d in differences} == {"band"} and not any(d.failed for d in differences)
     changed = {seed: dict(values, impacts=values["impacts"] * 2) for seed, values in RUNS.items()}
-    assert [d.statistic for d in regress.compare(old, changed) if d.failed] == ["impacts"]
-    # Another machine type or Python is another platform, recorded or not.
-    other = made_before | {"python": "2.7"}
-    assert regress.platform_match(other) is regress.PlatformMatch.OTHER
+    for platform in (
+        baseline["platform"] | {"numpy_dispatch": "X86_V3"},
+        baseline["platform"] | {"numba_cpu": "generic"},
+        baseline["platform"] | {"python": "2.7"},
+        made_before,
+    ):
+        elsewhere = baseline | {"platform": platform}
+        assert not regress.same_platform(platform)
+        differences = regress.compare(elsewhere, last_bits)
+        assert {d.mode for d in differences} == {"band"} and not any(d.failed for d in differences)
+        assert [d.statistic for d in regress.compare(elsewhere, changed) if d.failed] == ["impacts"]

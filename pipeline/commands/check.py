@@ -70,7 +70,7 @@ def check_command(
     baseline: BaselineOption = Path("baselines"),
     set_: SetOption = None,
     jobs: JobsOption = 2,
-    show_all: Annotated[bool, typer.Option("--all", help="List every statistic, not only those that moved.")] = False,
+    show_all: Annotated[bool, typer.Option("--all", help="List every comparison, not only regressions.")] = False,
     force: Annotated[
         bool,
         typer.Option(
@@ -120,7 +120,7 @@ def check_command(
             raise fail(verdict, 1)
         typer.echo(verdict, err=True)
         return
-    shown = differences if show_all else [d for d in differences if d.failed or d.change]
+    shown = differences if show_all else [d for d in differences if d.failed]
     if shown:  # nothing to list when every statistic matched
         console().print(comparison_table(shown, f"check against {baseline}", len(failed), len(differences)))
     if failed:
