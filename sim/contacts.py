@@ -144,6 +144,36 @@ class _Log:
     def __init__(self) -> None:
         self.struck: list[Struck] = []
         self.met: list[Met] = []
+        #: Per row, the solid its latest contact slid on (-1: none, or its latest contact was
+        #: not a slide) and that surface's unit normal (valid where the solid is >= 0).
+        self.slid_on = np.full(0, -1, dtype=np.int32)
+        self.slid_normal = np.zeros((0, 3))
+
+    def record(self, struck: Struck, met: Met | None = None) -> None:
+        """Log a round's solid contacts and pair contacts (a row takes one contact a round)."""
+        self.struck.append(struck)
+        changed = struck.changed if met is None else np.concatenate([struck.changed, met.changed])
+        if met is not None:
+            self.met.append(met)
+        if len(changed) == 0:
+            return
+        size = int(changed.max()) + 1
+        if size > len(self.slid_on):  # rows new since (split children): grow
+            grown = max(size, 2 * len(self.slid_on))
+            self.slid_on = np.r_[self.slid_on, np.full(grown - len(self.slid_on), -1, np.int32)]
+            self.slid_normal = np.r_[self.slid_normal, np.zeros((grown - len(self.slid_normal), 3))]
+        self.slid_on[changed] = -1
+        self.slid_on[struck.slid] = struck.slid_solid
+        self.slid_normal[struck.slid] = struck.slid_normal
+
+    def last_slides(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Of ``rows`` (K,): the indices of those whose last contact of the step was a slide,
+        with that surface's unit normal (S, 3) and solid."""
+        known = rows[rows < len(self.slid_on)]
+        solid = np.full(len(rows), -1, dtype=np.int32)
+        solid[: len(known)] = self.slid_on[known]  # rows ascending: the known ones come first
+        last = np.flatnonzero(solid >= 0)
+        return last, self.slid_normal[rows[last]], solid[last]
 
     def contacts(self, rounds: int, deferred: int, capped: int) -> Contacts:
         impact_events = ImpactEvents.concat([s.impacts for s in self.struck])
@@ -191,7 +221,7 @@ def resolve(model: Model, state: State, paths: Paths, search: StepSearch, dt: fl
             _arrive(paths, water, hits.rows, hits.time)
             final = impacts.strike(model, state, paths, hits, dt, rng=rng, round=rounds, final=True)
             capped, stopped = len(hits.rows), np.concatenate([hits.rows, final.split_rows.ravel()])
-            log.struck.append(final)
+            log.record(final)
             break
         # The contacts that come first for every drop they involve happen now ...
         take_hit, take_pair = earliest(
@@ -204,8 +234,7 @@ def resolve(model: Model, state: State, paths: Paths, search: StepSearch, dt: fl
         struck = impacts.strike(model, state, paths, struck_now, dt, rng=rng, round=rounds)
         met = pairs.meet(model, state, paths, meeting, dt, rng=rng, round=rounds)
         rounds += 1
-        log.struck.append(struck)
-        log.met.append(met)
+        log.record(struck, met)
         # ... and the drops they sent on new paths are tested again, against solids and drops.
         changed = np.unique(np.concatenate([struck.changed, met.changed]))
         moved = np.union1d(moved, changed)
@@ -251,7 +280,7 @@ def _fall_on(model: Model, water, paths: Paths, log: _Log, rows: np.ndarray, dt:
     rest = (1.0 - paths.begin[rows]) * dt
     velocity = water.velocity[rows] + rest[:, None] * model.gravity
     fall = (0.5 * rest * rest)[:, None] * model.gravity
-    last, normal, solid = _last_slides(log, rows)
+    last, normal, solid = log.last_slides(rows)
     if len(last):
         n = normal
         velocity[last] = impacts.slide(velocity[last], n, model.materials.friction[solid])
@@ -263,29 +292,6 @@ def _fall_on(model: Model, water, paths: Paths, log: _Log, rows: np.ndarray, dt:
         moved_to[hits.rows] = hits.contact + CONTACT_GAP * hits.normal
     water.position[rows] = moved_to
     water.velocity[rows] = velocity
-
-
-def _last_slides(log: _Log, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Of ``rows`` (K,), ascending: the indices of those whose last contact of the step was a
-    slide, with that surface's unit normal (S, 3) and solid."""
-    entries, slid, normals, solids = [np.zeros(0, np.intp)], [np.zeros(0, bool)], [np.zeros((0, 3))], []
-    solids.append(np.zeros(0, np.int32))
-    for k, struck in enumerate(log.struck):  # in round order; a row takes one contact a round
-        others = struck.changed[~np.isin(struck.changed, struck.slid)]
-        met = log.met[k].changed if k < len(log.met) else np.zeros(0, np.intp)
-        for group, sliding in ((struck.slid, True), (others, False), (met, False)):
-            entries.append(group)
-            slid.append(np.full(len(group), sliding))
-        normals += [struck.slid_normal, np.zeros((len(others) + len(met), 3))]
-        solids += [struck.slid_solid.astype(np.int32), np.zeros(len(others) + len(met), np.int32)]
-    every = np.concatenate(entries)
-    if len(every) == 0:
-        return np.zeros(0, np.intp), np.zeros((0, 3)), np.zeros(0, np.int32)
-    order = np.lexsort((np.arange(len(every)), every))  # by row, then in the order of the rounds
-    grouped = every[order]
-    last = order[np.r_[grouped[1:] != grouped[:-1], True]]  # each row's last contact
-    last = last[np.concatenate(slid)[last] & np.isin(every[last], rows)]
-    return np.searchsorted(rows, every[last]), np.concatenate(normals)[last], np.concatenate(solids)[last]
 
 
 def _candidates_near(

@@ -66,6 +66,16 @@ def keep_pairs(pairs, points, reach, owned, exact) -> int:
     return found
 
 
+def sample_quantile(values: np.ndarray, q: float) -> float:
+    """About the ``q`` quantile of ``values`` (N,), from every 16th one: the order statistic
+    of rank floor(q (M - 1)) of the M sampled (a partition, not :func:`numpy.quantile`'s
+    sort and interpolation, ten times its cost on a few hundred values). It only sizes the
+    searches' work: which pairs they find never depends on it."""
+    sample = values[::16]
+    rank = int(q * (len(sample) - 1))
+    return float(np.partition(sample, rank)[rank])
+
+
 def pair_tasks(
     points: np.ndarray, reach: np.ndarray | float, threads: int = 1, policy: SearchPolicy = DEFAULT
 ) -> list[Callable[[], SearchPart]]:
@@ -91,7 +101,7 @@ def pair_tasks(
     else:
         reach = np.asarray(reach, dtype=float)
         longest = float(reach.max())
-        shared = min(float(np.quantile(reach[::16], policy.shared_reach_quantile)), longest)
+        shared = min(sample_quantile(reach, policy.shared_reach_quantile), longest)
         far = reach > shared
 
     def search(rows: np.ndarray | None, owned: np.ndarray = EVERY) -> SearchPart:

@@ -26,6 +26,7 @@ from sim.search.trees import (
     distinct_rows,
     keep_pairs,
     pair_tasks,
+    sample_quantile,
     unique_pairs,
     within,
 )
@@ -75,7 +76,7 @@ class PairList:
     def tasks(points: np.ndarray, reach: np.ndarray, threads: int, skin: float, policy: SearchPolicy = DEFAULT):
         """Independent tasks whose results :meth:`of` assembles into a list over ``points``
         (N, 3) m with reaches ``reach`` (N,) m, and the list's half radius."""
-        shared = min(float(np.quantile(reach[::16], policy.shared_reach_quantile)), float(reach.max()))
+        shared = min(sample_quantile(reach, policy.shared_reach_quantile), float(reach.max()))
         half = shared * (1.0 + skin)
         return pair_tasks(points, half, threads, policy), half
 
