@@ -81,6 +81,8 @@ def _spheres(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.nda
     for center, sphere_radius, solid in zip(solids.sphere_center, solids.sphere_radius, solids.sphere_solid):
         # A compiled pass finds the few drops that may come near; numpy tests them exactly.
         rows_near = rows[: near_sphere(start, path, radius, center, float(sphere_radius), rows)]
+        if len(rows_near) == 0:  # most spheres, most rounds: none come near
+            continue
         reach = sphere_radius + radius[rows_near]
         relative = start[rows_near] - center
         distance = np.sqrt(np.einsum("ij,ij->i", relative, relative))
