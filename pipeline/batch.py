@@ -71,13 +71,36 @@ class Member:
     base: str = ""
 
     @classmethod
-    def of(cls, label: str, scene: str | Path, out_dir: str | Path, *args, text: str | None = None, **kwargs) -> Member:
+    def of(
+        cls,
+        label: str,
+        scene: str | Path,
+        out_dir: str | Path,
+        overrides: tuple[str, ...] = (),
+        seed: int | None = None,
+        sinks: tuple[str, ...] = DEFAULT_SINKS,
+        params: dict[str, object] | None = None,
+        threads: int | None = None,
+        *,
+        text: str | None = None,
+    ) -> Member:
         """A member of the scene file ``scene``, carrying its ``text`` (read from the file if
-        not given; see the class docstring)."""
+        not given; see the class docstring); the other fields are the class's."""
         path = Path(scene)
         text = scenes.read_text(path) if text is None else text
         folder = str(Path(out_dir).resolve())  # a worker elsewhere writes where the user asked
-        return cls(label, str(scene), folder, *args, scene_text=text, base=str(path.resolve().parent), **kwargs)
+        return cls(
+            label,
+            str(scene),
+            folder,
+            overrides,
+            seed,
+            sinks,
+            {} if params is None else params,
+            threads,
+            scene_text=text,
+            base=str(path.resolve().parent),
+        )
 
     def spec(self) -> scenes.RunSpec:
         """The member's scene with its overrides (from its text if it carries it); raises SceneError."""

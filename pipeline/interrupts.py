@@ -12,6 +12,13 @@ from __future__ import annotations
 
 import signal
 import threading
+from collections.abc import Callable
+from types import FrameType
+from typing import Any, TypeAlias
+
+#: What ``signal.signal`` installs and returns: a handler, SIG_DFL or SIG_IGN, or None (a
+#: handler not installed from Python).
+Handler: TypeAlias = Callable[[int, FrameType | None], Any] | int | signal.Handlers | None
 
 #: The signals a run answers.
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -54,7 +61,7 @@ class Guard:
         self.signum: int | None = None
         self.keep = keep
         self._holding = False
-        self._previous: dict[int, object] = {}
+        self._previous: dict[int, Handler] = {}
 
     def __enter__(self) -> Guard:
         if received is not None:  # a signal came while the command started: do not begin

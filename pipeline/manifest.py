@@ -147,7 +147,7 @@ class Manifest:
         missing = [key for key in REQUIRED if key not in document]
         if missing:
             raise ManifestError(f"{path}: damaged (no {', '.join(missing)})")
-        known = {}
+        known: dict[str, Any] = {}  # each value checked against its field's type just below
         for name, (kind, test) in FIELDS.items():
             if name not in document:
                 continue

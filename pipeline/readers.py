@@ -5,7 +5,9 @@ from __future__ import annotations
 import subprocess
 import sys
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -110,7 +112,7 @@ def mcap_messages(path: Path, *, recover: bool = False) -> dict[str, list]:
 
     topics: dict[str, list] = defaultdict(list)
     protobuf = DecoderFactory()
-    decoders: dict[int, object] = {}
+    decoders: dict[int, Callable[[bytes], Any]] = {}
     with open(path, "rb") as stream:
         reader = NonSeekingReader(stream) if recover else make_reader(stream)
         try:
@@ -118,8 +120,11 @@ def mcap_messages(path: Path, *, recover: bool = False) -> dict[str, list]:
                 if channel.message_encoding == "json":
                     topics[channel.topic].append(json.loads(message.data))
                     continue
+                assert schema is not None, f"{channel.topic}: {channel.message_encoding} messages without a schema"
                 if schema.id not in decoders:
-                    decoders[schema.id] = protobuf.decoder_for(channel.message_encoding, schema)
+                    decoder = protobuf.decoder_for(channel.message_encoding, schema)
+                    assert decoder is not None, f"{channel.topic}: no decoder of {channel.message_encoding} messages"
+                    decoders[schema.id] = decoder
                 topics[channel.topic].append(decoders[schema.id](message.data))
         except EndOfFile:
             if not recover:

@@ -58,7 +58,7 @@ def numpy_simd() -> dict[str, str]:
     was built to require, and ``numpy_dispatch``, the optimised targets it chose at import
     for this CPU (less of them where ``NPY_DISABLE_CPU_FEATURES`` turned some off)."""
     try:
-        from numpy._core import _multiarray_umath as umath
+        from numpy._core import _multiarray_umath as umath  # type: ignore[attr-defined]  # private, not in the stubs
     except ImportError:  # numpy 1.x
         from numpy.core import _multiarray_umath as umath
     available = umath.__cpu_features__
@@ -76,10 +76,12 @@ def numba_target() -> dict[str, str]:
     from numba.core import config
     from numba.core.codegen import get_host_cpu_features
 
-    features = config.CPU_FEATURES if config.CPU_FEATURES is not None else get_host_cpu_features()
+    # numba.core.config sets its options as module globals at run time (from the environment).
+    cpu_features = config.CPU_FEATURES  # type: ignore[attr-defined]
+    features = cpu_features if cpu_features is not None else get_host_cpu_features()
     return {
         "numba": numba.__version__,
-        "numba_cpu": config.CPU_NAME or llvm.get_host_cpu_name(),
+        "numba_cpu": config.CPU_NAME or llvm.get_host_cpu_name(),  # type: ignore[attr-defined]
         "numba_cpu_features": " ".join(sorted(f[1:] for f in features.split(",") if f.startswith("+"))),
     }
 
@@ -361,6 +363,7 @@ def _measure(paths, overrides, seeds_of, run_members: RunMembers, scratch: Path)
         name = row["scene"]
         spec = specs[name]
         identity = (spec.source_hash, spec.scene.step_count * spec.scene.dt, tuple(overrides or ()))
+        assert member.seed is not None  # every member above has its seed
         results.setdefault(name, (spec, {}, identity))[1][int(member.seed)] = measurements(stats)
     return results
 

@@ -22,7 +22,7 @@ import sys
 import time
 import traceback
 import uuid
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from importlib import metadata
@@ -34,19 +34,26 @@ import sim
 from pipeline import interrupts, scenes
 from pipeline.defaults import DEFAULT_SINKS
 from pipeline.frames import Framer, largest_recording
-from pipeline.manifest import Manifest
+from pipeline.manifest import Manifest, RunStatus
 from pipeline.memory import retain_freed_memory
 from pipeline.scenes import RunSpec
 from pipeline.sinks.audio import AudioSink
-from pipeline.sinks.base import PARTIAL, RunContext, Sink, Sound, StepFrame
-from pipeline.sinks.mcap import McapSink
+from pipeline.sinks.base import PARTIAL, RunContext, Sink, Sound, StepFrame, embeds_audio
+from pipeline.sinks.mcap import FoxgloveServe, McapSink
 from pipeline.sinks.rerun import RerunSink
 from pipeline.sinks.stats import StatsSink
 from pipeline.sinks.usd import PlySink, UsdSink
+from pipeline.viewer import Live
 
 #: Selectable recorders, by name (:class:`pipeline.defaults.SinkName`; the default ones are
 #: :data:`DEFAULT_SINKS`); stats.json and manifest.json are always written.
-SINKS = {"rerun": RerunSink, "mcap": McapSink, "audio": AudioSink, "usd": UsdSink, "ply": PlySink}
+SINKS: dict[str, Callable[[], Sink]] = {
+    "rerun": RerunSink,
+    "mcap": McapSink,
+    "audio": AudioSink,
+    "usd": UsdSink,
+    "ply": PlySink,
+}
 #: Sinks close in this order: the sound's maker before the sinks that embed it.
 CLOSE_ORDER = ("stats", "audio", "mcap", "rerun")
 OUTPUT_FILES = ("recording.rrd", "recording.mcap", "impacts.wav", "stats.json", "recording.usdc", "ply")
@@ -136,11 +143,11 @@ def run(
     extra_sinks: Sequence[Sink] = (),
     progress: bool = False,
     threads: int = 1,
-    live=None,
+    live: Live | None = None,
     limits: scenes.Limits | None = None,
     hold_signals: bool = False,
     run_id: str | None = None,
-    foxglove=None,
+    foxglove: FoxgloveServe | None = None,
 ) -> RunResult:
     """Simulate ``run_spec`` to its duration, recording with ``sinks`` into ``out_dir``; the
     step runs on ``threads`` threads (the results do not depend on it). A run asking for more
@@ -172,7 +179,7 @@ def run(
             rid = recording_id(run_spec, seed)
             framer = Framer(run_spec.recording, spec.step_count, spec.dt)
             manifest = Manifest(
-                status="running",
+                status=RunStatus.RUNNING,
                 scene=spec.name,
                 description=spec.description,
                 scene_file=run_spec.source,
@@ -184,7 +191,7 @@ def run(
                 steps=spec.step_count,
                 dt=spec.dt,
                 duration=spec.step_count * spec.dt,
-                sinks=[name for name in SINKS if name in sinks],
+                sinks=tuple(name for name in SINKS if name in sinks),
                 recording_fps=run_spec.recording.fps,
                 recording_mist_fps=run_spec.recording.mist_fps,
                 frames=int(np.count_nonzero(framer.water_frames)),
@@ -192,7 +199,7 @@ def run(
                 recording_bytes_at_most=largest_recording(run_spec.recording, spec, tuple(sinks)),
                 threads=threads,
                 versions=package_versions(),
-                command=sys.argv,
+                command=tuple(sys.argv),
                 started=started.isoformat(),
             )
             manifest.write(out_dir / "manifest.json")
@@ -205,7 +212,9 @@ def run(
         except interrupts.Interrupted:  # before the run began: say so if it had said "running"
             guard.hold()
             if (out_dir / "manifest.json").exists() and manifest is not None:
-                manifest = dataclasses.replace(manifest, status="interrupted", signal=guard.signal_name, steps_done=0)
+                manifest = dataclasses.replace(
+                    manifest, status=RunStatus.INTERRUPTED, signal=guard.signal_name, steps_done=0
+                )
                 manifest.write(out_dir / "manifest.json")
             raise
         manifest, files, summary = _simulate(
@@ -241,7 +250,19 @@ def _locked(out_dir: Path):
         os.close(handle)
 
 
-def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, threads, views, framer, guard):
+def _simulate(
+    run_spec: RunSpec,
+    manifest: Manifest,
+    out_dir: Path,
+    seed: int,
+    sinks: Sequence[str],
+    extra_sinks: Sequence[Sink],
+    progress: bool,
+    threads: int,
+    views: tuple[Live | None, FoxgloveServe | None],
+    framer: Framer,
+    guard: interrupts.Guard,
+) -> tuple[Manifest, dict[str, str], dict]:
     """Open the sinks, step the scene and close the sinks: (the manifest with how the run went,
     the files written, statistics). A signal (``guard``) or an error at any moment, opening the
     sinks included, ends the run as "interrupted" or "failed"; from the closing on, signals are
@@ -304,7 +325,7 @@ def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, t
     sound: Sound | None = None  # the finished sound, handed from its maker to the sinks that embed it
     for sink in sorted(opened, key=lambda s: rank.get(s.name, len(rank))):
         try:
-            if sound is not None and getattr(sink, "embeds_audio", False):
+            if sound is not None and embeds_audio(sink):
                 sink.embed_audio(sound)
             sink.close(status)
             sound = getattr(sink, "sound", None) or sound
@@ -329,7 +350,7 @@ def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, t
     live_steps = sum(series.get("water_count", [])) + sum(series.get("mist_count", []))
     manifest = dataclasses.replace(
         manifest,
-        status=status,
+        status=RunStatus(status),
         traceback=trace,
         error=error,
         steps_done=steps_done,

@@ -109,7 +109,7 @@ def _type(tp: Any, definitions: dict) -> dict:
     origin = typing.get_origin(tp)
     if origin in (Union, types.UnionType):  # emitters and solids: one table per kind
         return {"oneOf": [_reference(option, definitions) for option in typing.get_args(tp)]}
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):  # a spec class (an annotation is never an instance)
         return _reference(tp, definitions)
     if origin is Literal:
         choices = list(typing.get_args(tp))

@@ -45,7 +45,9 @@ def split_values(text: str) -> list[str]:
     expanded = range_values(text)
     if expanded is not None:
         return expanded
-    values, depth, quote, current = [], 0, "", []
+    values: list[str] = []
+    current: list[str] = []  # the characters of the value being read
+    depth, quote = 0, ""
     for char in text:
         if quote:
             quote = "" if char == quote else quote
@@ -68,7 +70,7 @@ def split_values(text: str) -> list[str]:
 
 def parse_axes(items: list[str]) -> list[tuple[str, list[str]]]:
     """``["a.b=1,2", "c=x"]`` -> ``[("a.b", ["1", "2"]), ("c", ["x"])]``."""
-    axes = []
+    axes: list[tuple[str, list[str]]] = []
     for item in items:
         path, text = scenes.split_override(item)
         if any(path == existing for existing, _ in axes):
@@ -119,7 +121,7 @@ def expand(
     if len(combinations) * seeds > MAX_VALUES * 10:
         raise scenes.SceneError("--set", "", f"{len(combinations) * seeds} members; at most {MAX_VALUES * 10}")
     width = max(3, len(str(len(combinations) * seeds - 1)))
-    members = []
+    members: list[Member] = []
     paths = [path for path, _ in axes]
     for values in combinations:
         varied = tuple(f"{path}={value}" for path, value in zip(paths, values))

@@ -26,8 +26,12 @@ import sys
 import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from pipeline.memory import total_memory
+
+if TYPE_CHECKING:
+    import rerun as rr
 
 #: Where the web viewer and its gRPC server listen unless ``--bind`` says otherwise: this
 #: machine only (a recording served to every network the machine is on is a user's choice).
@@ -262,7 +266,7 @@ class LiveStream:
     """A live view started for a run: the Rerun ``sink`` the recording streams to, and the web
     viewer's ``page`` process (``serve``), which :meth:`stop` ends when the run has closed."""
 
-    sink: object
+    sink: rr.GrpcSink | rr.GrpcServerSink
     page: subprocess.Popen | None = None
 
     def stop(self, grace: float = STOP_GRACE) -> None:

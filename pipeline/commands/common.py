@@ -12,9 +12,10 @@ import os
 import sys
 import tempfile
 import urllib.parse
+from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 import typer.core
@@ -23,14 +24,15 @@ from pipeline import interrupts, viewer
 from pipeline.defaults import DEFAULT_SINKS, SinkName
 
 if TYPE_CHECKING:
-    from rich.console import Console
+    from rich.console import Console, JustifyMethod
+    from typer._click import exceptions as click_errors
 
     from pipeline import batch, scenes
-
-try:  # typer >= 0.17 carries its own copy of click, whose exceptions it raises
-    from typer._click import exceptions as click_errors
-except ImportError:  # pragma: no cover - older typer on the real click
-    from click import exceptions as click_errors
+else:
+    try:  # typer >= 0.17 carries its own copy of click, whose exceptions it raises
+        from typer._click import exceptions as click_errors
+    except ImportError:  # pragma: no cover - older typer on the real click
+        from click import exceptions as click_errors
 
 
 class OneLineErrors(typer.core.TyperGroup):
@@ -38,12 +40,29 @@ class OneLineErrors(typer.core.TyperGroup):
     command) as one line on stderr, exit 2, like every other error of the CLI; ``--help``
     keeps its rich layout."""
 
-    def main(self, *args, standalone_mode: bool = True, **kwargs):
+    def main(
+        self,
+        args: Sequence[str] | None = None,
+        prog_name: str | None = None,
+        complete_var: str | None = None,
+        standalone_mode: bool = True,
+        windows_expand_args: bool = True,
+        **extra: Any,
+    ) -> Any:
         if not standalone_mode:
-            return super().main(*args, standalone_mode=False, **kwargs)
+            return super().main(
+                args, prog_name, complete_var, standalone_mode=False, windows_expand_args=windows_expand_args, **extra
+            )
         try:
             try:
-                code = super().main(*args, standalone_mode=False, **kwargs)
+                code = super().main(
+                    args,
+                    prog_name,
+                    complete_var,
+                    standalone_mode=False,
+                    windows_expand_args=windows_expand_args,
+                    **extra,
+                )
             except Exception:
                 # A signal while a command imports its libraries comes out of an extension
                 # module as "ImportError: initialization failed": it is the signal's.
@@ -157,7 +176,7 @@ def show_table(rows: list[dict], title: str, columns: list[str]) -> None:
 
     table = Table(title=title)
     for column in columns:
-        justify = "left" if column in ("label", "scene", "status", "error") else "right"
+        justify: JustifyMethod = "left" if column in ("label", "scene", "status", "error") else "right"
         table.add_column(column, justify=justify, min_width=len(column))
     for row in rows:
         cells = []

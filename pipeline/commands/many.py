@@ -131,7 +131,7 @@ def sweep_command(
         report_failures([row])
         typer.echo(f"  -> {chosen.out_dir}")
         return
-    done = {m.label: row for m in members if (row := batch.completed_row(m)) is not None}
+    done = {m.label: found for m in members if (found := batch.completed_row(m)) is not None}
     todo = [m for m in members if m.label not in done]
     if done:
         typer.echo(f"resuming: {len(done)} of {len(members)} members already completed")

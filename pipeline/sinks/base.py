@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol, TypeGuard, overload
 
 import numpy as np
 
@@ -12,6 +12,10 @@ import sim
 import sim.events
 from pipeline.frames import Drawing
 from pipeline.scenes import RunSpec
+
+if TYPE_CHECKING:
+    from pipeline.sinks.mcap import FoxgloveServe
+    from pipeline.viewer import Live
 
 #: Suffix of a file that is still being written (or was left by an interrupted run).
 PARTIAL = ".partial"
@@ -50,9 +54,9 @@ class RunContext:
     metadata: dict[str, str]
     files: dict[str, Path] = field(default_factory=dict)
     #: Stream the Rerun recording to a viewer too (see :class:`pipeline.viewer.Live`).
-    live: object | None = None
+    live: Live | None = None
     #: Serve the MCAP's channels to Foxglove too (see :class:`pipeline.sinks.mcap.FoxgloveServe`).
-    foxglove: object | None = None
+    foxglove: FoxgloveServe | None = None
 
     def partial_path(self, name: str) -> Path:
         """Where a sink writes ``name`` until the run completes."""
@@ -148,8 +152,30 @@ class Sink(Protocol):
     def close(self, status: str) -> None: ...
 
 
+class AudioEmbedder(Sink, Protocol):
+    """A sink with ``embeds_audio = True``: it takes the run's sound before it closes (see :class:`Sink`)."""
+
+    embeds_audio: bool
+
+    def embed_audio(self, sound: Sound) -> None: ...
+
+
+def embeds_audio(sink: Sink) -> TypeGuard[AudioEmbedder]:
+    """Whether ``sink`` embeds the run's sound (its ``embeds_audio`` attribute, absent means no)."""
+    return bool(getattr(sink, "embeds_audio", False))
+
+
+@overload
+def time_ns(seconds: float) -> int: ...
+
+
+@overload
+def time_ns(seconds: np.ndarray) -> np.ndarray: ...
+
+
 def time_ns(seconds: float | np.ndarray) -> np.ndarray | int:
-    """Simulation time in integer nanoseconds (rounded), the unit of every recorded timeline."""
+    """Simulation time in integer nanoseconds (rounded), the unit of every recorded timeline:
+    an int of a number, an int64 array of an array (of at least one dimension)."""
     if np.ndim(seconds):
         return np.rint(np.asarray(seconds) * 1e9).astype(np.int64)
     return round(float(seconds) * 1e9)
@@ -158,14 +184,16 @@ def time_ns(seconds: float | np.ndarray) -> np.ndarray | int:
 def focus_box(model: sim.Model) -> tuple[np.ndarray, np.ndarray]:
     """(low, high) corners (m) of where the action is: emitters, finite solids and the planes
     below them, padded and clipped to the scene bounds (the bounds if there is nothing)."""
+    from sim.emit import Lip, Nozzle
+
     points = []
     for emitter in model.emitters:
         for name in ("position", "center", "segment_start"):
             if hasattr(emitter, name):
                 points.append(np.atleast_2d(getattr(emitter, name)))
-        if hasattr(emitter, "segment_vector"):
+        if isinstance(emitter, Lip):  # the far ends of its segments
             points.append(emitter.segment_start + emitter.segment_vector)
-        if hasattr(emitter, "basis"):  # a jet: its drag-free arc for up to 1.5 s (fountains rise)
+        if isinstance(emitter, Nozzle):  # a jet: its drag-free arc for up to 1.5 s (fountains rise)
             t = np.linspace(0.0, 1.5, 16)[:, None]
             velocity = emitter.speed * emitter.basis[0]
             arc = emitter.position + velocity * t + 0.5 * model.gravity * t**2

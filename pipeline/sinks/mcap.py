@@ -38,6 +38,7 @@ import sys
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -125,10 +126,9 @@ def _fields(dtype: np.dtype) -> tuple:
         np.dtype("u1"): PackedElementFieldNumericType.Uint8,
         np.dtype("<f4"): PackedElementFieldNumericType.Float32,
     }
-    return tuple(
-        PackedElementField(name=name, offset=dtype.fields[name][1], type=kinds[dtype.fields[name][0]])
-        for name in dtype.names
-    )
+    fields, names = dtype.fields, dtype.names
+    assert fields is not None and names is not None, f"{dtype} is not a structured dtype"
+    return tuple(PackedElementField(name=name, offset=fields[name][1], type=kinds[fields[name][0]]) for name in names)
 
 
 def cloud(data: np.ndarray, stamp: int):
@@ -243,6 +243,15 @@ class FoxgloveServe:
         return server, subscribed
 
 
+class _Channel(Protocol):
+    """What the sink uses of a Foxglove channel, typed (``PointCloudChannel``, ...) or schemaless
+    (``foxglove.Channel``): the SDK's channel classes share no base class."""
+
+    def log(self, message: Any, /, *, log_time: int | None = None) -> None: ...
+
+    def close(self) -> None: ...
+
+
 class McapSink:
     """``recording.mcap`` (see the module docstring); embeds the run's sound as RawAudio."""
 
@@ -279,7 +288,7 @@ class McapSink:
             context.partial_path(self.file_name), allow_overwrite=True, context=self.fox, writer_options=options
         )
         fox = self.fox
-        self.channels = {
+        self.channels: dict[str, _Channel] = {
             topic: PointCloudChannel(topic, context=fox) for topic in ("/water", "/mist", "/events/impacts")
         }
         self.channels["/events/log"] = LogChannel("/events/log", context=fox)
@@ -476,7 +485,7 @@ def event_records(frame: StepFrame, solid_names: tuple[str, ...]) -> list[dict]:
                 _summary(
                     kind,
                     frame,
-                    np.count_nonzero(chosen),
+                    int(np.count_nonzero(chosen)),
                     mean_speed=float(events.pairs.relative_speed[chosen].mean()),
                     centroid=_centroid(events.pairs.position[chosen]),
                 )

@@ -18,6 +18,7 @@ Entities:
 from __future__ import annotations
 
 import threading
+from typing import TYPE_CHECKING
 
 import numpy as np
 import rerun as rr
@@ -36,6 +37,9 @@ from pipeline.sinks.base import (
     solid_drawables,
     time_ns,
 )
+
+if TYPE_CHECKING:
+    from pipeline.viewer import LiveStream
 
 #: Titles of the plots of the statistics' groups (a group declared later is plotted too,
 #: under its own name).
@@ -118,7 +122,7 @@ class RerunSink:
     def open(self, context: RunContext) -> None:
         self.context = context
         self.embedded: Sound | None = None
-        self.live = None
+        self.live: LiveStream | None = None
         try:
             self._open(context)
         except BaseException:
@@ -132,14 +136,16 @@ class RerunSink:
         self.mist_base = context.model.mist.radius
         self.rec = rr.RecordingStream("falls", recording_id=context.recording_id)
         self.rec.set_log_time_enabled(False)  # only simulation timelines: reproducible files
-        sinks = [rr.FileSink(str(context.partial_path(self.file_name)))]
+        sinks: list[rr.FileSink | rr.GrpcSink | rr.GrpcServerSink] = [
+            rr.FileSink(str(context.partial_path(self.file_name)))
+        ]
         if context.live is not None:  # a pipeline.viewer.Live
             self.live = context.live.start()
             sinks.append(self.live.sink)
         self.rec.set_sinks(*sinks, default_blueprint=self._blueprint())
         # The viewer's recording list tells runs apart by name; the properties say what ran.
         self.rec.send_recording_name(recording_name(context))
-        self.rec.send_property("falls", rr.AnyValues(**context.metadata))
+        self.rec.send_property("falls", rr.AnyValues(drop_untyped_nones=True, **context.metadata))
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         log_solids(self.rec, context.model)
         plotted = series()
@@ -169,7 +175,10 @@ class RerunSink:
             rrb.TimeSeriesView(origin=f"metrics/{group}", name=TITLES.get(group, group.replace("_", " ").capitalize()))
             for group in series()
         ]
-        rows = [plots[0], *(rrb.Horizontal(*plots[k : k + 2]) for k in range(1, len(plots), 2))]
+        rows: list[rrb.Container | rrb.View] = [
+            plots[0],
+            *(rrb.Horizontal(*plots[k : k + 2]) for k in range(1, len(plots), 2)),
+        ]
         side = rrb.Vertical(
             *rows,
             rrb.TextLogView(origin="events", name="Event log"),
@@ -196,6 +205,7 @@ class RerunSink:
 
     def _log_particles(self, frame: StepFrame) -> None:
         rec, drawing = self.rec, frame.drawing
+        assert drawing is not None  # write() logs only the frames drawn
         rec.set_time("step", sequence=frame.index)
         rec.set_time("sim_time", duration=np.timedelta64(time_ns(frame.time), "ns"))
         water, mist = drawing.water, drawing.mist  # row-major float32: rerun wraps it as it is

@@ -104,7 +104,7 @@ class UsdSink:
         from pxr import Gf, UsdGeom
 
         UsdGeom.Scope.Define(self.stage, "/World/Solids")
-        used = set()
+        used: set[str] = set()
         for item in solid_drawables(self.context.model):
             name = _prim_name(item["name"], used)
             color = tuple(float(c) / 255 for c in (POOL_COLOR if item["absorb"] else SOLID_COLOR)[:3])
