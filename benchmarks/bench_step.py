@@ -93,6 +93,7 @@ def bench(particles: int, steps: int, threads: int, donate: bool = True) -> dict
     for _ in range(WARM_UP):
         simulation.step()
     live, times = [], []
+    cpu_begin = time.process_time()
     for _ in range(steps):
         live.append(simulation.state.water.count + simulation.state.mist.count)
         begin = time.perf_counter()
@@ -101,6 +102,7 @@ def bench(particles: int, steps: int, threads: int, donate: bool = True) -> dict
     # All steps count: the pair list is rebuilt every few steps, so a median step would hide
     # the rebuilds (this shared 2-core VM drifts by +-30 %, so compare runs alternately).
     step_time = float(np.mean(times))
+    cpu_time = (time.process_time() - cpu_begin) / steps
     # Peak memory of one more step (tracemalloc slows numpy down, so it is not timed).
     tracemalloc.start()
     held = tracemalloc.get_traced_memory()[0]
@@ -112,6 +114,7 @@ def bench(particles: int, steps: int, threads: int, donate: bool = True) -> dict
         "rate": float(np.mean(live)) / step_time,
         "step_ms": 1e3 * step_time,
         "best_ms": 1e3 * min(times),
+        "cpu_ms": 1e3 * cpu_time,
         "bytes_per_particle": (peak + state_bytes(simulation.state, simulation.neighbors)) / particles,
         "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
@@ -191,12 +194,12 @@ def main() -> None:
                 f" {100 * r['overhead']:>8.0f}%  {files}"
             )
         return
-    print(f"{'particles':>10} {'M p-steps/s':>12} {'mean ms':>10} {'best ms':>8} {'peak B/particle':>16}")
+    print(f"{'particles':>10} {'M p-steps/s':>12} {'mean ms':>10} {'best ms':>8} {'CPU ms':>7} {'peak B/particle':>16}")
     for size in args.sizes:
         r = bench(size, args.steps, args.threads, donate=not args.copy)
         print(
             f"{r['particles']:>10} {r['rate'] / 1e6:>12.2f} {r['step_ms']:>10.1f} {r['best_ms']:>8.1f}"
-            f" {r['bytes_per_particle']:>16.0f}"
+            f" {r['cpu_ms']:>7.1f} {r['bytes_per_particle']:>16.0f}"
         )
 
 

@@ -39,8 +39,8 @@ def test_exact_on_the_same_platform_and_by_the_band_elsewhere():
     last_bits = {seed: dict(values, mass_water=values["mass_water"] * (1 + 1e-6)) for seed, values in RUNS.items()}
     changed = {seed: dict(values, impacts=values["impacts"] * 2) for seed, values in RUNS.items()}
     for platform in (
-        baseline["platform"] | {"numpy_dispatch": "X86_V3"},
-        baseline["platform"] | {"numba_cpu": "generic"},
+        baseline["platform"] | {"numpy_dispatch": baseline["platform"]["numpy_dispatch"] + " ANOTHER_CPUS"},
+        baseline["platform"] | {"numba_cpu": "another-cpu"},
         baseline["platform"] | {"python": "2.7"},
         made_before,
     ):
