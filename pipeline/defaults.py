@@ -12,6 +12,8 @@ import enum
 
 #: Most steps (duration / dt) a run may ask for unless ``--max-steps`` raises it.
 MAX_STEPS = 2_000_000
+#: Most seeds a baseline may hold (``falls baseline --seeds``; ``falls check`` runs each one).
+MAX_SEEDS = 1000
 
 
 class SinkName(enum.StrEnum):

@@ -29,6 +29,7 @@ import numpy as np
 import scipy
 
 from pipeline import batch, files, scenes, sweep
+from pipeline.defaults import MAX_SEEDS
 from pipeline.manifest import Manifest
 
 FINALS = ("water_count", "mist_count")
@@ -159,6 +160,8 @@ class BaselineError(ValueError):
 
 #: Keys every baseline document has.
 BASELINE_KEYS = ("scene", "scene_sha256", "duration", "platform", "seeds", "runs", "aggregate")
+#: Largest baseline file read: one of MAX_SEEDS seeds' statistics takes about 2 MB.
+MAX_BASELINE_BYTES = 64 * 1024 * 1024
 
 
 def load_baseline(folder: Path, scene: str) -> dict | None:
@@ -169,7 +172,7 @@ def load_baseline(folder: Path, scene: str) -> dict | None:
     if not path.exists() and not path.is_symlink():
         return None
     try:
-        document = files.read_json(path, "baseline")
+        document = files.read_json(path, "baseline", MAX_BASELINE_BYTES)
     except files.FileProblem as error:
         raise BaselineError(str(error)) from None
     if not isinstance(document, dict):
@@ -180,6 +183,8 @@ def load_baseline(folder: Path, scene: str) -> dict | None:
     if not isinstance(document["runs"], dict) or not isinstance(document["seeds"], list):
         raise BaselineError(f"{path}: damaged baseline (runs must be an object, seeds a list)")
     seeds = document["seeds"]
+    if len(seeds) > MAX_SEEDS:  # each is a run of the scene: refused before any is prepared
+        raise BaselineError(f"{path}: seeds: {len(seeds):,} seeds; a baseline holds at most {MAX_SEEDS:,}")
     if not seeds or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**64 for s in seeds):
         raise BaselineError(f"{path}: damaged baseline (seeds must be a non-empty list of integers >= 0)")
     duration = document["duration"]
@@ -371,6 +376,8 @@ def record(
     """Make and write the baselines of the scenes in ``paths`` into ``folder``: each run with
     ``seeds`` seeds (its own, then spawned ones) and ``overrides``; yields (file written,
     seeds) as each is written. Raises :class:`CheckError` and :class:`BaselineError`."""
+    if not 1 <= seeds <= MAX_SEEDS:
+        raise CheckError(f"--seeds {seeds}: a baseline holds 1 to {MAX_SEEDS:,} seeds")
 
     def seeds_of(spec: scenes.RunSpec) -> list[int]:
         base = spec.scene.seed

@@ -151,7 +151,7 @@ def run(
     re-run into a scratch folder, as ``falls export`` makes, passes the original run's id).
     ``live`` streams the Rerun recording to a viewer (:class:`pipeline.viewer.Live`), ``foxglove``
     serves the MCAP's channels to Foxglove (:class:`pipeline.sinks.mcap.FoxgloveServe`)."""
-    scenes.check_work(run_spec, limits or scenes.Limits())
+    scenes.check_work(run_spec, limits or scenes.Limits(), tuple(sinks))
     retain_freed_memory()
     spec = run_spec.scene
     seed = spec.seed if seed is None else int(seed)

@@ -10,13 +10,15 @@ import copy
 import enum
 import hashlib
 import math
+import re
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from pipeline import files, terrain
-from pipeline.defaults import MAX_STEPS
+from pipeline.defaults import DEFAULT_SINKS, MAX_STEPS, SinkName
 from pipeline.memory import total_memory
 from sim.spec import RENAMED, SceneSpec, SpecError, Vec3, param, parse
 
@@ -106,8 +108,48 @@ class RunSpec:
         return hashlib.sha256(text.encode()).hexdigest()
 
 
+#: Most parts one key may join: a dotted key or table header (``a.b.c``: 3) or a ``--set``
+#: path. Scenes use up to 4 (``emitters.0.drops.radius``); tomllib's work grows with the square
+#: of a key's parts (a 40 kB key of 20 000 parts took 77 s and 1.7 GB before it was refused),
+#: so a longer key is refused before the text is parsed.
+MAX_KEY_PARTS = 32
+#: A bare or quoted key part, and a key of more than MAX_KEY_PARTS of them joined by dots; or a
+#: string or comment, matched from its start as TOML reads it, so that no dot inside one counts.
+_PART = r"""(?:[A-Za-z0-9_-]++|"(?:[^"\\\n]|\\.)*+"|'[^'\n]*+')"""
+_TOML_SCAN = re.compile(
+    rf"""
+      (?P<key>(?<![A-Za-z0-9_-]){_PART}(?:[ \t]*+\.[ \t]*+{_PART}){{{MAX_KEY_PARTS},}}+)
+    | "{{3}}(?:[^\\]|\\[\s\S])*?"{{3}}  # a multi-line basic string (its escapes skipped)
+    | '{{3}}[\s\S]*?'{{3}}            # a multi-line literal string
+    | "(?:[^"\\\n]|\\.)*+"         # a basic string
+    | '[^'\n]*+'                   # a literal string
+    | \#[^\n]*+                    # a comment
+    """,
+    re.VERBOSE,
+)
+
+
+def check_nesting(text: str, source: str) -> None:
+    """Refuse (:class:`SceneError`) TOML ``text`` holding a key of more than
+    :data:`MAX_KEY_PARTS` parts, before tomllib is given it (one pass of a regular expression,
+    linear in the text); arrays and inline tables nested too deeply end tomllib's recursion at
+    once and are refused where it is called."""
+    for found in _TOML_SCAN.finditer(text):
+        if found.group("key") is None:
+            continue
+        key = found.group("key")
+        parts = len(re.findall(_PART, key))
+        line = text.count("\n", 0, found.start()) + 1
+        raise SceneError(
+            source,
+            key[:24] + "...",
+            f"nested too deeply: a key of {parts:,} parts (line {line}); at most {MAX_KEY_PARTS}",
+        )
+
+
 def parse_value(text: str) -> Any:
     """A TOML literal (``12``, ``1.5e-3``, ``true``, ``[0, 0, 1]``, ``"x"``) or a bare string."""
+    check_nesting(f"value = {text}", "--set")
     try:
         return tomllib.loads(f"value = {text}")["value"]
     except tomllib.TOMLDecodeError:
@@ -131,6 +173,10 @@ def apply_override(data: dict, path: str, value: Any, source: str) -> None:
     whether it is allowed).
     """
     keys = path.split(".")
+    if len(keys) > MAX_KEY_PARTS:
+        raise SceneError(
+            source, path[:24] + "...", f"nested too deeply: a path of {len(keys):,} parts; at most {MAX_KEY_PARTS}"
+        )
     node: Any = data
     for depth, key in enumerate(keys[:-1]):
         node = _child(node, key, ".".join(keys[: depth + 1]), source)
@@ -167,9 +213,17 @@ def _parse_table(cls, data: dict, key: str, source: str):
         raise SceneError(source, error.path, error.message) from None
 
 
-def load_text(text: str, source: str = "<scene>", overrides: tuple[str, ...] = (), base: Path | None = None) -> RunSpec:
+def load_text(
+    text: str,
+    source: str = "<scene>",
+    overrides: tuple[str, ...] = (),
+    base: Path | None = None,
+    limits: Limits | None = None,
+) -> RunSpec:
     """Parse and validate scene TOML ``text``; terrain files it names are read relative to the
-    folder ``base`` (the working folder if None); raises :class:`SceneError`."""
+    folder ``base`` (the working folder if None), and only if decoding them fits in the memory
+    of ``limits`` (default :class:`Limits`); raises :class:`SceneError`."""
+    check_nesting(text, source)
     try:
         data = tomllib.loads(text)
         raw = copy.deepcopy(data)
@@ -180,11 +234,13 @@ def load_text(text: str, source: str = "<scene>", overrides: tuple[str, ...] = (
     set_paths = {}
     for item in overrides:
         path, value = split_override(item)
-        apply_override(raw, path, parse_value(value), f"--set {item}")
-        set_paths[path] = item
+        shown = item if len(item) <= 80 else item[:60] + "..."
+        apply_override(raw, path, parse_value(value), f"--set {shown}")
+        set_paths[path] = shown
     try:
         try:
-            assets = terrain.resolve(raw, Path.cwd() if base is None else base)
+            memory = (limits or Limits()).memory_bytes() - PROCESS_BYTES
+            assets = terrain.resolve(raw, Path.cwd() if base is None else base, memory)
         except terrain.TerrainError as error:
             raise SceneError(source, error.path, error.message) from None
         recording = _parse_table(RecordingSpec, raw, "recording", source)
@@ -208,9 +264,10 @@ def load_text(text: str, source: str = "<scene>", overrides: tuple[str, ...] = (
 MAX_SCENE_BYTES = 4 * 1024 * 1024
 
 
-def load(path: str | Path, overrides: tuple[str, ...] = ()) -> RunSpec:
-    """Read and validate the scene file at ``path``; raises :class:`SceneError`."""
-    return load_text(read_text(path), str(path), overrides, base=Path(path).parent)
+def load(path: str | Path, overrides: tuple[str, ...] = (), limits: Limits | None = None) -> RunSpec:
+    """Read and validate the scene file at ``path`` (its terrain files within the memory of
+    ``limits``, see :func:`load_text`); raises :class:`SceneError`."""
+    return load_text(read_text(path), str(path), overrides, base=Path(path).parent, limits=limits)
 
 
 def read_text(path: str | Path) -> str:
@@ -230,13 +287,42 @@ def read_text(path: str | Path) -> str:
 #: temporaries and the pair list; ~600 B measured by benchmarks/bench_step.py at 100k drops).
 WATER_BYTES = 700
 MIST_BYTES = 300
+#: Bytes the run's process takes before its first particle: the interpreter, numpy, scipy,
+#: numba and its compiled kernels, the recorders' libraries (350-390 MB measured at the end of
+#: a 5-step fountain run, with the default recorders or only the sound).
+PROCESS_BYTES = 450e6
+#: Bytes each step costs for the rest of the run: its row of statistics, kept for stats.json
+#: (a list of floats, then the table and the JSON text made from it at the end: 3.2 kB
+#: measured with 28 statistics), and its place in the frame schedules.
+STEP_BYTES = 3_500
+#: Bytes a recorder costs per particle drawn in a frame: the frame's arrays and what the
+#: recorder converts and buffers (measured with 100k and 300k drops recorded every step: rerun
+#: ~200, mcap ~150, ply ~340, the arrays they share ~50).
+DRAWN_BYTES: dict[str, int] = {SinkName.RERUN: 250, SinkName.MCAP: 200, SinkName.USD: 100, SinkName.PLY: 350}
+#: Bytes the USD stage holds per particle per frame until it is saved at the end (~57 B measured).
+USD_SAMPLE_BYTES = 64
+#: Bytes of sound per second per sample of the rate: the stereo mix, its channels and a copy.
+SOUND_BYTES = 3 * 8.0
+
+
+class Need(enum.StrEnum):
+    """What a run's memory goes to (:func:`work`), as the refusal names it."""
+
+    PROCESS = "the program"
+    PARTICLES = "the particles"
+    STEPS = "per-step statistics"
+    FRAMES = "drawing the frames"
+    STAGE = "the USD stage"
+    SOUND = "the sound"
+    TERRAIN = "terrain"
 
 
 @dataclass(frozen=True)
 class Limits:
     """The work one run may ask for, checked before it starts (``falls run --max-steps`` and
-    ``--max-memory`` raise them): its steps, and its memory at its most (the live drops and
-    puffs it can hold, and the sound it synthesises). Default memory: 80 % of the RAM."""
+    ``--max-memory`` raise them): its steps, and its memory at its most (:func:`work`), which
+    also bounds the terrain files read before the scene is checked. Default memory: 80 % of the
+    RAM."""
 
     steps: int = MAX_STEPS
     memory: float = 0.0
@@ -245,26 +331,49 @@ class Limits:
         return self.memory or 0.8 * total_memory()
 
 
-def work(run_spec: RunSpec) -> dict[str, float]:
-    """What ``run_spec`` asks for: ``steps``; ``water``, the most live drops (its capacity, or
-    all its emitters launch over the run if fewer); ``mist``, the most live puffs (the mist
-    capacity); ``memory`` in bytes for those and the impact sound (stereo float32, kept whole)."""
-    spec = run_spec.scene
+def frames_at_most(steps: int, dt: float, fps: float) -> int:
+    """The most frames :func:`pipeline.frames.frame_steps` can choose among ``steps`` steps at
+    ``fps`` (a frame per frame time reached, plus the first and the last), without building
+    the schedule."""
+    return min(steps, math.floor(steps * dt * fps * (1 + 1e-12)) + 2)
+
+
+def work(run_spec: RunSpec, sinks: Sequence[str] = DEFAULT_SINKS) -> dict[str, Any]:
+    """What ``run_spec`` asks for, recorded by ``sinks`` (stats.json always): ``steps``;
+    ``water``, the most live drops (its capacity, or all its emitters launch over the run if
+    fewer); ``mist``, the most live puffs (the mist capacity); ``memory`` in bytes at most, and
+    ``needs``, that memory by :class:`Need`: the program, the live particles, each step's
+    statistics, the recorders' frames (the particles drawn in one), the USD stage (every frame,
+    until it is saved), the impact sound (kept whole) and the terrain. Computed from the spec
+    alone: nothing sized by the steps or frames is built."""
+    spec, recording = run_spec.scene, run_spec.recording
     launched = sum(e.rate * max(0.0, min(e.stop, spec.duration) - e.start) for e in spec.emitters)
     water = min(float(spec.max_particles), launched + 1.0)
     mist = float(spec.mist_capacity) if spec.mist.enabled else 0.0
-    sound = 3 * 8.0 * spec.duration * run_spec.audio.sample_rate  # the mix, its channels and a copy
-    return {
-        "steps": spec.step_count,
-        "water": water,
-        "mist": mist,
-        "memory": water * WATER_BYTES + mist * MIST_BYTES + sound,
+    steps = spec.step_count
+    shown = recording.fraction / recording.stride
+    drawn = sum(DRAWN_BYTES.get(name, 0) for name in sinks)
+    stage = 0.0
+    if SinkName.USD in sinks:
+        samples = frames_at_most(steps, spec.dt, recording.fps) * water
+        samples += frames_at_most(steps, spec.dt, recording.mist_fps) * mist
+        stage = USD_SAMPLE_BYTES * samples * shown
+    needs = {
+        Need.PROCESS: PROCESS_BYTES,
+        Need.PARTICLES: water * WATER_BYTES + mist * MIST_BYTES,
+        Need.STEPS: float(steps) * STEP_BYTES,
+        Need.FRAMES: drawn * (water + mist) * shown,
+        Need.STAGE: stage,
+        Need.SOUND: SOUND_BYTES * spec.duration * run_spec.audio.sample_rate if SinkName.AUDIO in sinks else 0.0,
+        Need.TERRAIN: sum(terrain.resident_bytes(solid) for solid in spec.solids),
     }
+    return {"steps": steps, "water": water, "mist": mist, "memory": sum(needs.values()), "needs": needs}
 
 
-def check_work(run_spec: RunSpec, limits: Limits = Limits()) -> None:
-    """Refuse (:class:`SceneError`) a run that asks for more steps or memory than ``limits``."""
-    asked, source = work(run_spec), run_spec.source
+def check_work(run_spec: RunSpec, limits: Limits = Limits(), sinks: Sequence[str] = DEFAULT_SINKS) -> None:
+    """Refuse (:class:`SceneError`) a run that asks for more steps or memory than ``limits``,
+    recorded by ``sinks``: one line naming the field behind the largest need."""
+    asked, source = work(run_spec, sinks), run_spec.source
     if asked["steps"] > limits.steps:
         raise SceneError(
             source,
@@ -273,12 +382,33 @@ def check_work(run_spec: RunSpec, limits: Limits = Limits()) -> None:
             "(raise the limit with --max-steps)",
         )
     if asked["memory"] > limits.memory_bytes():
-        field = "mist.max_particles" if asked["mist"] * MIST_BYTES > asked["water"] * WATER_BYTES else "max_particles"
+        needs: dict[Need, float] = asked["needs"]
+        solids = run_spec.scene.solids
+        largest = max((need for need in needs if need is not Need.PROCESS), key=needs.__getitem__)
+        capacity = (
+            "mist.max_particles" if asked["mist"] * MIST_BYTES > asked["water"] * WATER_BYTES else "max_particles"
+        )
+        field = {
+            Need.PARTICLES: capacity,
+            Need.STEPS: "dt",
+            Need.FRAMES: capacity,
+            Need.STAGE: "recording.fps",
+            Need.SOUND: "duration",
+        }.get(largest) or f"solids.{max(range(len(solids)), key=lambda k: terrain.resident_bytes(solids[k]))}"
+        counts = {
+            Need.PARTICLES: f" ({asked['water']:,.0f} drops, {asked['mist']:,.0f} mist puffs)",
+            Need.STEPS: f" ({asked['steps']:,} steps)",
+        }
+        parts = ", ".join(
+            f"{need.value}{counts.get(need, '')} {needs[need] / 1e9:,.2f} GB"
+            for need in sorted(needs, key=needs.__getitem__, reverse=True)[:3]
+            if needs[need] >= 0.01e9
+        )
         raise SceneError(
             source,
             field,
-            f"the run may need {asked['memory'] / 1e9:.1f} GB ({asked['water']:,.0f} drops, {asked['mist']:,.0f} "
-            f"mist puffs); at most {limits.memory_bytes() / 1e9:.1f} GB (raise the limit with --max-memory)",
+            f"the run may need {asked['memory'] / 1e9:,.1f} GB ({parts}); at most {limits.memory_bytes() / 1e9:.1f} "
+            "GB (raise the limit with --max-memory)",
         )
 
 

@@ -8,6 +8,7 @@ fixed override of every member, not an axis of the sweep.
 from __future__ import annotations
 
 import itertools
+import math
 import re
 from pathlib import Path
 
@@ -18,6 +19,8 @@ from pipeline.batch import Member
 
 #: Most values one axis may take (a range with a tiny step would ask for millions of runs).
 MAX_VALUES = 1000
+#: Most members one sweep may have: the product of its axes' lengths, times its seeds.
+MAX_MEMBERS = 10 * MAX_VALUES
 _NUMBER = r"\s*(-?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*"
 _RANGE = re.compile(f"^{_NUMBER}:{_NUMBER}(?::{_NUMBER})?$")
 
@@ -92,6 +95,22 @@ def swept(axes: list[tuple[str, list[str]]]) -> tuple[tuple[str, ...], list[tupl
     return fixed, [(path, values) for path, values in axes if len(values) > 1]
 
 
+def check_size(axes: list[tuple[str, list[str]]], seeds: int) -> int:
+    """The number of members of a sweep of the swept ``axes`` times ``seeds``: the product of
+    their lengths, multiplied out before any combination is listed; a sweep of more than
+    :data:`MAX_MEMBERS` is refused (:class:`~pipeline.scenes.SceneError`)."""
+    count = math.prod(len(values) for _, values in axes) * seeds
+    if count > MAX_MEMBERS:
+        sizes = " x ".join(f"{len(values):,} ({path})" for path, values in axes)
+        raise scenes.SceneError(
+            "--set",
+            "",
+            f"{sizes} values x {seeds:,} seed{'s' if seeds > 1 else ''} = {count:,} members; a sweep has at most "
+            f"{MAX_MEMBERS:,}",
+        )
+    return count
+
+
 def expand(
     scene: Path,
     axes: list[tuple[str, list[str]]],
@@ -109,6 +128,7 @@ def expand(
     finds its finished members.
     """
     fixed, axes = swept(axes)
+    check_size(axes, seeds)
     text = scenes.read_text(scene)  # read once: every member carries it
 
     def load(overrides: tuple[str, ...]) -> scenes.RunSpec:
@@ -116,8 +136,6 @@ def expand(
 
     load(fixed)  # validates the file before any member runs
     combinations = list(itertools.product(*(values for _, values in axes)))
-    if len(combinations) * seeds > MAX_VALUES * 10:
-        raise scenes.SceneError("--set", "", f"{len(combinations) * seeds} members; at most {MAX_VALUES * 10}")
     width = max(3, len(str(len(combinations) * seeds - 1)))
     members = []
     paths = [path for path, _ in axes]

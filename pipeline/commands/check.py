@@ -10,6 +10,7 @@ from typing import Annotated
 import typer
 
 from pipeline.commands.common import JobsOption, SetOption, app, console, fail, run_members
+from pipeline.defaults import MAX_SEEDS
 
 
 class ReportFormat(enum.StrEnum):
@@ -38,7 +39,9 @@ def _refusals():
 def baseline_command(
     paths: Annotated[list[Path], typer.Argument(help="Scene files or folders of them.")],
     baseline: BaselineOption = Path("baselines"),
-    seeds: Annotated[int, typer.Option(min=1, help="Seeds to record: the scene's seed plus spawned ones.")] = 3,
+    seeds: Annotated[
+        int, typer.Option(min=1, max=MAX_SEEDS, help="Seeds to record: the scene's seed plus spawned ones.")
+    ] = 3,
     set_: SetOption = None,
     jobs: JobsOption = 2,
 ) -> None:

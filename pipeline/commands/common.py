@@ -97,11 +97,13 @@ def interactive() -> bool:
     return sys.stderr.isatty() and not os.environ.get("CI")
 
 
-def load_scene(path: Path, overrides: list[str] | None) -> scenes.RunSpec:
+def load_scene(path: Path, overrides: list[str] | None, limits: scenes.Limits | None = None) -> scenes.RunSpec:
+    """The scene file at ``path`` with ``overrides``, its terrain read within the memory of
+    ``limits``; one line and exit 2 if it cannot be used."""
     from pipeline import scenes
 
     try:
-        return scenes.load(path, tuple(overrides or ()))
+        return scenes.load(path, tuple(overrides or ()), limits)
     except scenes.SceneError as error:
         raise fail(str(error)) from None
 

@@ -131,15 +131,15 @@ def run_command(
     overrides = list(set_ or [])
     if fps is not None:
         overrides.append(f"recording.fps={fps}")
-    run_spec = load_scene(scene, overrides)
     limits = scenes.Limits(steps=max_steps, memory=1e9 * max_memory if max_memory else 0.0)
+    run_spec = load_scene(scene, overrides, limits)
+    chosen = [s.value for s in sink] if sink else list(DEFAULT_SINKS)
     try:
-        scenes.check_work(run_spec, limits)
+        scenes.check_work(run_spec, limits, tuple(chosen))
     except scenes.SceneError as error:
         raise fail(str(error)) from None
     seed = run_spec.scene.seed if seed is None else seed
     out_dir = out if out is not None else runner.default_run_dir(run_spec, seed)
-    chosen = [s.value for s in sink] if sink else list(DEFAULT_SINKS)
     if live is not None and "rerun" not in chosen:
         raise fail("--spawn, --connect and --serve stream the Rerun recording: keep the rerun sink")
     if fox is not None and "mcap" not in chosen:
