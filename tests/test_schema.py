@@ -6,6 +6,7 @@ from __future__ import annotations
 import copy
 import json
 import tomllib
+from pathlib import Path
 
 import jsonschema
 import pytest
@@ -73,3 +74,13 @@ def test_a_mutated_scene_is_refused_by_the_schema_and_the_loader(validator, key,
     with pytest.raises((scenes.SceneError, sim.SpecError)):
         scenes._parse_table(scenes.RecordingSpec, mutated, "recording", "mutated")
         sim.SceneSpec.from_dict({k: v for k, v in mutated.items() if k not in ("recording", "audio")})
+
+
+def test_the_readmes_scene_example_is_a_valid_scene(tmp_path):
+    # The README's scene in brief is what a newcomer copies first: it must load as written.
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    block = readme.split("```toml\n", 1)[1].split("```", 1)[0]
+    path = tmp_path / "demo.toml"
+    path.write_text(block)
+    run_spec = scenes.load(path)
+    assert run_spec.scene.name == "demo" and run_spec.scene.emitters and run_spec.scene.solids
