@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import multiprocessing
 import sys
@@ -25,7 +26,7 @@ import numpy as np
 
 import sim
 import sim.events
-from pipeline import runner, scenes
+from pipeline import files, runner, scenes
 from pipeline.defaults import DEFAULT_SINKS
 from pipeline.manifest import Manifest
 
@@ -137,7 +138,7 @@ def completed_row(member: Member) -> dict | None:
     folder = Path(member.out_dir)
     try:
         manifest = Manifest.of_run(folder)  # a damaged one (ManifestError, a ValueError): run it again
-        stats = json.loads((folder / "stats.json").read_text())
+        stats = files.read_json(folder / "stats.json")  # a FileProblem (a ValueError) for a FIFO there
         spec = member.spec()
     except (OSError, ValueError):
         return None
@@ -313,17 +314,48 @@ def _watch_workers(client, futures, stop: threading.Event, poll: float = 1.0) ->
             return
 
 
+#: Seconds a summary waits for another writer of its folder (another sweep writing its summary:
+#: a moment) before it is refused.
+SUMMARY_WAIT = 30.0
+
+
 def write_summary(rows: list[dict], folder: Path, name: str = "summary") -> tuple[Path, Path]:
-    """``<name>.csv`` and ``<name>.json`` of the rows in ``folder``."""
+    """``<name>.csv`` and ``<name>.json`` of the rows in ``folder``, merged with the summary
+    already there: another batch or sweep into the same folder keeps its rows (a member's row,
+    by its label, which names its folder, is this one's), so the summary is every member the
+    folder holds, not the last writer's view. Written under the folder's lock (waiting up to
+    :data:`SUMMARY_WAIT` s for another writer; then :class:`~pipeline.files.FolderBusy`),
+    atomically; an earlier summary that is no list of rows is a
+    :class:`~pipeline.files.FileProblem` (refused, not overwritten)."""
     folder.mkdir(parents=True, exist_ok=True)
-    columns = list(dict.fromkeys(key for row in rows for key in _ordered(row)))
     csv_path, json_path = folder / f"{name}.csv", folder / f"{name}.json"
-    with csv_path.open("w", newline="") as stream:
-        writer = csv.DictWriter(stream, fieldnames=columns, extrasaction="ignore")
+    with files.locked(folder, wait=SUMMARY_WAIT):
+        merged = {row["label"]: row for row in _earlier_rows(json_path)}
+        merged |= {row["label"]: row for row in rows}
+        every = list(merged.values())
+        files.refuse_unless_file(csv_path)
+        columns = list(dict.fromkeys(key for row in every for key in _ordered(row)))
+        text = io.StringIO()
+        writer = csv.DictWriter(text, fieldnames=columns, extrasaction="ignore")
         writer.writeheader()
-        writer.writerows(rows)
-    json_path.write_text(json.dumps(rows, indent=2, default=_plain))
+        writer.writerows(every)
+        files.write_atomic(json_path, json.dumps(every, indent=2, default=_plain))
+        files.write_atomic(csv_path, text.getvalue())
     return csv_path, json_path
+
+
+def _earlier_rows(path: Path) -> list[dict]:
+    """The rows of the summary ``path`` written before (none if there is none)."""
+    found = files.kind(path)
+    if found is None:
+        return []
+    if found != "file":  # a symlink, a FIFO: neither read nor replaced
+        raise files.FileProblem(path, files.in_the_way(found))
+    document = files.read_json(path, "summary")
+    rows = document if isinstance(document, list) else None
+    if rows is None or not all(isinstance(row, dict) and isinstance(row.get("label"), str) for row in rows):
+        raise files.FileProblem(path, "damaged summary (not a list of rows with labels); move it to write a new one")
+    return document
 
 
 def _ordered(row: dict) -> list[str]:

@@ -15,8 +15,6 @@ import dataclasses
 import enum
 import json
 import math
-import os
-import secrets
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -80,10 +78,13 @@ class Manifest:
     particle_steps_per_second: float | None = None
     finished: str | None = None
     signal: str | None = None
-    #: final file name -> its name in the folder (as written: ``stats.json``, or ``stats.json.partial``)
+    #: final file name -> its name in the folder (as written: ``stats.json``, or ``stats.json.partial``);
+    #: while the run goes, the files it is writing: what a later run into the folder may remove
     files: dict[str, str] | None = None
     #: event totals of the run (as in stats.json)
     totals: dict[str, float] | None = None
+    #: while the run goes, its space reserve's name in the folder (see :data:`pipeline.runner.RESERVE`)
+    reserve: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "status", RunStatus(self.status))
@@ -105,19 +106,11 @@ class Manifest:
         return document
 
     def write(self, path: Path) -> None:
-        """Replace ``path`` with this manifest atomically: a reader never sees half a file (it
-        is written to a fresh temporary file beside it, then renamed over it)."""
-        # A name of its own, created exclusively (never an existing file, nor a symlink's target),
-        # with the permissions the user's umask gives new files.
-        scratch = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
-        handle = os.open(scratch, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-        try:
-            with os.fdopen(handle, "w", encoding="utf-8") as stream:
-                json.dump(self.to_json(), stream, indent=2, default=str)
-            os.replace(scratch, path)
-        except BaseException:
-            scratch.unlink(missing_ok=True)
-            raise
+        """Replace ``path`` with this manifest atomically: a reader never sees half a file (see
+        :func:`pipeline.files.write_atomic`: a temporary of its own, created exclusively with
+        the umask's permissions, renamed over it; a symlink, folder or FIFO at ``path`` is a
+        :class:`~pipeline.files.FileProblem`)."""
+        files.write_atomic(path, json.dumps(self.to_json(), indent=2, default=str))
 
     # --- reading ---
 
@@ -246,6 +239,7 @@ FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "signal": ("a string", _text),
     "files": ("an object of file names in the run folder", _file_names),
     "totals": ("an object of numbers", _number_map),
+    "reserve": ("a file name in the run folder", lambda v: _file_names({"": v})),
 }
 #: Fields that may be null (those None until the run ends, and the like).
 NULLABLE = frozenset(item.name for item in dataclasses.fields(Manifest) if item.default is None)

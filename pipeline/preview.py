@@ -25,6 +25,7 @@ import numpy as np
 import rerun as rr
 
 import sim
+from pipeline import files
 from pipeline.scenes import RunSpec
 from pipeline.sinks.base import focus_box
 from pipeline.sinks.rerun import log_solids
@@ -48,30 +49,39 @@ BOUNDS_COLOR = np.array([140, 140, 140], dtype=np.uint8)
 
 
 def preview(run_spec: RunSpec, path: Path, *, seed: int | None = None) -> Path:
-    """Write the preview of ``run_spec`` to ``path`` (.rrd), via ``<path>.partial`` renamed when
-    complete; the emitters' samples are drawn from ``seed`` (default: the scene's)."""
+    """Write the preview of ``run_spec`` to ``path`` (.rrd), via a temporary of its own beside it
+    renamed over it when complete (:mod:`pipeline.files`: a symlink, folder or FIFO at ``path``
+    is a :class:`~pipeline.files.FileProblem`, before anything is written); the emitters'
+    samples are drawn from ``seed`` (default: the scene's)."""
     spec = run_spec.scene
+    files.refuse_unless_file(path)
     streams = sim.Streams.from_seed(spec.seed if seed is None else seed)
     model, _ = sim.build(spec, rng=streams)
-    partial = path.with_name(path.name + ".partial")
     path.parent.mkdir(parents=True, exist_ok=True)
+    stream, partial = files.unique(path.parent, f".{path.name}.", ".partial")
+    stream.close()  # the Rerun SDK writes it by name
     rec = rr.RecordingStream("falls", recording_id=f"preview-{spec.name}")
     rec.set_log_time_enabled(False)
-    rec.set_sinks(rr.FileSink(str(partial)))
     try:
-        rec.send_recording_name(f"{spec.name} preview")
-        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        log_solids(rec, model)
-        low, high = focus_box(model)
-        log_bounds(rec, model, low, high)
-        for k, (emitter, emitter_spec) in enumerate(zip(model.emitters, spec.emitters)):
-            log_emitter(rec, f"world/emitters/{k}_{emitter_spec.kind}", model, emitter, k, streams.emission)
-        log_winds(rec, model, spec, low, high)
-        rec.log("scene", rr.TextDocument(summary(spec), media_type=rr.MediaType.MARKDOWN), static=True)
-    finally:
-        rec.flush()
-        rec.disconnect()
-    os.replace(partial, path)
+        rec.set_sinks(rr.FileSink(str(partial)))
+        try:
+            rec.send_recording_name(f"{spec.name} preview")
+            rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+            log_solids(rec, model)
+            low, high = focus_box(model)
+            log_bounds(rec, model, low, high)
+            for k, (emitter, emitter_spec) in enumerate(zip(model.emitters, spec.emitters)):
+                log_emitter(rec, f"world/emitters/{k}_{emitter_spec.kind}", model, emitter, k, streams.emission)
+            log_winds(rec, model, spec, low, high)
+            rec.log("scene", rr.TextDocument(summary(spec), media_type=rr.MediaType.MARKDOWN), static=True)
+        finally:
+            rec.flush()
+            rec.disconnect()
+        files.refuse_unless_file(path)  # nothing took the name meanwhile
+        os.replace(partial, path)
+    except BaseException:
+        files.remove_file(partial)
+        raise
     return path
 
 

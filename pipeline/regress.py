@@ -191,19 +191,16 @@ def load_baseline(folder: Path, scene: str) -> dict | None:
 
 
 def write_baseline(folder: Path, baseline: dict) -> Path:
-    """Write ``baseline`` as ``folder/<scene>.json``, atomically; :class:`BaselineError` if the
-    folder or the file cannot be written (one line)."""
+    """Write ``baseline`` as ``folder/<scene>.json``, atomically (:func:`pipeline.files.write_atomic`:
+    never through a symlink, nor over a folder or FIFO); :class:`BaselineError` if the folder or
+    the file cannot be written (one line)."""
     path = folder / f"{baseline['scene']}.json"
-    scratch = path.with_name(path.name + ".tmp")
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        if path.exists() and not path.is_file():
-            raise IsADirectoryError(f"{path} is not a file")
-        scratch.write_text(json.dumps(baseline, indent=2, sort_keys=False) + "\n")
-        scratch.replace(path)
+        files.write_atomic(path, json.dumps(baseline, indent=2, sort_keys=False) + "\n")
+    except files.FileProblem as error:
+        raise BaselineError(f"{path}: cannot write the baseline there: {error.problem}") from None
     except OSError as error:
-        if scratch.is_file():
-            scratch.unlink()
         raise BaselineError(f"{path}: cannot write the baseline there: {error.strerror or error}") from None
     return path
 

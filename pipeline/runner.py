@@ -8,16 +8,21 @@ Files are written as ``<name>.partial`` and renamed only when the run completes;
 interrupted or failed run keeps the ``.partial`` names (closed properly where possible, so they
 stay readable) and its manifest says ``"status": "interrupted"`` or ``"failed"``. While a run
 is going the manifest says ``"running"``.
+
+The folder is shared ground (:mod:`pipeline.files`): one run writes into it at a time (a lock),
+nothing is written through a symlink or into a FIFO, and a run removes only what an earlier
+run's manifest lists as written by it (regular files at falls' own names, and the PLY frames
+of its ``ply`` folder), never a folder of someone else's. Whatever else stands where this run
+writes is refused before anything is written (:class:`~pipeline.files.FileProblem`, one line).
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-import fcntl
 import os
 import platform
-import shutil
+import secrets
 import sys
 import time
 import traceback
@@ -27,22 +32,23 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 import sim
-from pipeline import interrupts, scenes
+from pipeline import files, interrupts, scenes
 from pipeline.defaults import DEFAULT_SINKS
 from pipeline.frames import Framer, largest_recording
-from pipeline.manifest import Manifest
+from pipeline.manifest import Manifest, ManifestError
 from pipeline.memory import retain_freed_memory
 from pipeline.scenes import RunSpec
 from pipeline.sinks.audio import AudioSink
-from pipeline.sinks.base import PARTIAL, RunContext, Sink, Sound, StepFrame
+from pipeline.sinks.base import RunContext, Sink, Sound, StepFrame, partial_name
 from pipeline.sinks.mcap import McapSink
 from pipeline.sinks.rerun import RerunSink
 from pipeline.sinks.stats import StatsSink
-from pipeline.sinks.usd import PlySink, UsdSink
+from pipeline.sinks.usd import FRAME_NAME, PlySink, UsdSink
 
 #: Selectable recorders, by name (:class:`pipeline.defaults.SinkName`; the default ones are
 #: :data:`DEFAULT_SINKS`); stats.json and manifest.json are always written.
@@ -50,6 +56,8 @@ SINKS = {"rerun": RerunSink, "mcap": McapSink, "audio": AudioSink, "usd": UsdSin
 #: Sinks close in this order: the sound's maker before the sinks that embed it.
 CLOSE_ORDER = ("stats", "audio", "mcap", "rerun")
 OUTPUT_FILES = ("recording.rrd", "recording.mcap", "impacts.wav", "stats.json", "recording.usdc", "ply")
+#: Outputs that are folders (of PLY frames, :data:`pipeline.sinks.usd.FRAME_NAME`), not files.
+OUTPUT_FOLDERS = ("ply",)
 RECORDING_NAMESPACE = uuid.UUID("6f0c1b8e-7d0a-4a53-9a38-8f1f0c2a6d15")
 
 
@@ -92,8 +100,9 @@ def default_run_dir(run: RunSpec, seed: int, root: Path = Path("outputs")) -> Pa
     return root / run.scene.name / f"{stamp}-seed{seed}"
 
 
-#: Space kept aside in a run folder (``.reserve``) while a run writes, freed just before the
-#: final manifest is written, so that a disk that fills up still gets a manifest saying so.
+#: Space kept aside in a run folder (``.reserve-<random>``, named in the manifest) while a run
+#: writes, freed just before the final manifest is written, so that a disk that fills up still
+#: gets a manifest saying so.
 RESERVE = ".reserve"
 RESERVE_BYTES = 256 * 1024
 #: A run that leaves less free space than this on its file system is taken to have filled it:
@@ -161,13 +170,9 @@ def run(
     out_dir = Path(out_dir)
     with interrupts.Guard(keep=hold_signals) as guard, _locked(out_dir):
         manifest: Manifest | None = None
+        reserve = out_dir / f"{RESERVE}-{secrets.token_hex(6)}"
         try:
-            for name in OUTPUT_FILES:  # an earlier run's outputs must not pass for this run's
-                for stale in (out_dir / name, out_dir / f"{name}{PARTIAL}", out_dir / f"recording{PARTIAL}.usdc"):
-                    if stale.is_dir() and not stale.is_symlink():
-                        shutil.rmtree(stale)
-                    else:
-                        stale.unlink(missing_ok=True)
+            planned = make_room(out_dir, sinks)
             started = datetime.now(UTC)
             rid = recording_id(run_spec, seed)
             framer = Framer(run_spec.recording, spec.step_count, spec.dt)
@@ -194,51 +199,123 @@ def run(
                 versions=package_versions(),
                 command=sys.argv,
                 started=started.isoformat(),
+                files=planned,  # what this run is about to write: a later run may remove it
+                reserve=reserve.name,
             )
             manifest.write(out_dir / "manifest.json")
             try:
-                (out_dir / RESERVE).write_bytes(b"\0" * RESERVE_BYTES)
+                with files.create_new(reserve) as stream:
+                    stream.write(b"\0" * RESERVE_BYTES)
             except OSError:  # no room even to begin: leave nothing that says "running"
-                (out_dir / RESERVE).unlink(missing_ok=True)
-                (out_dir / "manifest.json").unlink(missing_ok=True)
+                files.remove_file(reserve)
+                files.remove_file(out_dir / "manifest.json")
                 raise
         except interrupts.Interrupted:  # before the run began: say so if it had said "running"
             guard.hold()
-            if (out_dir / "manifest.json").exists() and manifest is not None:
-                manifest = dataclasses.replace(manifest, status="interrupted", signal=guard.signal_name, steps_done=0)
+            files.remove_file(reserve)
+            if files.kind(out_dir / "manifest.json") == "file" and manifest is not None:
+                manifest = dataclasses.replace(
+                    manifest, status="interrupted", signal=guard.signal_name, steps_done=0, files={}, reserve=None
+                )
                 manifest.write(out_dir / "manifest.json")
             raise
-        manifest, files, summary = _simulate(
+        manifest, written, summary = _simulate(
             run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, threads, (live, foxglove), framer, guard
         )
         manifest = dataclasses.replace(
-            manifest, signal=guard.signal_name, files=files, totals=summary.get("totals", {})
+            manifest, signal=guard.signal_name, files=written, totals=summary.get("totals", {}), reserve=None
         )
-        (out_dir / RESERVE).unlink(missing_ok=True)
+        files.remove_file(reserve)
         manifest.write(out_dir / "manifest.json")
     return RunResult(out_dir, manifest.status, manifest, summary, manifest.error)
 
 
-class FolderBusy(RuntimeError):
-    """Another run is writing into the same run folder."""
+#: Another run is writing into the same run folder (one line; see :func:`pipeline.files.locked`).
+FolderBusy = files.FolderBusy
 
 
 @contextlib.contextmanager
 def _locked(out_dir: Path):
-    """Hold an exclusive lock on the run folder ``out_dir`` (made if missing) while a run
-    writes into it: a second writer is refused (:class:`FolderBusy`) instead of interleaving
-    its files with the first's. The lock (``flock`` on the folder itself, so no lock file is
-    left behind) ends with the process, however it ends."""
+    """Hold the run folder ``out_dir`` (made if missing) while a run writes into it: a second
+    writer (a run, an export) is refused (:class:`FolderBusy`) instead of interleaving its
+    files with the first's (:func:`pipeline.files.locked`)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    handle = os.open(out_dir, os.O_RDONLY)
-    try:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise FolderBusy(f"{out_dir}: another run is writing into this folder") from None
+    with files.locked(out_dir):
         yield
-    finally:
-        os.close(handle)
+
+
+def output_names(sinks: Sequence[str]) -> dict[str, str]:
+    """{final name: name while written} of the files (and the ``ply`` folder) a run with
+    ``sinks`` writes, stats.json included."""
+    chosen: list[Any] = [StatsSink, *(SINKS[name] for name in SINKS if name in sinks)]
+    return {sink.file_name: partial_name(sink.file_name) for sink in chosen}
+
+
+#: Every name a run of any sinks writes, final and partial (what :func:`make_room` looks at).
+ALL_NAMES = {name for pair in output_names(tuple(SINKS)).items() for name in pair}
+FOLDER_NAMES = {name for pair in output_names(("ply",)).items() for name in pair if pair[0] in OUTPUT_FOLDERS}
+
+
+def earlier_run(out_dir: Path) -> Manifest | None:
+    """The manifest of the run that wrote into ``out_dir`` before (None if there is none); a
+    :class:`~pipeline.files.FileProblem` if ``manifest.json`` there is no falls manifest (a
+    symlink, a folder, a FIFO, a file that does not read as one): falls replaces only its own."""
+    path = out_dir / "manifest.json"
+    found = files.kind(path)
+    if found is None:
+        return None
+    if found != "file":
+        raise files.FileProblem(path, files.in_the_way(found))
+    try:
+        return Manifest.read(path)
+    except ManifestError as error:
+        problem = str(error).removeprefix(f"{path}: ")
+        raise files.FileProblem(path, f"{problem}: not a falls run's manifest, which falls would replace") from None
+
+
+def make_room(out_dir: Path, sinks: Sequence[str]) -> dict[str, str]:
+    """Clear ``out_dir`` for a run with ``sinks``, and return its :func:`output_names`.
+
+    Removed: what the earlier run's manifest lists as written (:func:`earlier_run`), at falls'
+    own names, if it is a regular file (or, for ``ply``, the PLY frames of a folder; the folder
+    goes too once empty), so that an earlier run's outputs never pass for this run's. Refused
+    with a :class:`~pipeline.files.FileProblem` naming it, before anything is removed: anything
+    else where this run writes (a symlink, a FIFO, a folder where a file goes, a file where a
+    folder goes, a file or frame falls did not write). Anything else elsewhere is left alone."""
+    earlier = earlier_run(out_dir)
+    listed = set((earlier.files or {}).values()) if earlier is not None else set()
+    planned = output_names(sinks)
+    writes = set(planned) | set(planned.values())
+    remove: list[Path] = []  # regular files, then the folders they emptied (if nothing else is in them)
+    emptied: list[Path] = []
+    for name in sorted(ALL_NAMES):
+        path = out_dir / name
+        found = files.kind(path)
+        if found is None:
+            continue
+        folder = name in FOLDER_NAMES
+        if folder and found == "folder" and name in listed:
+            frames, others = files.own_entries(path, FRAME_NAME)
+            remove.extend(frames)
+            if not others:
+                emptied.append(path)
+            elif name in writes:
+                raise files.holds_others(path, others)
+            continue
+        if not folder and found == "file" and name in listed:
+            remove.append(path)
+            continue
+        if name in writes:
+            raise files.FileProblem(path, files.in_the_way(found, folder=folder))
+    reserve = earlier.reserve if earlier is not None else None
+    if reserve and reserve.startswith(f"{RESERVE}-"):
+        remove.append(out_dir / reserve)
+    for path in remove:
+        files.remove_file(path)
+    for path in emptied:
+        with contextlib.suppress(OSError):  # not empty after all (someone wrote into it): left alone
+            os.rmdir(path)
+    return planned
 
 
 def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, threads, views, framer, guard):
@@ -315,15 +392,19 @@ def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, t
     if status == "completed" and free < FULL_DISK_BYTES:
         status = "failed"
         error = f"the disk filled up ({free} bytes left): the files may be incomplete and are kept as *.partial"
-    files = {}
-    for name, path in (context.files if context is not None else {}).items():
-        if not path.exists():
-            continue
+    made = {name: path for name, path in (context.files if context is not None else {}).items() if files.kind(path)}
+    if status == "completed":  # to their final names, if nothing took one meanwhile (else none is renamed)
+        taken = [out_dir / name for name in made if files.kind(out_dir / name) is not None]
+        if taken:
+            status, error = "failed", f"{taken[0]}: appeared while the run wrote; the files are kept as *.partial"
+    written = {}
+    for name, path in made.items():
         if status == "completed":
-            final = path.with_name(name)
-            os.replace(path, final)
-            path = final
-        files[name] = path.name
+            try:
+                path = files.rename_new(path, out_dir / name)
+            except (OSError, files.FileProblem) as exc:
+                status, error = "failed", f"{out_dir / name}: cannot put the file in place: {exc}"
+        written[name] = path.name
     summary = stats_sink.summary() if stats_sink in opened else {"totals": {}, "series": {}}
     series = summary.get("series", {})
     live_steps = sum(series.get("water_count", [])) + sum(series.get("mist_count", []))
@@ -339,4 +420,4 @@ def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, t
         particle_steps_per_second=live_steps / wall if wall > 0 else 0.0,
         finished=datetime.now(UTC).isoformat(),
     )
-    return manifest, files, summary
+    return manifest, written, summary

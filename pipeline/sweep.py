@@ -7,13 +7,14 @@ fixed override of every member, not an axis of the sweep.
 
 from __future__ import annotations
 
+import io
 import itertools
 import re
 from pathlib import Path
 
 import numpy as np
 
-from pipeline import scenes
+from pipeline import files, scenes
 from pipeline.batch import Member
 
 #: Most values one axis may take (a range with a tiny step would ask for millions of runs).
@@ -188,6 +189,7 @@ def plot(rows: list[dict], axes: list[tuple[str, list[str]]], path: Path) -> Pat
         f"{rows[0]['scene'] if rows else ''}: {len(done)} members" + (f", {failed} failed" if failed else "")
     )
     figure.tight_layout()
-    figure.savefig(path, dpi=90)
+    image = io.BytesIO()
+    figure.savefig(image, format="png", dpi=90)
     plt.close(figure)
-    return path
+    return files.write_atomic(path, image.getvalue())  # never through a symlink, nor into a FIFO

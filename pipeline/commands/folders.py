@@ -7,6 +7,7 @@ import enum
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -83,8 +84,12 @@ def schema_command(
     if out is None:
         typer.echo(text, nl=False)
         return
+    from pipeline import files
+
     try:
-        out.write_text(text, encoding="utf-8")
+        files.write_atomic(out, text)  # never into a FIFO (a hang) nor through a symlink
+    except files.FileProblem as error:
+        raise fail(str(error)) from None
     except OSError as error:
         raise fail(f"{out}: cannot write: {error.strerror or error}") from None
 
@@ -114,7 +119,8 @@ def export_command(
 
     The run is simulated again from its scene file, seed and overrides (runs are reproducible,
     so the frames are the recording's, ids included, which the .rrd and MCAP do not keep); the
-    scene file must be unchanged since the run. Only the cache is written into the run folder.
+    scene file must be unchanged since the run. Only the cache is written into the run folder (and
+    listed in its manifest); the folder is locked meanwhile, so no run writes into it.
 
     Examples:
 
@@ -122,13 +128,65 @@ def export_command(
 
         falls export outputs/veil/latest --format ply
     """
-    manifest = read_manifest(run)
-    if manifest.status != "completed":
-        raise fail(f"{run}: the run is {manifest.status}; export needs a completed run")
-    spec = load_scene(Path(manifest.scene_file), list(manifest.overrides))
-    if spec.source_hash != manifest.scene_sha256:
-        raise fail(f"{manifest.scene_file}: changed since the run (sha256 differs); export re-runs it, so it must not")
-    from pipeline import runner
+    from pipeline import files, runner
+
+    name = "recording.usdc" if format is ExportFormat.usd else "ply"
+    read_manifest(run)  # a folder that is no run folder is one line before anything else
+    try:
+        with files.locked(run):  # no run nor other export writes into the folder meanwhile
+            manifest = read_manifest(run)  # as it is now that nothing else can change it
+            if manifest.status != "completed":
+                raise fail(f"{run}: the run is {manifest.status}; export needs a completed run")
+            spec = load_scene(Path(manifest.scene_file), list(manifest.overrides))
+            if spec.source_hash != manifest.scene_sha256:
+                raise fail(
+                    f"{manifest.scene_file}: changed since the run (sha256 differs); export re-runs it, so it must not"
+                )
+            _export_room(run, name, manifest)  # refused before the run is simulated again
+            target = _export(run, name, spec, manifest, threads or runner.available_cores())
+    except files.FileProblem as error:
+        raise fail(str(error)) from None
+    except OSError as error:  # a read-only folder, a full disk
+        raise fail(f"{run}: cannot write the export there: {error.strerror or error}") from None
+    typer.echo(f"wrote {target}")
+
+
+def _export_room(run: Path, name: str, manifest: Manifest) -> Callable[[], None]:
+    """What clears the way for the cache ``name`` in the run folder ``run`` (a callable), or a
+    :class:`~pipeline.files.FileProblem` if the name is taken by something falls did not write:
+    only a cache falls wrote there (listed in the manifest: the run's own ``--sink usd``, an
+    earlier export) is replaced, and of a ``ply`` folder only its frames."""
+    from pipeline import files
+    from pipeline.sinks.usd import FRAME_NAME
+
+    path = run / name
+    found = files.kind(path)
+    listed = name in (manifest.files or {}).values()
+    if found is None:
+        return lambda: None
+    if name == "ply" and found == "folder" and listed:
+        frames, others = files.own_entries(path, FRAME_NAME)
+        if others:
+            raise files.holds_others(path, others)
+
+        def clear() -> None:
+            for frame in frames:
+                files.remove_file(frame)
+            os.rmdir(path)
+
+        return clear
+    if name != "ply" and found == "file" and listed:
+        return lambda: None  # replaced atomically by the rename
+    raise files.FileProblem(path, files.in_the_way(found, folder=name == "ply"))
+
+
+def _export(run: Path, name: str, spec, manifest: Manifest, threads: int) -> Path:
+    """Simulate the run again into a scratch folder of its own inside ``run`` and move the
+    cache ``name`` into place (:func:`_export_room` looks again first), listing it in the
+    manifest; the scratch folder (this export's own) goes, however the export ends."""
+    import dataclasses
+
+    from pipeline import files, runner
 
     scratch = Path(tempfile.mkdtemp(prefix=".export-", dir=run))
     try:
@@ -136,20 +194,25 @@ def export_command(
             spec,
             scratch,
             seed=int(manifest.seed),
-            sinks=(format.value,),
-            threads=threads or runner.available_cores(),
+            sinks=(name if name == "ply" else "usd",),
+            threads=threads,
             run_id=manifest.run_id or run.resolve().name,  # the cache names the run, not the scratch folder
         )
         if result.status != "completed":
             raise fail(f"export failed: {result.error}", code=1)
-        name = "recording.usdc" if format is ExportFormat.usd else "ply"
         target = run / name
-        if target.is_dir():
-            shutil.rmtree(target)
-        os.replace(scratch / name, target)
+        clear = _export_room(run, name, manifest)  # as the folder is now, after the simulation
+        if name == "ply":
+            clear()
+            files.rename_new(scratch / name, target)
+        else:
+            files.refuse_unless_file(target)
+            os.replace(scratch / name, target)
+        listed = dict(manifest.files or {}) | {name: name}  # what a later run into the folder may remove
+        dataclasses.replace(manifest, files=listed).write(run / "manifest.json")
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
-    typer.echo(f"wrote {target}")
+    return target
 
 
 @app.command("info")

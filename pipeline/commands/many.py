@@ -24,6 +24,20 @@ from pipeline.commands.common import (
     stamped,
     writable,
 )
+from pipeline.files import FileProblem
+
+
+def summarise(rows: list[dict], out: Path) -> Path:
+    """Write the summary of ``rows`` into ``out``, merged with what another batch or sweep wrote
+    there (:func:`pipeline.batch.write_summary`); its CSV's path, or one line and exit 2."""
+    from pipeline import batch
+
+    try:
+        return batch.write_summary(rows, out)[0]
+    except FileProblem as error:
+        raise fail(str(error)) from None
+    except OSError as error:
+        raise fail(f"{out}: cannot write the summary there: {error.strerror or error}") from None
 
 
 @app.command("batch")
@@ -61,7 +75,7 @@ def batch_command(
         for k, path in enumerate(files)
     ]  # fmt: skip
     rows = run_members(members, jobs, None, "batch")
-    csv_path, _ = batch.write_summary(rows, out)
+    csv_path = summarise(rows, out)
     show_table(rows, f"batch: {len(rows)} scenes", list(batch.SUMMARY_COLUMNS[1:-2]))
     typer.echo(f"summary: {csv_path}")
     report_failures(rows)
@@ -137,8 +151,11 @@ def sweep_command(
         typer.echo(f"resuming: {len(done)} of {len(members)} members already completed")
     fresh = {row["label"]: row for row in run_members(todo, jobs, scheduler, "sweep")}
     rows = [done.get(m.label) or fresh[m.label] for m in members]
-    csv_path, _ = batch.write_summary(rows, out)
-    png = sweep.plot(rows, sweep.swept(axes)[1], out / "sweep.png")
+    csv_path = summarise(rows, out)
+    try:
+        png = sweep.plot(rows, sweep.swept(axes)[1], out / "sweep.png")
+    except (OSError, FileProblem) as error:
+        raise fail(f"{out / 'sweep.png'}: cannot write the plot: {getattr(error, 'problem', None) or error}") from None
     columns = [
         "label",
         *(path for path, _ in sweep.swept(axes)[1]),

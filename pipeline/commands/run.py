@@ -127,6 +127,7 @@ def run_command(
     import sim
     import sim.events
     from pipeline import frames, interrupts, runner, scenes
+    from pipeline.files import FileProblem
 
     overrides = list(set_ or [])
     if fps is not None:
@@ -167,7 +168,7 @@ def run_command(
         )
     except OSError as error:  # the output folder cannot be made or written
         raise fail(f"{out_dir}: cannot write the run there: {error.strerror or error}") from None
-    except runner.FolderBusy as error:
+    except FileProblem as error:  # something in the folder where the run writes, or another run there
         raise fail(str(error)) from None
     except interrupts.Interrupted as stop:  # before the run began
         raise fail("interrupted", stop.exit_code) from None

@@ -82,12 +82,14 @@ def preview_command(
         falls preview scenes/fountain.toml --set emitters.0.spread_deg=20 --no-view --out aim.rrd
     """
     serve = web_serve(bind, port, grpc_port)
-    from pipeline import preview
+    from pipeline import files, preview
 
     run_spec = load_scene(scene, list(set_ or []))
     path = out if out is not None else Path("outputs") / run_spec.scene.name / "preview.rrd"
     try:
         preview.preview(run_spec, path, seed=seed)
+    except files.FileProblem as error:
+        raise fail(str(error)) from None
     except OSError as error:
         raise fail(f"{path}: cannot write the preview there: {error.strerror or error}") from None
     typer.echo(f"preview: {run_spec.scene.name} -> {path}")

@@ -99,7 +99,7 @@ class AudioSink:
     def open(self, context: RunContext) -> None:
         self.context = context
         self.sound: Sound | None = None
-        self.path = context.partial_path(self.file_name)
+        self.stream = context.partial_file(self.file_name)
         low, high = context.model.bounds_min[0], context.model.bounds_max[0]
         self.x_range = (low, high) if np.isfinite(low) and np.isfinite(high) else (-5.0, 5.0)
         self.parts: list[np.ndarray] = []
@@ -124,6 +124,13 @@ class AudioSink:
         )
 
     def close(self, status: str) -> None:
+        with self.stream:  # the file this sink made at open: closed however the sound turns out
+            sound = self._finish(status)
+            sound.write_wav(self.stream.fileno())
+        self.sound = sound
+
+    def _finish(self, status: str) -> Sound:
+        """The run's sound: the impacts so far, over the whole run if it completed."""
         spec = self.context.run.audio
         impacts = np.concatenate(self.parts) if self.parts else np.zeros((0, 4))
         audio = synthesize(
@@ -138,6 +145,4 @@ class AudioSink:
             gain=spec.gain,
             rng=np.random.default_rng(np.random.SeedSequence([self.context.seed, 0xA0D10])),
         )
-        sound = Sound(audio, spec.sample_rate)
-        sound.write_wav(self.path)
-        self.sound = sound
+        return Sound(audio, spec.sample_rate)

@@ -4,17 +4,27 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import BinaryIO, Protocol
 
 import numpy as np
 
 import sim
 import sim.events
+from pipeline import files as safe
 from pipeline.frames import Drawing
 from pipeline.scenes import RunSpec
 
 #: Suffix of a file that is still being written (or was left by an interrupted run).
 PARTIAL = ".partial"
+
+
+def partial_name(name: str) -> str:
+    """The name of the file (or folder) ``name`` while a run writes it: ``stats.json.partial``;
+    a USD stage keeps its extension last (``recording.partial.usdc``: USD picks the format by it)."""
+    if name.endswith(".usdc"):
+        return f"{name.removesuffix('.usdc')}{PARTIAL}.usdc"
+    return f"{name}{PARTIAL}"
+
 
 #: RGBA (uint8) drawing colour of each :class:`sim.ParticleState`: fresh water blue, then a
 #: distinct colour once struck, split-born or coalesced; mist a pale translucent grey.
@@ -38,7 +48,10 @@ class RunContext:
 
     ``files`` maps a file's final name to its path; sinks add what they write so that the
     runner moves the completed files into place (a sink never reads another's file: what one
-    sink makes for others, such as the sound, the runner hands over; see :class:`Sink`).
+    sink makes for others, such as the sound, the runner hands over; see :class:`Sink`). A
+    sink gets its file (or folder) from :meth:`partial_path`, :meth:`partial_file` or
+    :meth:`partial_folder`, which create it on the spot (:mod:`pipeline.files`): what someone
+    else put at that name is refused, never written through or replaced.
     """
 
     run: RunSpec
@@ -55,8 +68,27 @@ class RunContext:
     foxglove: object | None = None
 
     def partial_path(self, name: str) -> Path:
-        """Where a sink writes ``name`` until the run completes."""
-        path = self.out_dir / f"{name}{PARTIAL}"
+        """Where a sink writes ``name`` until the run completes (:func:`partial_name`): a new
+        empty file, made now, for a library that opens files by name."""
+        path = self.out_dir / partial_name(name)
+        safe.claim(path)
+        self.files[name] = path
+        return path
+
+    def partial_file(self, name: str) -> BinaryIO:
+        """The file of :meth:`partial_path`, open for writing (the sink closes it)."""
+        path = self.out_dir / partial_name(name)
+        stream = safe.create_new(path)
+        self.files[name] = path
+        return stream
+
+    def partial_folder(self, name: str) -> Path:
+        """A new folder for ``name`` (:func:`partial_name`), made now."""
+        path = self.out_dir / partial_name(name)
+        try:
+            path.mkdir()
+        except FileExistsError:
+            raise safe.FileProblem(path, safe.in_the_way(safe.kind(path) or "file", folder=True)) from None
         self.files[name] = path
         return path
 
@@ -113,10 +145,13 @@ class Sound:
         return len(self.samples) / self.sample_rate
 
     def write_wav(self, target) -> None:
-        """Write the sound as WAV to ``target`` (a path or a binary stream)."""
+        """Write the sound as WAV to ``target``: a path, a binary stream, or the descriptor of a
+        file open for writing (left open; libsndfile then writes it itself, so a full disk is
+        its error, not a Python exception printed from inside its callbacks)."""
         import soundfile
 
-        soundfile.write(target, self.samples, self.sample_rate, **WAV_FORMAT)
+        options = {"closefd": False} if isinstance(target, int) else {}
+        soundfile.write(target, self.samples, self.sample_rate, **WAV_FORMAT, **options)
 
     def wav(self) -> bytes:
         """The sound as the bytes of a WAV file."""

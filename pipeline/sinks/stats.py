@@ -22,7 +22,7 @@ class StatsSink:
 
     def open(self, context: RunContext) -> None:
         self.context = context
-        self.path = context.partial_path(self.file_name)
+        self.stream = context.partial_file(self.file_name)
         self.rows: list[list[float]] = []
         self.times: list[float] = []
         self.ledger: dict[str, float] = {}
@@ -58,4 +58,5 @@ class StatsSink:
         }
 
     def close(self, status: str) -> None:
-        self.path.write_text(json.dumps(self.summary() | {"status": status}))
+        with self.stream:  # the file this sink made at open: never a name someone swapped meanwhile
+            self.stream.write(json.dumps(self.summary() | {"status": status}).encode())

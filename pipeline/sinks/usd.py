@@ -30,21 +30,22 @@ Each points prim carries the names DCC importers translate:
   computes it; a frame with no points gets UsdGeom's empty range (min +FLT_MAX, max -FLT_MAX),
   which bounding-box caches read as "nothing here".
 
-``ply/water_00042.ply`` (and ``mist_``) hold one recorded frame each: binary little-endian
-PLY vertices with x, y, z, vx, vy, vz (m/s), radius (physical, m), pscale (the drawn radius,
-m: Houdini's point size; the mist's display radius), state (uint8) and id (int32), the lowest
-common denominator of point-cloud readers.
+``ply/water_00042.ply`` (and ``mist_``: :data:`FRAME_NAME`) hold one recorded frame each:
+binary little-endian PLY vertices with x, y, z, vx, vy, vz (m/s), radius (physical, m), pscale
+(the drawn radius, m: Houdini's point size; the mist's display radius), state (uint8) and id
+(int32), the lowest common denominator of point-cloud readers.
 """
 
 from __future__ import annotations
 
-import shutil
+import re
 from pathlib import Path
 
 import numpy as np
 
+from pipeline import files
 from pipeline.frames import Drawn
-from pipeline.sinks.base import PARTIAL, POOL_COLOR, SOLID_COLOR, RunContext, StepFrame, solid_drawables
+from pipeline.sinks.base import POOL_COLOR, SOLID_COLOR, RunContext, StepFrame, solid_drawables
 
 #: Water and mist colours in the stage (display colours, linear 0-1).
 WATER_COLOR = (0.16, 0.43, 1.0)
@@ -62,15 +63,14 @@ class UsdSink:
 
     name = "usd"
     draws = True
+    file_name = "recording.usdc"
 
     def open(self, context: RunContext) -> None:
         from pxr import Sdf, Usd, UsdGeom
 
         self.context = context
         # USD picks the file format by extension, so the partial file keeps ".usdc" last.
-        self.path = context.out_dir / f"recording{PARTIAL}.usdc"
-        context.files["recording.usdc"] = self.path
-        self.path.unlink(missing_ok=True)
+        self.path = context.partial_path(self.file_name)
         self.stage = Usd.Stage.CreateNew(str(self.path))
         stage, fps = self.stage, context.run.recording.fps
         UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
@@ -168,13 +168,10 @@ class PlySink:
 
     name = "ply"
     draws = True
+    file_name = "ply"  # a folder
 
     def open(self, context: RunContext) -> None:
-        self.folder = context.out_dir / f"ply{PARTIAL}"
-        context.files["ply"] = self.folder
-        if self.folder.exists():
-            shutil.rmtree(self.folder)
-        self.folder.mkdir(parents=True)
+        self.folder = context.partial_folder(self.file_name)
         self.counts = {"water": 0, "mist": 0}
         self.fps = context.run.recording.fps
         self.display_radius = {"water": None, "mist": float(context.run.recording.mist_display_radius)}
@@ -191,6 +188,9 @@ class PlySink:
     def close(self, status: str) -> None:
         pass
 
+
+#: The names of the PLY sink's frame files (what a later run may remove of an earlier run's ``ply``).
+FRAME_NAME = re.compile(r"(water|mist)_[0-9]{5,}\.ply")
 
 PLY_DTYPE = np.dtype(
     [(name, "<f4") for name in ("x", "y", "z", "vx", "vy", "vz", "radius", "pscale")] + [("state", "u1"), ("id", "<i4")]
@@ -211,9 +211,9 @@ def write_ply(path: Path, drawn: Drawn, time: float, display_radius: float | Non
     records["radius"], records["state"], records["id"] = drawn.radius, drawn.state, drawn.id
     records["pscale"] = drawn.radius if display_radius is None else display_radius
     element = PlyElement.describe(records, "vertex")
-    PlyData([element], text=False, byte_order="<", comments=[f"falls frame at t = {time:.6f} s, Z up, metres"]).write(
-        str(path)
-    )
+    ply = PlyData([element], text=False, byte_order="<", comments=[f"falls frame at t = {time:.6f} s, Z up, metres"])
+    with files.create_new(path) as stream:  # a new file: never one someone put there, nor a symlink's target
+        ply.write(stream)
 
 
 def _prim_name(name: str, used: set[str]) -> str:
