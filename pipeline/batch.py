@@ -8,15 +8,19 @@ others.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
+import logging
 import multiprocessing
+import queue
+import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
-from concurrent.futures import CancelledError, ProcessPoolExecutor, as_completed
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import CancelledError, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +29,7 @@ import numpy as np
 
 import sim
 import sim.events
-from pipeline import runner, scenes
+from pipeline import interrupts, runner, scenes
 from pipeline.defaults import DEFAULT_SINKS
 from pipeline.manifest import Manifest
 
@@ -118,7 +122,11 @@ def summary_row(member: Member, manifest: Manifest | dict, stats: dict | None) -
 
 
 def run_member(member: Member) -> dict:
-    """Run one member and return its summary row (never raises for a bad scene or a failed run)."""
+    """Run one member and return its summary row (never raises for a bad scene or a failed run).
+    A member whose worker was told to stop before it began (:func:`pipeline.interrupts.install_worker`,
+    :func:`~pipeline.interrupts.stop_runs`) does not start: its row says so."""
+    if interrupts.received is not None:
+        return summary_row(member, {"status": "interrupted", "error": "not started: the batch was stopped"}, None)
     try:
         spec = member.spec()
         result = runner.run(
@@ -167,6 +175,9 @@ def execute(
     ``"local"`` for a Dask LocalCluster of ``jobs`` workers, or a Dask scheduler address
     (``tcp://host:port``). A worker process that dies (killed, out of memory) fails only its
     own member: the members it took down with the pool are run again, one per fresh process.
+    A signal (Ctrl-C, SIGTERM) starts no further member, stops the members running (they close
+    their files, their manifests say "interrupted") and raises
+    :class:`~pipeline.interrupts.Interrupted` once they have.
     """
     rows: list[dict | None] = [None] * len(members)
     at_once = 1 if scheduler is None and (jobs <= 1 or len(members) <= 1) else min(jobs, len(members))
@@ -178,16 +189,35 @@ def execute(
         if on_done is not None:
             on_done(row)
 
-    if scheduler is not None:
-        _execute_dask(members, jobs, scheduler, finish, task)
-    elif jobs <= 1 or len(members) <= 1:
-        for index, member in enumerate(members):
-            finish(index, task(member))
-    else:
-        lost = _pool(members, range(len(members)), jobs, finish, task)
-        for index in lost:  # alone in a fresh process each: a member that kills its worker again fails alone
-            _pool(members, [index], 1, finish, task, last_try=True)
+    with interrupts.Guard() as guard:  # a signal before this: nothing starts
+        if scheduler is not None:
+            _execute_dask(members, jobs, scheduler, finish, task)
+        elif jobs <= 1 or len(members) <= 1:
+            for index, member in enumerate(members):
+                guard.check()  # the member before ended with the signal: start no more
+                finish(index, task(member))
+        else:
+            lost = _pool(members, range(len(members)), jobs, finish, task)
+            for index in lost:  # alone in a fresh process each: a member that kills its worker again fails alone
+                guard.check()
+                _pool(members, [index], 1, finish, task, last_try=True)
+        guard.check()  # a signal the last member ended with: the batch was interrupted
     return [row for row in rows if row is not None]
+
+
+def _completed(futures) -> Iterator:
+    """``futures`` as they finish (concurrent.futures or Dask ones), like ``as_completed``, but
+    looking for a signal while it waits (:func:`pipeline.interrupts.stop_if_received`)."""
+    finished: queue.SimpleQueue = queue.SimpleQueue()
+    for future in futures:
+        future.add_done_callback(finished.put)
+    for _ in range(len(futures)):
+        while True:
+            try:
+                yield finished.get(timeout=interrupts.POLL)
+                break
+            except queue.Empty:
+                interrupts.stop_if_received()
 
 
 def _pool(members, indices, jobs: int, finish, task, last_try: bool = False) -> list[int]:
@@ -196,10 +226,10 @@ def _pool(members, indices, jobs: int, finish, task, last_try: bool = False) -> 
     ``last_try``: those are then reported failed."""
     lost = []
     context = multiprocessing.get_context("spawn")  # no inherited threads or recording streams
-    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=context)
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=interrupts.install_worker)
     try:
         futures = {pool.submit(task, members[index]): index for index in indices}
-        for future in as_completed(futures):
+        for future in _completed(list(futures)):
             index = futures[future]
             if isinstance(future.exception(), BrokenProcessPool) and not last_try:
                 lost.append(index)
@@ -218,7 +248,9 @@ STOP_GRACE = 30.0
 
 def _stop(pool: ProcessPoolExecutor) -> None:
     """Cancel the members not started; send SIGTERM to the workers, whose runs then close
-    their files and say "interrupted"; kill those still alive after :data:`STOP_GRACE` s."""
+    their files and say "interrupted" (an idle worker ends; a worker that got it starts no
+    member it had already taken from the queue); kill those still alive after
+    :data:`STOP_GRACE` s."""
     workers = list(getattr(pool, "_processes", {}).values())  # no public handle before Python 3.14
     pool.shutdown(wait=False, cancel_futures=True)
     for worker in workers:
@@ -253,18 +285,19 @@ NO_WORKER_TIMEOUT = 60.0
 def _execute_dask(members: Sequence[Member], jobs: int, scheduler: str, finish, task) -> None:
     """Members on Dask. Each carries its scene's text, so workers need only the package and
     the output folder's file system; a member whose worker died is retried once on another;
-    a cluster with no worker for :data:`NO_WORKER_TIMEOUT` s fails the members still waiting."""
+    a cluster with no worker for :data:`NO_WORKER_TIMEOUT` s fails the members still waiting.
+    A signal stops the members as :func:`_stop_dask` says, before the cluster is left."""
     try:
         from distributed import Client, LocalCluster
-        from distributed import as_completed as dask_completed
     except ImportError:
         raise SchedulerError("--scheduler needs Dask: pip install 'falls[dask]'") from None
     cluster = None
     try:
         if scheduler == "local":
             cluster = LocalCluster(
-                n_workers=max(1, jobs), threads_per_worker=1, processes=True, dashboard_address=":0", host="127.0.0.1"
-            )
+                n_workers=max(1, jobs), threads_per_worker=1, processes=True, dashboard_address=":0", host="127.0.0.1",
+                preload=[__name__],  # dask_setup below
+            )  # fmt: skip
             client = Client(cluster)
         else:
             try:
@@ -274,20 +307,19 @@ def _execute_dask(members: Sequence[Member], jobs: int, scheduler: str, finish, 
         with client:
             if client.dashboard_link:
                 print(f"falls: Dask dashboard at {client.dashboard_link}", file=sys.stderr, flush=True)
-            try:
-                client.wait_for_workers(1, timeout=NO_WORKER_TIMEOUT)
-            except TimeoutError:
-                raise SchedulerError(
-                    f"the Dask cluster at {scheduler} has no workers (waited {NO_WORKER_TIMEOUT:g} s)"
-                ) from None
+            if not interrupts.wait(lambda: _has_workers(client), NO_WORKER_TIMEOUT):
+                raise SchedulerError(f"the Dask cluster at {scheduler} has no workers (waited {NO_WORKER_TIMEOUT:g} s)")
             futures = client.map(task, list(members), pure=False, retries=1)
             index = {future.key: k for k, future in enumerate(futures)}
             stop = threading.Event()
             watchdog = threading.Thread(target=_watch_workers, args=(client, futures, stop), daemon=True)
             watchdog.start()
             try:
-                for future in dask_completed(futures):
+                for future in _completed(futures):
                     finish(index[future.key], _row_or_error(future, members[index[future.key]]))
+            except interrupts.Interrupted:
+                _stop_dask(client, futures)
+                raise
             finally:
                 stop.set()
     finally:
@@ -295,9 +327,44 @@ def _execute_dask(members: Sequence[Member], jobs: int, scheduler: str, finish, 
             cluster.close()
 
 
+def dask_setup(worker) -> None:
+    """Dask's preload hook, run in each worker of a local cluster as it starts: Ctrl-C, which a
+    terminal sends to the whole process group, is ignored there (it is the batch's to answer:
+    it stops the members, :func:`_stop_dask`), as in a pool's workers
+    (:func:`pipeline.interrupts.install_worker`)."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _has_workers(client) -> bool:
+    try:
+        return bool(client.scheduler_info().get("workers"))
+    except Exception:  # the scheduler is gone, or not answering yet: as if no worker
+        return False
+
+
+def _stop_dask(client, futures) -> None:
+    """Stop a batch's members on Dask: every worker is told to (its runs see it at their next
+    step, close their files and say "interrupted"; a member that had not begun does not), the
+    batch waits up to :data:`STOP_GRACE` s for them, cancels what is left, and the workers
+    forget it (a cluster of one's own serves the next batch). There is no signal to send: the
+    runs go on the workers' threads."""
+    from distributed import wait
+
+    with contextlib.suppress(Exception):  # a cluster that is gone has nothing left to stop
+        client.run(interrupts.stop_runs)
+        with contextlib.suppress(TimeoutError):
+            wait(futures, timeout=STOP_GRACE)
+        client.cancel([future for future in futures if not future.done()])
+        client.run(interrupts.forget)
+    # The cluster, torn down early, complains as it goes (workers killed, broadcasts failed):
+    # expected now, and not what the command has to say.
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)
+
+
 def _watch_workers(client, futures, stop: threading.Event, poll: float = 1.0) -> None:
     """Cancel the unfinished ``futures`` once the cluster has had no worker for
-    :data:`NO_WORKER_TIMEOUT` s (they then come out of as_completed as cancelled)."""
+    :data:`NO_WORKER_TIMEOUT` s (they then come out of :func:`_completed` as cancelled)."""
     alone_since = None
     while not stop.wait(poll):
         try:

@@ -3,9 +3,11 @@
 The command line itself (:mod:`pipeline.commands`) imports only typer, so that ``--help`` and
 shell completion answer at once; a command imports numpy, scipy, numba and the recording SDKs
 when it begins (a second or more). A Ctrl-C or a SIGTERM at any of these moments must end the
-command as cleanly as one during a run: one line and exit 130 (143 for SIGTERM), no traceback,
-even when the import it cut short reports it as an ImportError (as compiled extension modules
-do; the command group handles those in a command, :class:`pipeline.commands.common.OneLineErrors`).
+command as cleanly as one during a run: one line and exit 130 (143 for SIGTERM), no traceback.
+Falls' handlers only remember a signal (:mod:`pipeline.interrupts`); it is acted on once the
+imports are done. (Before they are installed, Python answers: a KeyboardInterrupt, or an
+ImportError where an extension module's import was cut short; the command group handles those
+in a command, :class:`pipeline.commands.common.OneLineErrors`.)
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ def main() -> None:
         sys.exit(130)
     except interrupts.Interrupted as stop:
         print("falls: interrupted", file=sys.stderr)
+        interrupts.ignore_further()
         sys.exit(stop.exit_code)
 
 

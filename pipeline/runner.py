@@ -146,7 +146,7 @@ def run(
     step runs on ``threads`` threads (the results do not depend on it). A run asking for more
     work than ``limits`` raises :class:`~pipeline.scenes.SceneError` before anything is written.
     Ctrl-C and SIGTERM end the run cleanly (:mod:`pipeline.interrupts`); with ``hold_signals``
-    (a command that exits after the run) later signals are ignored instead of raised.
+    (a command that exits after the run) signals after it are still only remembered.
     ``run_id`` names the run in its manifest and recordings (default: ``out_dir``'s name; a
     re-run into a scratch folder, as ``falls export`` makes, passes the original run's id).
     ``live`` streams the Rerun recording to a viewer (:class:`pipeline.viewer.Live`), ``foxglove``
@@ -202,9 +202,10 @@ def run(
                 (out_dir / RESERVE).unlink(missing_ok=True)
                 (out_dir / "manifest.json").unlink(missing_ok=True)
                 raise
+            guard.check()  # a signal while the folder was readied: stop before the scene is built
         except interrupts.Interrupted:  # before the run began: say so if it had said "running"
-            guard.hold()
             if (out_dir / "manifest.json").exists() and manifest is not None:
+                (out_dir / RESERVE).unlink(missing_ok=True)
                 manifest = dataclasses.replace(manifest, status="interrupted", signal=guard.signal_name, steps_done=0)
                 manifest.write(out_dir / "manifest.json")
             raise
@@ -244,8 +245,9 @@ def _locked(out_dir: Path):
 def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, threads, views, framer, guard):
     """Open the sinks, step the scene and close the sinks: (the manifest with how the run went,
     the files written, statistics). A signal (``guard``) or an error at any moment, opening the
-    sinks included, ends the run as "interrupted" or "failed"; from the closing on, signals are
-    held until the files are closed and, only if the run completed, renamed to their final names.
+    sinks included, ends the run as "interrupted" or "failed" (a signal at the next check: after
+    each phase and each step); the closing never checks, so the files are always closed, and
+    they are renamed to their final names only if the run completed with no signal before.
     ``views``: the live Rerun view and the Foxglove server asked for (each None if not)."""
     spec = run_spec.scene
     status, error, steps_done, trace = "completed", None, 0, None
@@ -256,6 +258,7 @@ def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, t
     try:
         streams = sim.Streams.from_seed(seed)
         model, state = sim.build(spec, rng=streams)
+        guard.check()  # a signal while the scene was built (its kernels compiled or loaded)
         metadata_strings = {
             key: str(getattr(manifest, key))
             for key in ("scene", "seed", "scene_sha256", "run_id", "recording_id", "steps", "dt")
@@ -279,10 +282,12 @@ def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, t
         for sink in chosen:
             sink.open(context)
             opened.append(sink)
+            guard.check()
         bar = _progress(progress, spec.step_count, spec.name)
         seen: set[str] = set()
         simulation = sim.Simulation(model, state, streams, threads=threads)  # advances the state in place
         for index in range(spec.step_count):
+            guard.check()  # the handler only remembers a signal: the run stops here, between steps
             result = simulation.step()
             state = result.state
             steps_done = index + 1
@@ -296,7 +301,7 @@ def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, t
     except Exception as exc:  # recorded in the manifest; the caller reports it
         status, error = "failed", f"{type(exc).__name__}: {exc}"
         trace = traceback.format_exc()
-    guard.hold()  # from here on a signal waits until the files are closed
+    # From here on nothing checks for signals: one waits until the files are closed.
     if bar is not None:
         bar[0].stop()
     wall = time.perf_counter() - began
@@ -311,6 +316,8 @@ def _simulate(run_spec, manifest, out_dir, seed, sinks, extra_sinks, progress, t
         except Exception as exc:
             if status == "completed":
                 status, error = "failed", f"closing {sink.name}: {type(exc).__name__}: {exc}"
+    if status == "completed" and guard.signum is not None:  # it came before every file was written
+        status = "interrupted"
     free = _free_bytes(out_dir)
     if status == "completed" and free < FULL_DISK_BYTES:
         status = "failed"

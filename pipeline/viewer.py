@@ -167,6 +167,52 @@ def end_group(process: subprocess.Popen, grace: float = STOP_GRACE) -> None:
         process.wait()
 
 
+#: Seconds a viewer or server named by ``--connect`` has to accept a connection and answer.
+PROBE_TIMEOUT = 5.0
+#: How an HTTP/2 client begins (RFC 9113 3.4): the preface, then its SETTINGS frame (empty).
+H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
+#: The type of an HTTP/2 SETTINGS frame, the first a server sends.
+H2_SETTINGS = 0x4
+
+
+class Unreachable(RuntimeError):
+    """No Rerun viewer or server answers at the address given (one line, for exit 2)."""
+
+
+def probe(address: str, timeout: float = PROBE_TIMEOUT) -> None:
+    """Return once a gRPC server answers at ``address`` (``rerun+http://HOST:PORT/proxy``; TLS
+    for ``rerun+https`` and ``rerun``), else raise :class:`Unreachable` within about
+    3 x ``timeout`` s: it must accept a connection and answer the HTTP/2 preface with its
+    SETTINGS frame, as gRPC servers do at once. Rerun's SDK, given an address where nothing
+    answers, keeps the stream and retries with no word for as long as the run goes, then waits
+    minutes as the run closes: a run is refused at once instead."""
+    parsed = urllib.parse.urlsplit(address)
+    host = parsed.hostname or ""
+    try:
+        with socket.create_connection((host, parsed.port or 0), timeout=timeout) as raw:
+            connection = raw
+            if parsed.scheme in ("rerun", "rerun+https"):
+                import ssl
+
+                context = ssl.create_default_context()
+                context.check_hostname, context.verify_mode = False, ssl.CERT_NONE  # Rerun checks; this only looks
+                context.set_alpn_protocols(["h2"])
+                connection = context.wrap_socket(raw, server_hostname=host)
+            connection.sendall(H2_PREFACE)
+            header = b""
+            while len(header) < 9:
+                chunk = connection.recv(9 - len(header))
+                if not chunk:
+                    break
+                header += chunk
+    except TimeoutError:
+        raise Unreachable(f"{address}: it accepts connections but does not answer (waited {timeout:g} s)") from None
+    except OSError as error:
+        raise Unreachable(f"{address}: cannot connect: {error.strerror or error}") from None
+    if len(header) < 9 or header[3] != H2_SETTINGS:
+        raise Unreachable(f"{address}: not a Rerun viewer or server (it does not answer as gRPC does)")
+
+
 def viewable(path: Path) -> Path:
     """``path``, or for a ``.partial`` recording (a run still going, or cut short) a symlink
     beside it named ``<stem>.view<ext>``: Rerun picks its loader by the file's extension."""
@@ -181,9 +227,12 @@ def viewable(path: Path) -> Path:
 
 def open_viewer(path: Path, web: bool, serve: WebServe) -> int:
     """Open the recording ``path`` in the Rerun viewer (the web viewer, served as ``serve``
-    says, if ``web`` or without a display), wait for it to close and return its exit code
-    (0 if SIGTERM stopped it). However this ends (the viewer closed, SIGTERM, Ctrl-C), the
-    viewer's process group ends with it."""
+    says, if ``web`` or without a display), wait for it to close and return its exit code. A
+    signal (Ctrl-C, SIGTERM) raises :class:`~pipeline.interrupts.Interrupted` from the wait;
+    however this ends, the viewer's process group ends with it (:func:`end_group`: SIGTERM,
+    then SIGKILL), before this returns or raises, so that nothing is left holding the ports."""
+    from pipeline import interrupts
+
     path = viewable(path)
     memory, warning = viewer_memory(path.stat().st_size, total_memory())
     if warning:
@@ -193,22 +242,13 @@ def open_viewer(path: Path, web: bool, serve: WebServe) -> int:
     if web or not has_display():
         command += [*serve.rerun_args(), "--server-memory-limit", limit]  # its default (1 GiB) drops a long run's start
         print(f"web viewer: {serve.page_url}  (Ctrl-C to stop; keeps up to {memory / 1e9:.1f} GB)", flush=True)
-    viewer = start_group(command)
-    stopping: list[int] = []
-
-    def stop(signum, _frame) -> None:
-        if not stopping:  # once: a second SIGTERM must not cut the ending of the group short
-            stopping.append(signum)
-            raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, stop)
-    try:
-        return viewer.wait()
-    except KeyboardInterrupt:  # SIGTERM, or Ctrl-C where falls' own handler is not installed
-        return 0
-    finally:  # also when falls' handler turns Ctrl-C into pipeline.interrupts.Interrupted
-        end_group(viewer)
-        signal.signal(signal.SIGTERM, previous)
+    with interrupts.Guard():  # falls' handlers (a library's caller may have none): they only remember
+        viewer = start_group(command)
+        try:
+            interrupts.wait(lambda: viewer.poll() is not None)
+        finally:  # a signal, or anything else: the group ends here (a second signal cannot cut this short)
+            end_group(viewer)
+    return viewer.returncode
 
 
 class LiveMode(enum.StrEnum):

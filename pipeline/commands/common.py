@@ -36,7 +36,8 @@ except ImportError:  # pragma: no cover - older typer on the real click
 class OneLineErrors(typer.core.TyperGroup):
     """The command group, with usage errors (a bad option value, an unknown option or
     command) as one line on stderr, exit 2, like every other error of the CLI; ``--help``
-    keeps its rich layout."""
+    keeps its rich layout. A command that ends after a signal came (:mod:`pipeline.interrupts`
+    only remembers it) exits with the signal's code, saying so if the command did not."""
 
     def main(self, *args, standalone_mode: bool = True, **kwargs):
         if not standalone_mode:
@@ -62,10 +63,17 @@ class OneLineErrors(typer.core.TyperGroup):
         except typer.Abort:
             typer.echo("falls: interrupted", err=True)
             sys.exit(130)
-        except interrupts.Interrupted as stop:  # SIGTERM outside a run (loading a scene, a sweep)
+        except interrupts.Interrupted as stop:  # a signal outside a run (loading a scene, a sweep)
             typer.echo("falls: interrupted", err=True)
+            interrupts.ignore_further()
             sys.exit(stop.exit_code)
-        sys.exit(code if isinstance(code, int) else 0)  # typer returns an Exit's code here
+        code = code if isinstance(code, int) else 0  # typer returns an Exit's code here
+        if interrupts.received is not None:  # one that came as the command ended
+            if not code:
+                typer.echo("falls: interrupted", err=True)
+            code = 128 + interrupts.received
+            interrupts.ignore_further()
+        sys.exit(code)
 
 
 app = typer.Typer(

@@ -128,7 +128,7 @@ def export_command(
     spec = load_scene(Path(manifest.scene_file), list(manifest.overrides))
     if spec.source_hash != manifest.scene_sha256:
         raise fail(f"{manifest.scene_file}: changed since the run (sha256 differs); export re-runs it, so it must not")
-    from pipeline import runner
+    from pipeline import interrupts, runner
 
     scratch = Path(tempfile.mkdtemp(prefix=".export-", dir=run))
     try:
@@ -140,10 +140,14 @@ def export_command(
             threads=threads or runner.available_cores(),
             run_id=manifest.run_id or run.resolve().name,  # the cache names the run, not the scratch folder
         )
+        signal = result.manifest.signal
+        if result.status == "interrupted" or signal:  # a signal before the cache was written: none is
+            raise fail(f"interrupted ({signal or 'SIGINT'}); nothing exported", interrupts.exit_code(signal))
         if result.status != "completed":
             raise fail(f"export failed: {result.error}", code=1)
         name = "recording.usdc" if format is ExportFormat.usd else "ply"
         target = run / name
+        interrupts.stop_if_received()  # one since the run ended: the cache stays out too
         if target.is_dir():
             shutil.rmtree(target)
         os.replace(scratch / name, target)

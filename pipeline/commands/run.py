@@ -144,6 +144,11 @@ def run_command(
         raise fail("--spawn, --connect and --serve stream the Rerun recording: keep the rerun sink")
     if fox is not None and "mcap" not in chosen:
         raise fail("--foxglove serves the MCAP's channels: keep the mcap sink")
+    if live is not None and live.mode is viewer.LiveMode.CONNECT:  # before anything is written
+        try:
+            viewer.probe(live.address)
+        except viewer.Unreachable as error:
+            raise fail(f"--connect {error}") from None
     largest = frames.largest_recording(run_spec.recording, run_spec.scene, tuple(chosen))
     if largest > LARGE_RECORDING:
         typer.echo(

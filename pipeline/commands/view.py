@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import stat
 from pathlib import Path
 from typing import Annotated
 
@@ -17,17 +19,49 @@ ViewerGrpcOption = Annotated[
 ]
 
 
+#: How a recording's file begins: Rerun's (``RRF`` and a format version) and MCAP's.
+RRD_MAGIC = b"RRF"
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
 def recording_of(target: Path) -> Path:
+    """The recording ``target`` names (a file, or the one in a run folder), once it is one
+    (:func:`readable_recording`); else one line, exit 2."""
     if target.is_dir():
         for name in ("recording.rrd", "recording.rrd.partial", "recording.mcap", "recording.mcap.partial"):
             if (target / name).exists():
-                return target / name
+                return readable_recording(target / name)
         raise fail(f"{target}: no recording.rrd or recording.mcap in this folder")
     if not target.exists():
         raise fail(f"{target}: no such file or folder")
     if not target.name.endswith((".rrd", ".mcap", ".rrd.partial", ".mcap.partial")):
         raise fail(f"{target}: expected a .rrd or .mcap file, or a run folder")
-    return target
+    return readable_recording(target)
+
+
+def readable_recording(path: Path) -> Path:
+    """``path`` if it is a regular, non-empty file that begins as its kind of recording does;
+    else one line, exit 2. The viewer shown anything else (a text file, an empty file, a FIFO
+    it waits on) serves an empty page for as long as one waits. Opened without blocking, so
+    that a FIFO is refused, not waited on."""
+    try:
+        handle = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY)
+    except OSError as error:
+        raise fail(f"{path}: cannot read: {error.strerror or error}") from None
+    try:
+        if not stat.S_ISREG(os.fstat(handle).st_mode):
+            raise fail(f"{path}: not a regular file")
+        head = os.read(handle, len(MCAP_MAGIC))
+    except OSError as error:
+        raise fail(f"{path}: cannot read: {error.strerror or error}") from None
+    finally:
+        os.close(handle)
+    if not head:
+        raise fail(f"{path}: empty (a run that had not written its recording yet?)")
+    kind, magic = (".mcap", MCAP_MAGIC) if ".mcap" in path.name else (".rrd", RRD_MAGIC)
+    if not head.startswith(magic):
+        raise fail(f"{path}: not a {kind} recording (it does not begin as one)")
+    return path
 
 
 def show(path: Path, web: bool, serve: viewer.WebServe) -> None:

@@ -43,6 +43,7 @@ import numpy as np
 
 import sim
 import sim.events
+from pipeline import interrupts
 from pipeline.frames import Drawn
 from pipeline.scenes import Compression
 from pipeline.sinks.base import (
@@ -300,8 +301,8 @@ class McapSink:
         if live is not None:  # a FoxgloveServe: the same channels, served while the run goes
             try:
                 self.server, subscribed = live.start(fox, f"falls {context.run.scene.name} ({context.run_id})")
-                if live.wait > 0:
-                    subscribed.wait(live.wait)
+                if live.wait > 0:  # a signal meanwhile ends the wait (and the run)
+                    interrupts.wait(subscribed.is_set, live.wait)
             except BaseException:  # not opened, so never closed by the runner: end what began here
                 if self.server is not None:
                     self.server.stop()
