@@ -186,7 +186,7 @@ def _export(run: Path, name: str, spec, manifest: Manifest, threads: int) -> Pat
     manifest; the scratch folder (this export's own) goes, however the export ends."""
     import dataclasses
 
-    from pipeline import files, runner
+    from pipeline import files, interrupts, runner
 
     scratch = Path(tempfile.mkdtemp(prefix=".export-", dir=run))
     try:
@@ -198,9 +198,13 @@ def _export(run: Path, name: str, spec, manifest: Manifest, threads: int) -> Pat
             threads=threads,
             run_id=manifest.run_id or run.resolve().name,  # the cache names the run, not the scratch folder
         )
+        signal = result.manifest.signal
+        if result.status == "interrupted" or signal:  # a signal before the cache was written: none is
+            raise fail(f"interrupted ({signal or 'SIGINT'}); nothing exported", interrupts.exit_code(signal))
         if result.status != "completed":
             raise fail(f"export failed: {result.error}", code=1)
         target = run / name
+        interrupts.stop_if_received()  # one since the run ended: the cache stays out too
         clear = _export_room(run, name, manifest)  # as the folder is now, after the simulation
         if name == "ply":
             clear()
