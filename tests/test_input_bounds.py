@@ -6,7 +6,7 @@ the memory estimate covering what a run takes (the program, recorders, per-step 
 terrain); sweep sizes, baseline seeds, step counts and key depth bounded before anything is
 built. Bad input ends with one line on stderr naming the file, the field and what is allowed,
 exit code 2. Where the issue saw a hang or runaway memory, the command runs in a process of its
-own, killed past 30 s or a cap on its resident memory, and its peak (``ru_maxrss``) is asserted.
+own, killed past 30 s or a cap on its resident memory, and its peak (its own ``VmHWM``) is asserted.
 """
 
 from __future__ import annotations
@@ -83,16 +83,27 @@ class Outcome:
         return lines[0]
 
 
+def _high_water(pid: int) -> float:
+    """Bytes of the peak resident memory of process ``pid``'s address space (``VmHWM``)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return float(line.split()[1]) * 1024.0
+    return 0.0
+
+
 def falls(args: list, folder: Path, cap: float = 2 * GB, timeout: float = SECONDS) -> Outcome:
     """Run ``falls ARGS`` in a process group of its own, killed (SIGKILL, the group) once it has
-    run ``timeout`` s or its resident memory passes ``cap`` bytes; its peak memory comes from
-    :func:`os.wait4` (the child's own ``ru_maxrss``)."""
+    run ``timeout`` s or its resident memory passes ``cap`` bytes. Its peak memory is the
+    high-water mark of its own address space (``VmHWM``, which starts afresh at ``exec``), read
+    as it runs: ``ru_maxrss`` would also count the pages of the forked pytest worker it was
+    exec'ed from (hundreds of MB late in a session), and serves only when it ended before the
+    first look."""
     out, err = folder / "falls.stdout", folder / "falls.stderr"
     with out.open("wb") as stdout, err.open("wb") as stderr:
         process = subprocess.Popen(
             [*FALLS, *map(str, args)], stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr, start_new_session=True
         )
-    started, killed = time.monotonic(), ""
+    started, killed, high = time.monotonic(), "", 0.0
     try:
         while True:
             pid, status, usage = os.wait4(process.pid, os.WNOHANG)
@@ -100,6 +111,7 @@ def falls(args: list, folder: Path, cap: float = 2 * GB, timeout: float = SECOND
                 break
             with contextlib.suppress(OSError, ValueError):
                 resident = int(Path(f"/proc/{process.pid}/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+                high = max(high, _high_water(process.pid), float(resident))
                 if resident > cap and not killed:
                     killed = f"resident memory {resident / GB:.2f} GB, past {cap / GB:.2f} GB"
             if time.monotonic() - started > timeout and not killed:
@@ -118,7 +130,7 @@ def falls(args: list, folder: Path, cap: float = 2 * GB, timeout: float = SECOND
         process.returncode,
         out.read_text(errors="replace"),
         err.read_text(errors="replace"),
-        usage.ru_maxrss * 1024.0,
+        high or usage.ru_maxrss * 1024.0,
         time.monotonic() - started,
         killed,
     )
