@@ -27,8 +27,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 #: What each copy of the project holds: everything the tests import or read (the benchmarks
-#: too: tests/test_benchmarks.py imports them, and without them its collection fails).
-COPIED = ("sim", "pipeline", "tests", "scenes", "baselines", "benchmarks", "pyproject.toml")
+#: too: tests/test_benchmarks.py imports them, and without them its collection fails; the README:
+#: its scene example is tested).
+COPIED = ("sim", "pipeline", "tests", "scenes", "baselines", "benchmarks", "pyproject.toml", "README.md")
 
 #: name -> (file, original text, mutated text)
 MUTATIONS = {
