@@ -20,6 +20,7 @@ from typing import Any
 from pipeline import files, terrain
 from pipeline.defaults import DEFAULT_SINKS, MAX_STEPS, SinkName
 from pipeline.memory import total_memory
+from sim.curves import integral_of
 from sim.spec import RENAMED, SceneSpec, SpecError, Vec3, param, parse
 
 
@@ -363,7 +364,7 @@ def work(run_spec: RunSpec, sinks: Sequence[str] = DEFAULT_SINKS) -> dict[str, A
     until it is saved), the impact sound (kept whole) and the terrain. Computed from the spec
     alone: nothing sized by the steps or frames is built."""
     spec, recording = run_spec.scene, run_spec.recording
-    launched = sum(e.rate * max(0.0, min(e.stop, spec.duration) - e.start) for e in spec.emitters)
+    launched = sum(integral_of(e.rate, e.start, min(e.stop, spec.duration)) for e in spec.emitters)
     water = min(float(spec.max_particles), launched + 1.0)
     mist = float(spec.mist_capacity) if spec.mist.enabled else 0.0
     steps = spec.step_count

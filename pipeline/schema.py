@@ -20,6 +20,8 @@ from typing import Any, Literal, Union
 
 from pipeline.scenes import AudioSpec, RecordingSpec
 from sim import spec
+from sim.spec.curve import MAX_KEYS
+from sim.spec.fields import animated
 
 ID = "https://falls.example/scene.schema.json"
 _BOUNDS = {"ge": "minimum", "gt": "exclusiveMinimum", "le": "maximum", "lt": "exclusiveMaximum"}
@@ -60,16 +62,10 @@ def _object(cls: type, definitions: dict) -> dict:
     hints = typing.get_type_hints(cls)
     properties, required = {}, []
     for field in dataclasses.fields(cls):
-        node = _type(hints[field.name], definitions)
-        bounds = field.metadata.get("bounds", {})
-        for key, limit in bounds.items():
-            node[_BOUNDS[key]] = limit
-        if node.get("type") in ("number", "integer") and not field.metadata.get("infinite"):
-            # Every number is finite and within +-MAGNITUDE unless the field says otherwise.
-            if not {"le", "lt"} & set(bounds):
-                node["maximum"] = spec.MAGNITUDE
-            if not {"ge", "gt"} & set(bounds):
-                node["minimum"] = -spec.MAGNITUDE
+        plain = animated(hints[field.name])
+        node = _bounded(_type(plain if plain is not None else hints[field.name], definitions), field)
+        if plain is not None:  # a plain value or a curve of them (the loader bounds each key's value alike)
+            node = {"anyOf": [node, _curve(plain, definitions)]}
         if field.metadata.get("doc"):
             node["description"] = field.metadata["doc"]
         default = _default(field)
@@ -83,6 +79,56 @@ def _object(cls: type, definitions: dict) -> dict:
         out["required"] = required
     out["additionalProperties"] = False
     return out
+
+
+def _bounded(node: dict, field: dataclasses.Field, infinite: bool | None = None) -> dict:
+    """``node`` with the field's bounds; every number finite and within +-MAGNITUDE unless the
+    field (or ``infinite``) says otherwise."""
+    bounds = field.metadata.get("bounds", {})
+    for key, limit in bounds.items():
+        node[_BOUNDS[key]] = limit
+    if infinite is None:
+        infinite = field.metadata.get("infinite", False)
+    if node.get("type") in ("number", "integer") and not infinite:
+        if not {"le", "lt"} & set(bounds):
+            node["maximum"] = spec.MAGNITUDE
+        if not {"ge", "gt"} & set(bounds):
+            node["minimum"] = -spec.MAGNITUDE
+    return node
+
+
+def _curve(plain: Any, definitions: dict) -> dict:
+    """A reference to the curve of ``plain`` values (:class:`sim.spec.Curve`): its table, or
+    the bare list of keys; one definition per kind of value."""
+    name = "CurveOfNumbers" if plain is float else f"CurveOfVectors{len(typing.get_args(plain))}"
+    if name not in definitions:
+        value = _type(plain, definitions)
+        finite = {"minimum": -spec.MAGNITUDE, "maximum": spec.MAGNITUDE}
+        if value.get("type") == "number":
+            value.update(finite)
+        else:
+            value["prefixItems"] = [{"type": "number", **finite} for _ in value["prefixItems"]]
+        key = {"type": "array", "prefixItems": [{"type": "number", **finite}, value], "minItems": 2, "maxItems": 2}
+        keys = {
+            "type": "array",
+            "items": key,
+            "minItems": 1,
+            "maxItems": MAX_KEYS,
+            "description": "[t s, value] keys, t increasing; each value within the field's own bounds",
+        }
+        table = {
+            "type": "object",
+            "description": _doc(spec.Curve),
+            "properties": {
+                "keys": keys,
+                "interpolation": {"type": "string", "enum": [m.value for m in spec.Interpolation], "default": "linear"},
+                "ends": {"type": "string", "enum": [m.value for m in spec.Ends], "default": "hold"},
+            },
+            "required": ["keys"],
+            "additionalProperties": False,
+        }
+        definitions[name] = {"anyOf": [table, keys]}
+    return {"$ref": f"#/$defs/{name}"}
 
 
 def _default(field: dataclasses.Field) -> Any:

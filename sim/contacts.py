@@ -74,7 +74,7 @@ def _solid_hits(model: Model, paths: Paths, rows: np.ndarray, radius: np.ndarray
         return SolidHits.empty()
     begin = paths.begin[rows]
     segment_start = paths.at(rows, begin)
-    hits = first_hits(model.solids, segment_start, paths.end[rows] - segment_start, radius[rows])
+    hits = first_hits(model.solids, segment_start, paths.end[rows] - segment_start, radius[rows], span=(begin, 1.0))
     return _found(hits, rows, begin)
 
 
@@ -84,7 +84,7 @@ def _first_solid_hits(model: Model, paths: Paths, radius: np.ndarray) -> SolidHi
     if model.solids.count == 0 or n == 0:
         return SolidHits.empty()
     start = paths.launch_position[:n]
-    hits = first_hits(model.solids, start, paths.end[:n] - start, radius[:n])
+    hits = first_hits(model.solids, start, paths.end[:n] - start, radius[:n], span=(paths.launch[:n], 1.0))
     return _found(hits, np.arange(n), paths.launch[:n])
 
 
@@ -274,7 +274,8 @@ def _fall_on(model: Model, water, paths: Paths, log: _Log, rows: np.ndarray, dt:
     g ((1 - t) dt)^2 / 2 further, swept against the solids (it stops at a surface it would
     reach; the next step answers the contact). A drop whose last contact was a slide rests on
     that surface: the surface takes the part of gravity into it, with Coulomb friction, as in
-    :func:`sim.impacts.slide`, and it moves only along it."""
+    :func:`sim.impacts.slide` (relative to the surface's velocity if it moves), and it moves only
+    along it."""
     rows = rows[~paths.merged[rows] & ~paths.absorbed[rows]]
     if len(rows) == 0 or not np.any(model.gravity):
         return
@@ -284,10 +285,16 @@ def _fall_on(model: Model, water, paths: Paths, log: _Log, rows: np.ndarray, dt:
     last, normal, solid = log.last_slides(rows)
     if len(last):
         n = normal
-        velocity[last] = impacts.slide(velocity[last], n, model.materials.friction[solid])
+        # On a moving surface the slide is relative to it (a sliding slab drags its water along).
+        carried = model.solids.surface_velocity(solid, water.position[rows[last]], np.ones(len(last)))
+        if carried is None:
+            velocity[last] = impacts.slide(velocity[last], n, model.materials.friction[solid])
+        else:
+            velocity[last] = impacts.slide(velocity[last] - carried, n, model.materials.friction[solid]) + carried
         fall[last] -= np.minimum(vec.dot(fall[last], n), 0.0)[:, None] * n
     end = water.position[rows]
-    hits = first_hits(model.solids, end, fall, water.radius[rows]) if model.solids.count else None
+    solids = model.solids
+    hits = first_hits(solids, end, fall, water.radius[rows], span=(1.0, 1.0)) if solids.count else None
     moved_to = end + fall
     if hits is not None and len(hits.rows):
         moved_to[hits.rows] = hits.contact + CONTACT_GAP * hits.normal

@@ -4,16 +4,22 @@ Emission is per unit time: each emitter owes rate x (time active in the step) dr
 the fraction to the next step. A drop is launched at a uniformly random moment inside the step
 and flies only from there, so that its first flight is moved, searched and swept against the
 solids like every other motion (nothing is placed where it could not have flown).
+
+An emitter's values may follow curves (:mod:`sim.curves`): a rate curve owes its integral
+over the step, launched at moments distributed as the rate inside it (a rate that rises during
+a step launches more of its drops late), and every other curved value (speed, direction,
+position, spread, drop size, ...) is taken at each drop's own launch moment.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from sim import events
+from sim import curves, events
+from sim.curves import Track
 from sim.spec import AreaSpec, DropSizeSpec, EmitterSpec, LipSpec, NozzleSpec
 
 if TYPE_CHECKING:
@@ -28,10 +34,15 @@ OVERFLOW_EMISSION = events.count(
 
 
 class Emitter(Protocol):
-    """Samples launch positions and velocities; ``rate`` drops/s inside [start, stop)."""
+    """Samples launch positions and velocities; ``rate`` drops/s inside [start, stop) (a
+    plain rate, or the :class:`~sim.curves.Track` of a curve); ``tracks``: its curved values
+    by field name (empty: a steady emitter)."""
 
     @property
-    def rate(self) -> float: ...
+    def rate(self) -> float | Track: ...
+
+    @property
+    def tracks(self) -> dict[str, Track]: ...
 
     @property
     def start(self) -> float: ...
@@ -42,13 +53,32 @@ class Emitter(Protocol):
     @property
     def drops(self) -> DropSizeSpec: ...
 
-    def sample(self, n: int, *, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """(n, 3) positions m and (n, 3) velocities m/s at the moment of launch."""
+    def sample(
+        self, n: int, *, rng: np.random.Generator, times: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(n, 3) positions m and (n, 3) velocities m/s at the moment of launch (curved values
+        taken at the launch ``times`` (n,) s)."""
         ...
 
 
+def _now(emitter, name: str, times: np.ndarray | None):
+    """An emitter's value ``name``: its plain value, or its curve at ``times`` ((n,) or (n, 3))."""
+    track = emitter.tracks.get(name)
+    if track is None or times is None:
+        return getattr(emitter, name)
+    values = track.values(times)
+    return values[:, 0] if track.scalar else values
+
+
 def orthonormal_basis(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Unit ``w`` along ``direction`` and two unit vectors ``u``, ``v`` perpendicular to it."""
+    """Unit ``w`` along ``direction`` (3,) or (n, 3) and two unit vectors ``u``, ``v``
+    perpendicular to it."""
+    if direction.ndim == 2:
+        w = direction / np.linalg.norm(direction, axis=1, keepdims=True)
+        helper = np.where((np.abs(w[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+        u = np.cross(w, helper)
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        return w, u, np.cross(w, u)
     w = direction / np.linalg.norm(direction)
     helper = np.array([1.0, 0.0, 0.0]) if abs(w[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     u = np.cross(w, helper)
@@ -56,16 +86,20 @@ def orthonormal_basis(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
     return w, u, np.cross(w, u)
 
 
-def sample_radius(drops: DropSizeSpec, n: int, *, rng: np.random.Generator) -> np.ndarray:
-    """(n,) m log-normal radii clipped to the spec's range."""
-    low = drops.min_radius or drops.radius / 4
-    high = drops.max_radius if np.isfinite(drops.max_radius) else drops.radius * 4
-    return np.clip(drops.radius * np.exp(drops.spread * rng.standard_normal(n)), low, high)
+def sample_radius(
+    drops: DropSizeSpec, n: int, *, rng: np.random.Generator, median: np.ndarray | None = None
+) -> np.ndarray:
+    """(n,) m log-normal radii clipped to the spec's range (``median`` (n,) m: a curved
+    median at each drop's launch, the default range a quarter to four times it)."""
+    radius: Any = drops.radius if median is None else median  # a curve's median comes as ``median``
+    low = drops.min_radius or radius / 4
+    high = drops.max_radius if np.isfinite(drops.max_radius) else radius * 4
+    return np.clip(radius * np.exp(drops.spread * rng.standard_normal(n)), low, high)
 
 
 @dataclass(frozen=True)
 class Nozzle:
-    rate: float
+    rate: float | Track
     start: float
     stop: float
     drops: DropSizeSpec
@@ -75,26 +109,32 @@ class Nozzle:
     speed_jitter: float
     cos_spread: float
     nozzle_radius: float
+    tracks: dict[str, Track]
 
-    def sample(self, n: int, *, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self, n: int, *, rng: np.random.Generator, times: np.ndarray | None = None):
         w, u, v = self.basis
+        if "direction" in self.tracks and times is not None:
+            w, u, v = orthonormal_basis(_now(self, "direction", times))
+        cos_spread = self.cos_spread
+        if "spread_deg" in self.tracks and times is not None:
+            cos_spread = np.cos(np.radians(_now(self, "spread_deg", times)))
         # Uniform on the spherical cap of half-angle spread about w.
-        cos_theta = 1.0 - rng.random(n) * (1.0 - self.cos_spread)
+        cos_theta = 1.0 - rng.random(n) * (1.0 - cos_spread)
         sin_theta = np.sqrt(np.maximum(0.0, 1.0 - cos_theta**2))
         phi = rng.random(n) * 2 * np.pi
         directions = (
             cos_theta[:, None] * w + (sin_theta * np.cos(phi))[:, None] * u + (sin_theta * np.sin(phi))[:, None] * v
         )
-        speed = self.speed * (1.0 + self.speed_jitter * rng.standard_normal(n))
+        speed = _now(self, "speed", times) * (1.0 + self.speed_jitter * rng.standard_normal(n))
         rho = self.nozzle_radius * np.sqrt(rng.random(n))
         psi = rng.random(n) * 2 * np.pi
-        positions = self.position + (rho * np.cos(psi))[:, None] * u + (rho * np.sin(psi))[:, None] * v
+        positions = _now(self, "position", times) + (rho * np.cos(psi))[:, None] * u + (rho * np.sin(psi))[:, None] * v
         return positions, directions * np.maximum(speed, 0.0)[:, None]
 
 
 @dataclass(frozen=True)
 class Lip:
-    rate: float
+    rate: float | Track
     start: float
     stop: float
     drops: DropSizeSpec
@@ -102,23 +142,31 @@ class Lip:
     segment_vector: np.ndarray  # (S, 3)
     segment_cdf: np.ndarray  # (S,) cumulative length fraction
     outward: np.ndarray  # (S, 3) unit horizontal normal, right of the walking direction
+    offset: np.ndarray
     speed: float
     velocity: np.ndarray
     jitter: float
     thickness: float
+    tracks: dict[str, Track]
 
-    def sample(self, n: int, *, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self, n: int, *, rng: np.random.Generator, times: np.ndarray | None = None):
         segment = np.minimum(np.searchsorted(self.segment_cdf, rng.random(n), side="right"), len(self.segment_cdf) - 1)
         along = rng.random(n)[:, None]
         positions = self.segment_start[segment] + along * self.segment_vector[segment]
         positions[:, 2] += self.thickness * (rng.random(n) - 0.5)
-        velocities = self.speed * self.outward[segment] + self.velocity + self.jitter * rng.standard_normal((n, 3))
-        return positions, velocities
+        if "offset" in self.tracks and times is not None:
+            positions += _now(self, "offset", times)
+        elif np.any(self.offset):
+            positions += self.offset
+        speed = _now(self, "speed", times)
+        speed = speed[:, None] if np.ndim(speed) else speed
+        velocities = speed * self.outward[segment] + _now(self, "velocity", times)
+        return positions, velocities + self.jitter * rng.standard_normal((n, 3))
 
 
 @dataclass(frozen=True)
 class Area:
-    rate: float
+    rate: float | Track
     start: float
     stop: float
     drops: DropSizeSpec
@@ -126,28 +174,54 @@ class Area:
     size: np.ndarray
     velocity: np.ndarray
     jitter: float
+    tracks: dict[str, Track]
 
-    def sample(self, n: int, *, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self, n: int, *, rng: np.random.Generator, times: np.ndarray | None = None):
         offsets = (rng.random((n, 2)) - 0.5) * self.size
         positions = np.repeat(self.center[None, :], n, axis=0)
+        if "center" in self.tracks and times is not None:
+            positions = _now(self, "center", times)
         positions[:, :2] += offsets
-        return positions, self.velocity + self.jitter * rng.standard_normal((n, 3))
+        return positions, _now(self, "velocity", times) + self.jitter * rng.standard_normal((n, 3))
+
+
+#: The fields of each emitter kind that may follow a curve (``drops.radius`` for all).
+CURVED = {
+    NozzleSpec: ("position", "direction", "speed", "spread_deg", "rate"),
+    LipSpec: ("offset", "speed", "velocity", "rate"),
+    AreaSpec: ("center", "velocity", "rate"),
+}
+
+
+def _tracks(spec: EmitterSpec) -> dict[str, Track]:
+    found = {name: curves.track(getattr(spec, name)) for name in CURVED[type(spec)]}
+    found["drops.radius"] = curves.track(spec.drops.radius)
+    return {name: t for name, t in found.items() if t is not None}
+
+
+def _plain(value, t: float = 0.0):
+    """A field's value at ``t`` as an array (a curve's at its first key if it is one)."""
+    return np.asarray(curves.value_at(value, t), dtype=float)
 
 
 def compile_emitter(spec: EmitterSpec) -> Emitter:
-    """Turn an emitter spec into its sampler with precomputed arrays."""
+    """Turn an emitter spec into its sampler with precomputed arrays (a curved value keeps
+    its value at time 0 in the plain attribute, for drawing, and its track in ``tracks``)."""
+    tracks = _tracks(spec)
+    rate: Any = tracks.get("rate", spec.rate)  # a curve's rate is its track
     if isinstance(spec, NozzleSpec):
         return Nozzle(
-            rate=spec.rate,
+            rate=rate,
             start=spec.start,
             stop=spec.stop,
             drops=spec.drops,
-            position=np.array(spec.position),
-            basis=orthonormal_basis(np.array(spec.direction)),
-            speed=spec.speed,
+            position=_plain(spec.position),
+            basis=orthonormal_basis(_plain(spec.direction)),
+            speed=float(_plain(spec.speed)),
             speed_jitter=spec.speed_jitter,
-            cos_spread=float(np.cos(np.radians(spec.spread_deg))),
+            cos_spread=float(np.cos(np.radians(_plain(spec.spread_deg)))),
             nozzle_radius=spec.nozzle_radius,
+            tracks=tracks,
         )
     if isinstance(spec, LipSpec):
         points = np.array(spec.points)
@@ -156,7 +230,7 @@ def compile_emitter(spec: EmitterSpec) -> Emitter:
         outward = np.cross(vectors, [0.0, 0.0, 1.0])
         outward /= np.linalg.norm(outward, axis=1, keepdims=True)
         return Lip(
-            rate=spec.rate,
+            rate=rate,
             start=spec.start,
             stop=spec.stop,
             drops=spec.drops,
@@ -164,23 +238,33 @@ def compile_emitter(spec: EmitterSpec) -> Emitter:
             segment_vector=vectors,
             segment_cdf=np.cumsum(lengths) / lengths.sum(),
             outward=outward,
-            speed=spec.speed,
-            velocity=np.array(spec.velocity),
+            offset=_plain(spec.offset),
+            speed=float(_plain(spec.speed)),
+            velocity=_plain(spec.velocity),
             jitter=spec.jitter,
             thickness=spec.thickness,
+            tracks=tracks,
         )
     if isinstance(spec, AreaSpec):
         return Area(
-            rate=spec.rate,
+            rate=rate,
             start=spec.start,
             stop=spec.stop,
             drops=spec.drops,
-            center=np.array(spec.center),
+            center=_plain(spec.center),
             size=np.array(spec.size),
-            velocity=np.array(spec.velocity),
+            velocity=_plain(spec.velocity),
             jitter=spec.jitter,
+            tracks=tracks,
         )
     raise TypeError(f"unknown emitter {spec!r}")
+
+
+def owed(rate: float | Track, begin: float, end: float) -> float:
+    """Drops a rate owes over [begin, end] s: rate x time, or a rate curve's integral."""
+    if isinstance(rate, Track):
+        return max(rate.integral(begin, end), 0.0)
+    return rate * (end - begin)
 
 
 def emission_counts(emitters, carry: np.ndarray, t0: float, dt: float) -> tuple[np.ndarray, np.ndarray, list]:
@@ -197,10 +281,17 @@ def emission_counts(emitters, carry: np.ndarray, t0: float, dt: float) -> tuple[
         windows.append((begin, end))
         if end <= begin:
             continue
-        owed = carry[k] + emitter.rate * (end - begin)
-        counts[k] = int(np.floor(owed))
-        new_carry[k] = owed - counts[k]
+        due = carry[k] + owed(emitter.rate, begin, end)
+        counts[k] = int(np.floor(due))
+        new_carry[k] = due - counts[k]
     return counts, new_carry, windows
+
+
+def _moments(emitter: Emitter, begin: float, end: float, u: np.ndarray) -> np.ndarray:
+    """Launch moments in [begin, end) s: uniform for a steady rate, distributed as a rate curve."""
+    if isinstance(emitter.rate, Track):
+        return curves.moments(emitter.rate, begin, end, u)
+    return begin + (end - begin) * u
 
 
 def launch(model: Model, state: State, paths: Paths, dt: float, *, rng) -> dict[str, int]:
@@ -221,9 +312,16 @@ def launch(model: Model, state: State, paths: Paths, dt: float, *, rng) -> dict[
             count = room
         if count <= 0:
             continue
-        position, velocity = emitter.sample(count, rng=rng)
-        radius = sample_radius(emitter.drops, count, rng=rng)
-        moment = begin + (end - begin) * rng.random(count)
+        if emitter.tracks:  # curved: the moments first, every curved value taken at its drop's
+            moment = _moments(emitter, begin, end, rng.random(count))
+            position, velocity = emitter.sample(count, rng=rng, times=moment)
+            radius_track = emitter.tracks.get("drops.radius")
+            median = None if radius_track is None else radius_track.values(moment)[:, 0]
+            radius = sample_radius(emitter.drops, count, rng=rng, median=median)
+        else:
+            position, velocity = emitter.sample(count, rng=rng)
+            radius = sample_radius(emitter.drops, count, rng=rng)
+            moment = begin + (end - begin) * rng.random(count)
         rows = state.add_water(position, velocity, radius, model.water_mass(radius))
         paths.emitted(rows, position, velocity, np.clip((moment - t0) / dt, 0.0, 1.0))
         emitted += count

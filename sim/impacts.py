@@ -13,6 +13,7 @@ An absorbing solid (a pool) takes the drop (:mod:`sim.absorption`).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
@@ -247,9 +248,15 @@ def strike(
         return Struck(ImpactEvents.empty(), rows, SplitEvents.empty(), none, 0, rows, rows, np.zeros((0, 3)), rows)
     water, materials = state.water, model.materials
     incoming = water.velocity[rows]
+    # A moving surface: the impact is answered in its frame (relative to its velocity there).
+    surface = model.solids.surface_velocity(hits.solid, hits.contact, hits.time)
+    if surface is not None:
+        incoming = incoming - surface
     ids = water.id[rows]
     tilt = rng.normal(state.step_index, ids, purpose(TILT, round), 3)
     response = respond(incoming, hits.normal, hits.solid, water.radius[rows], materials, tilt)
+    if surface is not None:
+        response = dataclasses.replace(response, velocity=response.velocity + surface)
     split_at = np.flatnonzero(response.outcome == ImpactOutcome.SPLIT)
     room = water.capacity - water.count
     refused = max(len(split_at) - room, 0)
@@ -280,13 +287,18 @@ def strike(
         paths.stop(rows, resting, hits.time)
     else:
         paths.restart(rows, resting, response.velocity, hits.time, dt)
+        if surface is not None:  # on a moving solid: the rest of the step in its frame
+            _carry(model.solids, paths, rows, resting, response.velocity - surface, hits, absorb=response.outcome)
     absorption.absorb(paths, rows[absorb], hits.contact[absorb], hits.time[absorb])
     changed = [rows[~absorb]]
     splits, children = SplitEvents.empty(), np.zeros((0, 2), np.intp)
     if len(split_at):
         noise = rng.normal(state.step_index, ids[split_at], purpose(SPLIT, round), 3)
         chosen = hits.take(split_at)
-        splits, children = split(model, state, paths, chosen, incoming[split_at], resting[split_at], dt, noise)
+        carried = None if surface is None else surface[split_at]
+        splits, children = split(
+            model, state, paths, chosen, incoming[split_at], resting[split_at], dt, noise, surface=carried
+        )
         if final:  # the halves stay where they split off
             every = children.ravel()
             moment = np.repeat(hits.time[split_at], 2)  # children are (row, new row) per split
@@ -295,6 +307,18 @@ def strike(
     sliding = response.sliding
     slid = (rows[sliding], hits.normal[sliding], hits.solid[sliding])
     return Struck(impacts, rows[hit], splits, children, refused, np.concatenate(changed), *slid)
+
+
+def _carry(solids, paths: Paths, rows, resting, relative, hits: SolidHits, absorb) -> None:
+    """Drops leaving a moving solid go on at their ``relative`` (K, 3) velocity in its frame: the
+    rest of their step is the straight chord to where that takes them in the frame at the
+    step's end (the chord the swept test sees), so that a drop resting on a turning paddle
+    rides it instead of meeting it again at once (:mod:`sim.solids.motion`)."""
+    for mover in solids.movers:
+        mine = np.flatnonzero((hits.solid == mover.solid) & (absorb != ImpactOutcome.ABSORB))
+        if len(mine):
+            end = mover.carried(resting[mine], relative[mine], hits.time[mine])
+            paths.restart_to(rows[mine], resting[mine], end, hits.time[mine])
 
 
 def split(
@@ -306,18 +330,23 @@ def split(
     resting: np.ndarray,
     dt: float,
     noise: np.ndarray,
+    surface: np.ndarray | None = None,
 ) -> tuple[SplitEvents, np.ndarray]:
     """Split each drop of ``hits`` (already rebounding) into two halves of equal mass, in
     place: the drop's row holds one, a new row the other; they separate along the tangent of
     ``noise`` (see :func:`split_velocities`). The children's ids follow their parents' (the
-    lower parent id, the lower pair of ids), not the rows. Returns the splits and the children
-    rows (K, 2)."""
+    lower parent id, the lower pair of ids), not the rows. ``incoming`` and the rebound are
+    relative to a moving ``surface`` (its velocity (K, 3) m/s, None: at rest). Returns the
+    splits and the children rows (K, 2)."""
     water = state.water
     rows, k = hits.rows, len(hits.rows)
     new_rows = np.arange(water.count, water.count + k)
     water.count += k
     spread = model.materials.split_spread[hits.solid]
-    velocity_a, velocity_b, tangent = split_velocities(incoming, water.velocity[rows], hits.normal, spread, noise)
+    rebound = water.velocity[rows] if surface is None else water.velocity[rows] - surface
+    velocity_a, velocity_b, tangent = split_velocities(incoming, rebound, hits.normal, spread, noise)
+    if surface is not None:  # a moving surface: the halves separate in its frame
+        velocity_a, velocity_b = velocity_a + surface, velocity_b + surface
     parent_id = water.id[rows].copy()
     parent_mass = water.mass[rows].copy()
     half = 0.5 * parent_mass

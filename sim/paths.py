@@ -135,6 +135,14 @@ class Paths:
         self.end[rows] = position + ((1.0 - time) * dt)[:, None] * velocity
         self.begin[rows] = time
 
+    def restart_to(self, rows: np.ndarray, position: np.ndarray, end: np.ndarray, time: np.ndarray) -> None:
+        """Drops ``rows`` continue from ``position`` (K, 3) at fractions ``time`` (K,) on the
+        straight path to ``end`` (K, 3) at the step's end."""
+        share = np.where(time < 1.0, time / np.where(time < 1.0, 1.0 - time, 1.0), 0.0)[:, None]
+        self.origin[rows] = position - share * (end - position)
+        self.end[rows] = end
+        self.begin[rows] = time
+
     def stop(self, rows: np.ndarray, position: np.ndarray, time: np.ndarray) -> None:
         """Drops ``rows`` stay at ``position`` (K, 3) from fractions ``time`` (K,) to the step's end."""
         self.origin[rows] = position

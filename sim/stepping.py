@@ -66,6 +66,8 @@ def step(
     if not dt > 0:
         raise ValueError(f"dt must be > 0 s, got {dt}")
     streams = Streams.of(rng)
+    if model.solids.movers:  # the moving solids' poses over the step
+        model = dataclasses.replace(model, solids=model.solids.moving_at(state.time, dt))
     if model.solids.pools:  # the pools' surfaces as the step's contacts meet them
         model = dataclasses.replace(model, solids=model.solids.standing_as(splashdown.standing(model, state, dt)))
     water = state.water

@@ -4,17 +4,20 @@ Several winds act at once (uniform, region-limited, gusting); each acts on water
 Per wind, the water drops sharing a drop's cell of a grid aligned with that wind (a patch of
 the plane normal to it) damp what the drop feels (Howes & Forrest's neighbour count). The
 counts are exact for their cells and O(N): a table over the occupied box, or a hash table
-where the water spreads too wide for one.
+where the water spreads too wide for one. A wind's speed, direction and region may follow
+curves (:mod:`sim.curves`), taken at the time the air is sampled.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from sim import vec
+from sim import curves, vec
+from sim.curves import Track
 from sim.jit import F1, F2, I1, boolean, float64, kernel, void
 from sim.spec import ShieldLaw, WindKind, WindSpec
 
@@ -39,17 +42,29 @@ class Wind:
     shield_width: float
     shield_depth: float
     shield_count: float
+    tracks: dict[str, Track] = dataclasses.field(default_factory=dict)
+
+    def at(self, time: float) -> Wind:
+        """This wind with its curved values (``tracks``) taken at ``time`` s (itself if none)."""
+        if not self.tracks:
+            return self
+        now = {name: track.at(time) for name, track in self.tracks.items()}
+        if "direction" in now:
+            now["direction"] = now["direction"] / np.linalg.norm(now["direction"])
+        return dataclasses.replace(self, **now, tracks={})
 
 
 def compile_wind(spec: WindSpec, duration: float, *, rng: np.random.Generator) -> Wind:
     """A :class:`Wind` from its spec; ``rng`` draws the gust noise's knots over ``duration`` s."""
     knots = rng.uniform(-1.0, 1.0, int(np.ceil(duration / spec.gust_period)) + 2)
+    found = {name: curves.track(getattr(spec, name)) for name in ("direction", "speed", "region_min", "region_max")}
+    direction = np.array(curves.value_at(spec.direction, 0.0), dtype=float)
     return Wind(
         kind=spec.kind,
-        direction=np.array(spec.direction) / np.linalg.norm(spec.direction),
-        speed=spec.speed,
-        region_min=np.array(spec.region_min),
-        region_max=np.array(spec.region_max),
+        direction=direction / np.linalg.norm(direction),
+        speed=float(curves.value_at(spec.speed, 0.0)),
+        region_min=np.array(curves.value_at(spec.region_min, 0.0), dtype=float),
+        region_max=np.array(curves.value_at(spec.region_max, 0.0), dtype=float),
         falloff=spec.falloff,
         gust=spec.gust if spec.kind is WindKind.GUST else 0.0,
         gust_period=spec.gust_period,
@@ -58,6 +73,7 @@ def compile_wind(spec: WindSpec, duration: float, *, rng: np.random.Generator) -
         shield_width=spec.shield_width,
         shield_depth=spec.shield_depth,
         shield_count=spec.shield_count,
+        tracks={name: t for name, t in found.items() if t is not None},
     )
 
 
@@ -83,13 +99,16 @@ def wind_velocity(wind: Wind, positions: np.ndarray, time: float) -> np.ndarray:
 
 
 def _add_wind(total: np.ndarray, wind: Wind, positions: np.ndarray, time: float, shield: np.ndarray) -> None:
+    wind = wind.at(time)
     base = wind.direction * (wind.speed * gust_factor(wind, time))
     region = wind.kind is WindKind.REGION
     add_wind(total, positions, base, wind.region_min, wind.region_max, wind.falloff, region, shield)
 
 
-def shield_factor(wind: Wind, positions: np.ndarray) -> np.ndarray:
-    """(N,) in (0, 1]: how much of the wind each water drop feels given the water around it."""
+def shield_factor(wind: Wind, positions: np.ndarray, time: float = 0.0) -> np.ndarray:
+    """(N,) in (0, 1]: how much of the wind each water drop feels given the water around it
+    (cells aligned with the wind as it blows at ``time`` s)."""
+    wind = wind.at(time)
     if wind.shield_law is ShieldLaw.NONE or len(positions) == 0:
         return np.ones(len(positions))
     count = count_in_wind_cells(positions, wind.direction, wind.shield_width, wind.shield_depth)
@@ -104,7 +123,7 @@ def air_velocity(winds: tuple[Wind, ...], positions: np.ndarray, time: float, *,
     total = np.zeros_like(positions)
     for wind in winds:
         shielding = shielded and wind.shield_law is not ShieldLaw.NONE
-        _add_wind(total, wind, positions, time, shield_factor(wind, positions) if shielding else NO_SHIELD)
+        _add_wind(total, wind, positions, time, shield_factor(wind, positions, time) if shielding else NO_SHIELD)
     return total
 
 

@@ -93,10 +93,40 @@ class Solids:
     #: (:class:`sim.solids.pool.Standing`; empty: still, see :meth:`standing_as`).
     pools: tuple = ()
     standing: tuple = ()
+    #: The moving solids (:class:`sim.solids.motion.Rigid`, each with its own geometry; the
+    #: arrays above hold the resting ones only), posed for a step by :meth:`moving_at`.
+    movers: tuple = ()
 
     def standing_as(self, standing: tuple) -> Solids:
         """These solids with the pools' surfaces ``standing`` (one per pool)."""
         return dataclasses.replace(self, standing=standing)
+
+    def moving_at(self, t0: float, dt: float) -> Solids:
+        """These solids with the moving ones posed for the step [t0, t0 + dt]."""
+        return dataclasses.replace(self, movers=tuple(mover.at_step(t0, dt) for mover in self.movers))
+
+    def mover(self, solid: int):
+        """The :class:`~sim.solids.motion.Rigid` of solid index ``solid``, or None if it rests."""
+        return next((m for m in self.movers if m.solid == solid), None)
+
+    def surface_velocity(self, solid: np.ndarray, contact: np.ndarray, tau: np.ndarray) -> np.ndarray | None:
+        """(K, 3) m/s of the surfaces of ``solid`` (K,) at ``contact`` (K, 3) at step fractions
+        ``tau`` (K,); None when none of them moves."""
+        if not self.movers:
+            return None
+        velocity = None
+        for mover in self.movers:
+            mine = np.flatnonzero(solid == mover.solid)
+            if len(mine):
+                velocity = np.zeros_like(contact) if velocity is None else velocity
+                velocity[mine] = mover.velocity(contact[mine], tau[mine])
+        return velocity
+
+    def pose(self, solid: int, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(R (3, 3), offset (3,)): where solid ``solid`` is at time ``t`` s (a point the scene
+        places at x is at R x + offset; the identity for a resting solid)."""
+        mover = self.mover(solid)
+        return mover.pose(t) if mover is not None else (np.eye(3), np.zeros(3))
 
     @property
     def count(self) -> int:
@@ -131,11 +161,41 @@ def _triangle_group(solid: int, vertices: np.ndarray, triangles: np.ndarray) -> 
 
 
 def compile_solids(spec: SceneSpec) -> Solids:
+    """The scene's solids: the resting ones in the arrays, each moving one with its own."""
+    from sim.solids.motion import compile_rigid
+
+    resting = [(i, s) for i, s in enumerate(spec.solids) if not s.motion.moves]
+    solids = _compile(resting, spec)
+    movers = []
+    for index, solid in enumerate(spec.solids):
+        if solid.motion.moves:
+            body = _compile([(index, solid)], spec)
+            centre, reach = _bounding_ball(body)
+            movers.append(compile_rigid(solid.motion, index, body, centre, reach))
+    names = tuple(solid.name or f"{solid.kind}_{index}" for index, solid in enumerate(spec.solids))
+    kinds = tuple(solid.kind for solid in spec.solids)
+    meshes = sorted(solids.meshes + tuple(m for mover in movers for m in mover.body.meshes), key=lambda m: m[0])
+    return dataclasses.replace(solids, names=names, kinds=kinds, meshes=tuple(meshes), movers=tuple(movers))
+
+
+def _bounding_ball(body: Solids) -> tuple[np.ndarray, float]:
+    """A ball holding one solid's geometry (infinite for a plane)."""
+    if len(body.plane_solid):
+        return np.zeros(3), float("inf")
+    if len(body.sphere_solid):
+        return body.sphere_center[0].copy(), float(body.sphere_radius[0])
+    vertices = body.meshes[0][1]
+    low, high = vertices.min(axis=0), vertices.max(axis=0)
+    centre = 0.5 * (low + high)
+    return centre, float(np.linalg.norm(vertices - centre, axis=1).max())
+
+
+def _compile(items: list, spec: SceneSpec) -> Solids:
     from sim import waves
     from sim.solids.pool import Standing
 
     spheres, planes, groups, meshes, names, kinds, pools = [], [], [], [], [], [], []
-    for index, solid in enumerate(spec.solids):
+    for index, solid in items:
         names.append(solid.name or f"{solid.kind}_{index}")
         kinds.append(solid.kind)
         if isinstance(solid, PoolSpec):  # swept against its moving surface; drawn still here

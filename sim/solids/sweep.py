@@ -166,16 +166,29 @@ def _triangles(solids: Solids, start, path, radius, hits: _Candidates, active) -
 
 
 def first_hits(
-    solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, active: np.ndarray | None = None
+    solids: Solids,
+    start: np.ndarray,
+    path: np.ndarray,
+    radius: np.ndarray,
+    active: np.ndarray | None = None,
+    *,
+    span: tuple = (0.0, 1.0),
 ) -> Hits:
     """Earliest contact of each particle moving from ``start`` by ``path`` (N, 3) m with
-    ``radius`` (N,) m; only rows where ``active`` (N,) bool are tested."""
+    ``radius`` (N,) m; only rows where ``active`` (N,) bool are tested. ``span``: the step
+    fractions at which the moves begin and end (numbers or (N,) arrays; the whole step by
+    default), where the moving solids are met (:mod:`sim.solids.motion`)."""
     n = len(start)
     found = _Candidates()
     if n == 0 or solids.count == 0:
         return found.earliest()
     if active is None:
         active = np.ones(n, dtype=bool)
+    if solids.movers:
+        tau0, tau1 = (np.broadcast_to(np.asarray(s, dtype=float), (n,)) for s in span)
+        for mover in solids.movers:
+            rows, fraction, normal, contact = mover.hits(start, path, radius, active, tau0, tau1)
+            found.offer(rows, fraction, normal, mover.solid, contact)
     if len(solids.sphere_solid) or len(solids.plane_solid):
         index = np.flatnonzero(active)
         # Testing everyone and dropping the inactive is cheaper than gathering most rows.

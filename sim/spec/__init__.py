@@ -2,6 +2,7 @@
 
 from sim.spec import checks as _checks  # noqa: F401 (registers the cross-field checks)
 from sim.spec.checks import SCENE_NAME
+from sim.spec.curve import Curve, Ends, Interpolation
 from sim.spec.fields import (
     CHECKS,
     MAGNITUDE,
@@ -30,6 +31,7 @@ from sim.spec.scene import (
     MaterialSpec,
     MeshSpec,
     MistSpec,
+    MotionSpec,
     NozzleSpec,
     PhysicsSpec,
     PlaneSpec,
@@ -59,14 +61,18 @@ __all__ = [
     "BubbleSpec",
     "CollisionSpec",
     "Criterion",
+    "Curve",
     "DropSizeSpec",
     "EmitterSpec",
+    "Ends",
     "FoamSpec",
     "HeightfieldSpec",
+    "Interpolation",
     "LipSpec",
     "MaterialSpec",
     "MeshSpec",
     "MistSpec",
+    "MotionSpec",
     "NozzleSpec",
     "PhysicsSpec",
     "PlaneSpec",

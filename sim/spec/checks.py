@@ -8,6 +8,7 @@ import re
 
 import numpy as np
 
+from sim.spec.curve import Curve, key_values
 from sim.spec.fields import CHECKS, MAX_GUST_KNOTS, MAX_LIP_POINTS, MAX_POLYGON_VERTICES, SpecError
 from sim.spec.scene import (
     AreaSpec,
@@ -16,6 +17,7 @@ from sim.spec.scene import (
     HeightfieldSpec,
     LipSpec,
     MeshSpec,
+    MotionSpec,
     NozzleSpec,
     PlaneSpec,
     PolygonSpec,
@@ -42,11 +44,38 @@ def _finite(vector: tuple[float, ...], path: str) -> None:
         raise SpecError(path, f"must be finite, got {list(vector)}")
 
 
+def _each(value, path: str, check) -> None:
+    """``check(value, path)`` on a plain value, or on each key's value of a curve."""
+    if isinstance(value, Curve):
+        for i, v in enumerate(value.values):
+            check(v, f"{path}.keys.{i}.1")
+    else:
+        check(value, path)
+
+
 def _check_drops(spec: DropSizeSpec, path: str) -> None:
-    low = spec.min_radius or spec.radius / 4
-    high = spec.max_radius if math.isfinite(spec.max_radius) else spec.radius * 4
-    if not low <= spec.radius <= high:
-        raise SpecError(_join(path, "radius"), f"must lie in [min_radius, max_radius] = [{low}, {high}]")
+    for radius in key_values(spec.radius):
+        low = spec.min_radius or radius / 4
+        high = spec.max_radius if math.isfinite(spec.max_radius) else radius * 4
+        if not low <= radius <= high:
+            raise SpecError(_join(path, "radius"), f"must lie in [min_radius, max_radius] = [{low}, {high}]")
+
+
+def _nonzero_curve(value, path: str) -> None:
+    """A direction: non-zero at every key and, between keys, never turning through zero
+    (sampled densely: linear keys pointing opposite ways pass through it)."""
+    _each(value, path, _nonzero)
+    if isinstance(value, Curve) and len(value.keys) > 1:
+        from sim.curves import compile_track
+
+        track = compile_track(value)
+        times = np.array(value.times)
+        t = (times[:-1, None] + np.diff(times)[:, None] * np.linspace(0.0, 1.0, 65)[None, :]).ravel()
+        sizes = np.linalg.norm(track.values(t), axis=1)
+        keys = np.linalg.norm(np.array(value.values, dtype=float), axis=1)
+        if sizes.min() < 1e-3 * keys.min():
+            at = float(t[np.argmin(sizes)])
+            raise SpecError(path, f"passes through zero near t = {at:g} s: a direction must never vanish")
 
 
 def _check_window(spec: NozzleSpec | LipSpec | AreaSpec, path: str) -> None:
@@ -55,8 +84,8 @@ def _check_window(spec: NozzleSpec | LipSpec | AreaSpec, path: str) -> None:
 
 
 def _check_nozzle(spec: NozzleSpec, path: str) -> None:
-    _finite(spec.position, _join(path, "position"))
-    _nonzero(spec.direction, _join(path, "direction"))
+    _each(spec.position, _join(path, "position"), _finite)
+    _nonzero_curve(spec.direction, _join(path, "direction"))
     _check_window(spec, path)
 
 
@@ -68,15 +97,16 @@ def _check_lip(spec: LipSpec, path: str) -> None:
     segments = np.diff(np.array(spec.points)[:, :2], axis=0)
     if np.any(np.hypot(segments[:, 0], segments[:, 1]) < 1e-9):
         raise SpecError(_join(path, "points"), "consecutive points must differ horizontally")
-    _finite(spec.velocity, _join(path, "velocity"))
+    _each(spec.velocity, _join(path, "velocity"), _finite)
+    _each(spec.offset, _join(path, "offset"), _finite)
     _check_window(spec, path)
 
 
 def _check_area(spec: AreaSpec, path: str) -> None:
-    _finite(spec.center, _join(path, "center"))
+    _each(spec.center, _join(path, "center"), _finite)
     if min(spec.size) <= 0 or not all(math.isfinite(s) for s in spec.size):
         raise SpecError(_join(path, "size"), f"must be two positive lengths, got {list(spec.size)}")
-    _finite(spec.velocity, _join(path, "velocity"))
+    _each(spec.velocity, _join(path, "velocity"), _finite)
     _check_window(spec, path)
 
 
@@ -171,12 +201,63 @@ def _check_pool(spec: PoolSpec, path: str) -> None:
 
 
 def _check_wind(spec: WindSpec, path: str) -> None:
-    _nonzero(spec.direction, _join(path, "direction"))
+    _nonzero_curve(spec.direction, _join(path, "direction"))
     if spec.kind is WindKind.REGION:
+        if isinstance(spec.region_min, Curve) or isinstance(spec.region_max, Curve):
+            _check_moving_region(spec, path)
+            return
         if any(lo >= hi for lo, hi in zip(spec.region_min, spec.region_max)):
             raise SpecError(_join(path, "region_max"), "must exceed region_min on every axis")
         if all(math.isinf(c) for c in spec.region_min + spec.region_max):
             raise SpecError(_join(path, "region_min"), "a region wind needs region_min/region_max")
+
+
+def _check_moving_region(spec: WindSpec, path: str) -> None:
+    """A region that follows curves: region_max exceeds region_min on every axis at every key
+    of either and densely between them (a curve's values are finite)."""
+    from sim.curves import compile_track
+
+    times = sorted({t for v in (spec.region_min, spec.region_max) if isinstance(v, Curve) for t in v.times})
+    grid = np.array(times, dtype=float)
+    if len(grid) > 1:
+        grid = np.unique(np.concatenate([grid, np.linspace(grid[0], grid[-1], 64 * len(grid))]))
+
+    def at(value) -> np.ndarray:
+        if isinstance(value, Curve):
+            return compile_track(value).values(grid)
+        return np.broadcast_to(np.array(value, dtype=float), (len(grid), 3))
+
+    low, high = at(spec.region_min), at(spec.region_max)
+    bad = np.flatnonzero(np.any(low >= high, axis=1))
+    if len(bad):
+        when = f"fails at t = {grid[bad[0]]:g} s"
+        raise SpecError(_join(path, "region_max"), f"must exceed region_min on every axis ({when})")
+
+
+def _check_motion(spec: MotionSpec, path: str) -> None:
+    if math.hypot(*spec.axis) < 1e-12:
+        raise SpecError(_join(path, "axis"), f"a rotation axis must have a length, got {list(spec.axis)}")
+    _finite(spec.pivot, _join(path, "pivot"))
+    _each(spec.translate, _join(path, "translate"), _finite)
+
+
+def _check_moving_solids(spec: SceneSpec) -> None:
+    """Pools stay put; a moving solid turns at most MAX_TURN_DEG in a step (its frame's chord
+    stays near the true relative path)."""
+    from sim.solids.motion import MAX_TURN_DEG, largest_turn_rate
+
+    for i, solid in enumerate(spec.solids):
+        if not solid.motion.moves:
+            continue
+        if isinstance(solid, PoolSpec):
+            raise SpecError(f"solids.{i}.motion", "a pool cannot move (its waves live on a grid fixed in the world)")
+        per_step = largest_turn_rate(solid.motion) * spec.dt
+        if per_step > MAX_TURN_DEG:
+            raise SpecError(
+                f"solids.{i}.motion",
+                f"turns up to {per_step:.3g} degrees in a step of {spec.dt:g} s; at most {MAX_TURN_DEG:g} "
+                f"(dt <= {MAX_TURN_DEG / largest_turn_rate(solid.motion):.3g} s, or turn slower)",
+            )
 
 
 def _check_bounds_box(spec: BoundsSpec, path: str) -> None:
@@ -200,6 +281,7 @@ CHECKS.update(
         HeightfieldSpec: _check_heightfield,
         PoolSpec: _check_pool,
         WindSpec: _check_wind,
+        MotionSpec: _check_motion,
         BoundsSpec: _check_bounds_box,
         SceneSpec: lambda spec, _path: _check_scene(spec),
     }
@@ -247,6 +329,7 @@ def _check_scene(spec: SceneSpec) -> None:
                 f"solids.{i}.material", f"unknown material {solid.material!r}; defined: {', '.join(sorted(names))}"
             )
     _check_pools(spec)
+    _check_moving_solids(spec)
     for i, wind in enumerate(spec.winds):
         if spec.duration / wind.gust_period > MAX_GUST_KNOTS:  # every wind draws its gust noise
             raise SpecError(
@@ -255,7 +338,7 @@ def _check_scene(spec: SceneSpec) -> None:
                 f"{spec.duration:g} s run; at most {MAX_GUST_KNOTS} "
                 f"(gust_period >= {spec.duration / MAX_GUST_KNOTS:.3g} s)",
             )
-    per_step = sum(e.rate for e in spec.emitters) * spec.dt
+    per_step = sum(max(key_values(e.rate)) for e in spec.emitters) * spec.dt
     if per_step > spec.max_particles:
         raise SpecError(
             "max_particles",

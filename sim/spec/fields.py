@@ -17,6 +17,8 @@ from collections.abc import Callable
 from dataclasses import field
 from typing import Any, Literal, Union
 
+from sim.spec.curve import MAX_KEYS, Curve, Ends, Interpolation
+
 Vec3 = tuple[float, float, float]
 Vec2 = tuple[float, float]
 
@@ -74,6 +76,8 @@ def _describe(tp: Any) -> str:
         return "a string"
     if tp in (Vec3, Vec2):
         return f"a list of {len(typing.get_args(tp))} numbers"
+    if animated(tp) is not None:
+        return f"{_describe(animated(tp))} or a curve ({{keys = [[t, value], ...]}})"
     if origin is Literal:
         return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
     if isinstance(tp, type) and issubclass(tp, enum.Enum):
@@ -130,6 +134,9 @@ def _check_magnitude(value: Any, infinite: bool, path: str) -> None:
 def parse(tp: Any, value: Any, path: str) -> Any:
     """Convert ``value`` to type ``tp`` (a spec dataclass, tuple, Literal or scalar)."""
     origin = typing.get_origin(tp)
+    plain = animated(tp)
+    if plain is not None:
+        return _parse_animated(plain, value, path)
     if origin in (Union, types.UnionType):
         return _parse_kinded(tp, value, path)
     if dataclasses.is_dataclass(tp):
@@ -165,6 +172,65 @@ def parse(tp: Any, value: Any, path: str) -> Any:
     raise TypeError(f"unsupported spec type {tp!r}")
 
 
+def animated(tp: Any) -> Any:
+    """The plain type of a field that may follow a :class:`Curve` (``float | Curve`` gives
+    float), else None."""
+    if typing.get_origin(tp) in (Union, types.UnionType):
+        args = typing.get_args(tp)
+        if Curve in args and len(args) == 2:
+            return args[0] if args[1] is Curve else args[1]
+    return None
+
+
+def _looks_like_curve(value: Any) -> bool:
+    """A table with ``keys``, or a list of [t, value] pairs."""
+    if isinstance(value, dict):
+        return "keys" in value
+    return isinstance(value, list) and len(value) > 0 and all(isinstance(key, list) and len(key) == 2 for key in value)
+
+
+def _parse_animated(plain: Any, value: Any, path: str) -> Any:
+    """A plain value of type ``plain``, or a curve of such values."""
+    if isinstance(value, dict):
+        unknown = sorted(set(value) - {"keys", "interpolation", "ends"})
+        if unknown:
+            raise SpecError(f"{path}.{unknown[0]}", "unknown key; a curve has: keys, interpolation, ends")
+        if "keys" not in value:
+            raise SpecError(f"{path}.keys", "missing; expected a list of [t, value] keys")
+        keys = value["keys"]
+        interpolation = parse(Interpolation, value.get("interpolation", "linear"), f"{path}.interpolation")
+        ends = parse(Ends, value.get("ends", "hold"), f"{path}.ends")
+    elif not (isinstance(value, list) and value and (plain is float or isinstance(value[0], list))):
+        return parse(plain, value, path)
+    else:
+        keys, interpolation, ends = value, Interpolation.LINEAR, Ends.HOLD
+    where = f"{path}.keys" if isinstance(value, dict) else path
+    if not isinstance(keys, list) or not 1 <= len(keys) <= MAX_KEYS:
+        raise SpecError(where, f"expected 1 to {MAX_KEYS} keys [t, value], got {keys!r}"[:200])
+    parsed: list[tuple[float, Any]] = []
+    for i, key in enumerate(keys):
+        if not isinstance(key, list) or len(key) != 2:
+            raise SpecError(f"{where}.{i}", f"expected a key [t, value], got {key!r}"[:200])
+        t = _parse_number(key[0], float, f"{where}.{i}.0")
+        _check_magnitude(t, False, f"{where}.{i}.0")
+        if parsed and not t > parsed[-1][0]:
+            raise SpecError(f"{where}.{i}.0", f"key times must increase, got {t!r} after {parsed[-1][0]!r}")
+        parsed.append((t, parse(plain, key[1], f"{where}.{i}.1")))
+    if ends is Ends.REPEAT and len(parsed) < 2:
+        raise SpecError(f"{path}.ends", "a repeating curve needs at least 2 keys (its span repeats)")
+    return Curve(tuple(parsed), interpolation, ends)
+
+
+def _check_curve(curve: Curve, bounds: dict, path: str) -> None:
+    """Every key's value finite and within the field's bounds (a curve never leaves the
+    range of its keys: see :func:`sim.spec.curve.key_values`)."""
+    where = lambda i: f"{path}.keys.{i}.1"  # noqa: E731
+    for i, value in enumerate(curve.values):
+        _check_magnitude(value, False, where(i))
+        if isinstance(value, (int, float)):
+            _check_bounds(value, bounds, where(i))
+
+
 def _parse_kinded(tp: Any, value: Any, path: str) -> Any:
     options = {typing.get_args(typing.get_type_hints(c)["kind"])[0]: c for c in typing.get_args(tp)}
     if not isinstance(value, dict):
@@ -188,7 +254,7 @@ def _parse_dataclass(cls: type, value: Any, path: str) -> Any:
         if renamed:
             raise SpecError(where, renamed)
         raise SpecError(where, f"unknown key; allowed keys: {', '.join(fields)}")
-    kwargs = {}
+    kwargs: dict[str, Any] = {}
     for name, f in fields.items():
         sub = f"{path}.{name}" if path else name
         if name not in value:
@@ -198,8 +264,16 @@ def _parse_dataclass(cls: type, value: Any, path: str) -> Any:
         if "named" in f.metadata:
             kwargs[name] = _parse_named(f.metadata["named"], value[name], sub)
             continue
-        parsed = parse(hints[name], value[name], sub)
+        if animated(hints[name]) is None and _looks_like_curve(value[name]) and _numeric(hints[name]):
+            can = [n for n in fields if animated(hints[n]) is not None]
+            allowed = f"here a curve may set: {', '.join(can)}" if can else "nothing here may follow a curve"
+            raise SpecError(sub, f"cannot change during a run ({allowed})")
+        parsed: Any = parse(hints[name], value[name], sub)
         bounds = f.metadata.get("bounds", {})
+        if isinstance(parsed, Curve):
+            _check_curve(parsed, bounds, sub)
+            kwargs[name] = parsed
+            continue
         if not {"le", "lt"} & set(bounds):  # a field with its own upper bound (the seed) keeps it
             _check_magnitude(parsed, f.metadata.get("infinite", False), sub)
         if isinstance(parsed, (int, float)) and not isinstance(parsed, bool):
@@ -210,6 +284,14 @@ def _parse_dataclass(cls: type, value: Any, path: str) -> Any:
     if check is not None:
         check(spec, path)
     return spec
+
+
+def _numeric(tp: Any) -> bool:
+    """A number or a fixed-length vector of numbers."""
+    if tp in (int, float):
+        return True
+    args = typing.get_args(tp)
+    return typing.get_origin(tp) is tuple and bool(args) and Ellipsis not in args and all(a is float for a in args)
 
 
 def named(cls: type, doc: str = ""):

@@ -1,6 +1,7 @@
 """Frozen scene specifications: every mechanism's parameters, SI units (m, s, kg, m/s; angles
 whose name ends in ``_deg`` are in degrees), Z up. Validation is :mod:`sim.spec.fields`
-(types, bounds) and :mod:`sim.spec.checks` (what spans fields)."""
+(types, bounds) and :mod:`sim.spec.checks` (what spans fields). A field annotated
+``... | Curve`` may change over the run (:mod:`sim.spec.curve`)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from sim.spec.curve import Curve
 from sim.spec.fields import RENAMED, Vec2, Vec3, named, param, parse
 
 
@@ -125,7 +127,7 @@ class DropSizeSpec:
     """Log-normal drop radius: median ``radius``, log standard deviation ``spread``, clipped
     to [``min_radius``, ``max_radius``] (both default to a quarter and four times the median)."""
 
-    radius: float = param(1.5e-3, ge=1e-6, le=0.05, doc="m")
+    radius: float | Curve = param(1.5e-3, ge=1e-6, le=0.05, doc="m")
     spread: float = param(0.2, ge=0, le=2)
     min_radius: float = param(0.0, ge=0, le=0.05, doc="m")
     max_radius: float = param(math.inf, gt=0, doc="m", infinite=True)
@@ -136,13 +138,13 @@ class NozzleSpec:
     """A jet: drops leave a disc of ``nozzle_radius`` in a cone about ``direction``."""
 
     kind: Literal["nozzle"]
-    position: Vec3
-    direction: Vec3 = (0.0, 0.0, 1.0)
-    speed: float = param(5.0, ge=0, doc="m/s")
+    position: Vec3 | Curve
+    direction: Vec3 | Curve = (0.0, 0.0, 1.0)
+    speed: float | Curve = param(5.0, ge=0, doc="m/s")
     speed_jitter: float = param(0.02, ge=0, le=1, doc="relative")
-    spread_deg: float = param(2.0, ge=0, le=90, doc="cone half-angle")
+    spread_deg: float | Curve = param(2.0, ge=0, le=90, doc="cone half-angle")
     nozzle_radius: float = param(0.01, ge=0, doc="m")
-    rate: float = param(1000.0, ge=0, le=1e9, doc="drops/s")
+    rate: float | Curve = param(1000.0, ge=0, le=1e9, doc="drops/s")
     drops: DropSizeSpec = DropSizeSpec()
     start: float = param(0.0, ge=0, doc="s")
     stop: float = param(math.inf, gt=0, doc="s", infinite=True)
@@ -151,15 +153,17 @@ class NozzleSpec:
 @dataclass(frozen=True)
 class LipSpec:
     """A waterfall crest: drops leave a polyline, moving ``speed`` horizontally to the right of
-    the line (walking from the first point to the last, seen from above) plus ``velocity``."""
+    the line (walking from the first point to the last, seen from above) plus ``velocity``; the
+    whole crest is moved by ``offset`` (a curve: a gate that rises, a crest that sways)."""
 
     kind: Literal["lip"]
     points: tuple[Vec3, ...]
-    speed: float = param(1.5, ge=0, doc="m/s")
-    velocity: Vec3 = (0.0, 0.0, 0.0)
+    offset: Vec3 | Curve = (0.0, 0.0, 0.0)
+    speed: float | Curve = param(1.5, ge=0, doc="m/s")
+    velocity: Vec3 | Curve = (0.0, 0.0, 0.0)
     jitter: float = param(0.05, ge=0, doc="m/s standard deviation")
     thickness: float = param(0.02, ge=0, doc="m, sheet thickness")
-    rate: float = param(5000.0, ge=0, le=1e9, doc="drops/s")
+    rate: float | Curve = param(5000.0, ge=0, le=1e9, doc="drops/s")
     drops: DropSizeSpec = DropSizeSpec()
     start: float = param(0.0, ge=0, doc="s")
     stop: float = param(math.inf, gt=0, doc="s", infinite=True)
@@ -170,11 +174,11 @@ class AreaSpec:
     """Rain or spray: drops appear uniformly over a horizontal rectangle."""
 
     kind: Literal["area"]
-    center: Vec3
+    center: Vec3 | Curve
     size: Vec2
-    velocity: Vec3 = (0.0, 0.0, 0.0)
+    velocity: Vec3 | Curve = (0.0, 0.0, 0.0)
     jitter: float = param(0.1, ge=0, doc="m/s standard deviation")
-    rate: float = param(1000.0, ge=0, le=1e9, doc="drops/s")
+    rate: float | Curve = param(1000.0, ge=0, le=1e9, doc="drops/s")
     drops: DropSizeSpec = DropSizeSpec()
     start: float = param(0.0, ge=0, doc="s")
     stop: float = param(math.inf, gt=0, doc="s", infinite=True)
@@ -189,12 +193,32 @@ EmitterSpec = NozzleSpec | LipSpec | AreaSpec
 
 
 @dataclass(frozen=True)
+class MotionSpec:
+    """A solid's prescribed rigid motion (the water does not push it): it turns by
+    ``angle_deg`` (a curve, or a fixed angle) plus ``angular_velocity_deg`` x t about ``axis``
+    through ``pivot``, and is moved by ``translate`` (m, a curve or a fixed offset): a point the
+    scene places at x is at pivot + translate(t) + R(angle(t)) (x - pivot). Water meets it in
+    its moving frame and rebounds relative to its surface's velocity (:mod:`sim.solids.motion`)."""
+
+    translate: Vec3 | Curve = (0.0, 0.0, 0.0)
+    axis: Vec3 = (0.0, 0.0, 1.0)
+    pivot: Vec3 = (0.0, 0.0, 0.0)
+    angle_deg: float | Curve = 0.0
+    angular_velocity_deg: float = param(0.0, doc="deg/s, a constant turn (wheels, turntables)")
+
+    @property
+    def moves(self) -> bool:
+        return self != MotionSpec()
+
+
+@dataclass(frozen=True)
 class SphereSpec:
     kind: Literal["sphere"]
     center: Vec3
     radius: float = param(ge=1e-6, doc="m")
     material: str = "default"
     name: str = ""
+    motion: MotionSpec = MotionSpec()
 
 
 @dataclass(frozen=True)
@@ -206,6 +230,7 @@ class PlaneSpec:
     normal: Vec3 = (0.0, 0.0, 1.0)
     material: str = "default"
     name: str = ""
+    motion: MotionSpec = MotionSpec()
 
 
 @dataclass(frozen=True)
@@ -218,6 +243,7 @@ class RectangleSpec:
     v: Vec3
     material: str = "default"
     name: str = ""
+    motion: MotionSpec = MotionSpec()
 
 
 @dataclass(frozen=True)
@@ -228,6 +254,7 @@ class PolygonSpec:
     vertices: tuple[Vec3, ...]
     material: str = "default"
     name: str = ""
+    motion: MotionSpec = MotionSpec()
 
 
 @dataclass(frozen=True)
@@ -246,6 +273,7 @@ class MeshSpec:
     translate: Vec3 = (0.0, 0.0, 0.0)
     material: str = "default"
     name: str = ""
+    motion: MotionSpec = MotionSpec()
 
 
 @dataclass(frozen=True)
@@ -264,6 +292,7 @@ class HeightfieldSpec:
     )
     material: str = "default"
     name: str = ""
+    motion: MotionSpec = MotionSpec()
 
 
 @dataclass(frozen=True)
@@ -285,6 +314,7 @@ class PoolSpec:
     viscosity: float = param(1.0e-6, ge=0, le=1, doc="m^2/s, kinematic (waves decay at 2 viscosity k^2)")
     material: str = "default"
     name: str = ""
+    motion: MotionSpec = MotionSpec()
 
 
 SolidSpec = SphereSpec | PlaneSpec | RectangleSpec | PolygonSpec | MeshSpec | HeightfieldSpec | PoolSpec
@@ -314,10 +344,10 @@ class WindSpec:
     """
 
     kind: WindKind = WindKind.UNIFORM
-    direction: Vec3 = (1.0, 0.0, 0.0)
-    speed: float = param(5.0, ge=0, doc="m/s")
-    region_min: Vec3 = param((-math.inf, -math.inf, -math.inf), infinite=True)
-    region_max: Vec3 = param((math.inf, math.inf, math.inf), infinite=True)
+    direction: Vec3 | Curve = (1.0, 0.0, 0.0)
+    speed: float | Curve = param(5.0, ge=0, doc="m/s")
+    region_min: Vec3 | Curve = param((-math.inf, -math.inf, -math.inf), infinite=True)
+    region_max: Vec3 | Curve = param((math.inf, math.inf, math.inf), infinite=True)
     falloff: float = param(0.0, ge=0, doc="m")
     gust: float = param(0.5, ge=0, le=1)
     gust_period: float = param(1.0, gt=0, doc="s")

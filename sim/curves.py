@@ -1,0 +1,182 @@
+"""Values that change over the run: a scene's curves (:class:`sim.spec.curve.Curve`) compiled
+into piecewise polynomials that evaluate and integrate exactly.
+
+Between keys a ``step`` curve holds the earlier key's value, a ``linear`` one is a straight
+line and a ``smooth`` one is the monotone cubic of Fritsch & Carlson (1980) (PCHIP: on each
+interval it stays between its two keys' values, so a smooth curve never overshoots, and the
+bounds checked at the keys hold everywhere). Before the first key and after the last a curve
+holds its end values, or repeats its keys' span. A :class:`Track` evaluates at one time or at
+many (an emitter's drops at their launch moments), and integrates exactly (an emitter's rate
+over a step gives its drop count).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.interpolate import PchipInterpolator, PPoly
+
+from sim.spec.curve import Curve, Ends, Interpolation
+
+
+@dataclass(frozen=True)
+class Track:
+    """A compiled curve of D components: ``poly`` a piecewise polynomial over the keys' span
+    [``first``, ``last``] (its antiderivative ``cumulative`` from ``first``), the end values,
+    and whether the span repeats."""
+
+    poly: PPoly | None  # None: a single key (a constant)
+    cumulative: PPoly | None
+    first: float
+    last: float
+    start_value: np.ndarray  # (D,)
+    end_value: np.ndarray  # (D,)
+    repeat: bool
+    scalar: bool
+
+    @property
+    def period(self) -> float:
+        return self.last - self.first
+
+    def _wrap(self, t: np.ndarray) -> np.ndarray:
+        return self.first + np.mod(t - self.first, self.period)
+
+    def values(self, t: np.ndarray) -> np.ndarray:
+        """(N, D) values at times ``t`` (N,) s (exact at the keys)."""
+        t = np.asarray(t, dtype=float)
+        if self.poly is None:
+            return np.broadcast_to(self.start_value, (len(t), len(self.start_value))).copy()
+        if self.repeat:
+            return np.asarray(self.poly(self._wrap(t)))
+        inside = np.asarray(self.poly(np.clip(t, self.first, self.last)))
+        inside = np.where((t <= self.first)[:, None], self.start_value, inside)
+        return np.where((t >= self.last)[:, None], self.end_value, inside)
+
+    def at(self, t: float) -> Any:
+        """The value at time ``t`` s: a float for a scalar curve, else a (D,) array."""
+        value = self.values(np.array([t]))[0]
+        return float(value[0]) if self.scalar else value
+
+    def _integral_from_first(self, t: np.ndarray) -> np.ndarray:
+        """(N, D) integral from ``first`` to ``t`` (negative before ``first``)."""
+        if self.poly is None:
+            return (t - self.first)[:, None] * self.start_value
+        assert self.cumulative is not None
+        if self.repeat:
+            cycles = np.floor((t - self.first) / self.period)
+            whole = np.asarray(self.cumulative(np.array([self.last])))[0]
+            return cycles[:, None] * whole + np.asarray(self.cumulative(self._wrap(t)))
+        inside = np.asarray(self.cumulative(np.clip(t, self.first, self.last)))
+        before = np.minimum(t - self.first, 0.0)[:, None] * self.start_value
+        after = np.maximum(t - self.last, 0.0)[:, None] * self.end_value
+        return inside + before + after
+
+    def integral(self, a: float, b: float) -> Any:
+        """The integral over [a, b] s (float for a scalar curve)."""
+        ends = self._integral_from_first(np.array([a, b], dtype=float))
+        value = ends[1] - ends[0]
+        return float(value[0]) if self.scalar else value
+
+    def cumulative_at(self, t: np.ndarray) -> np.ndarray:
+        """(N,) integral of a scalar curve from its first key to each of ``t``."""
+        return self._integral_from_first(np.asarray(t, dtype=float))[:, 0]
+
+    def largest_slope(self, samples: int = 64) -> float:
+        """The largest |dv/dt| over the keys' span (sampled densely in each interval for a
+        smooth curve; exact for a linear one; a step curve's jumps are not slopes)."""
+        if self.poly is None:
+            return 0.0
+        derivative = self.poly.derivative()
+        x = self.poly.x
+        t = (x[:-1, None] + (x[1:] - x[:-1])[:, None] * np.linspace(0.0, 1.0, samples)[None, :]).ravel()
+        return float(np.max(np.abs(np.asarray(derivative(t))), initial=0.0))
+
+
+def compile_track(curve: Curve) -> Track:
+    """The :class:`Track` of a curve spec."""
+    times = np.array(curve.times, dtype=float)
+    values = np.array(curve.values, dtype=float)
+    scalar = values.ndim == 1
+    values = values.reshape(len(times), -1)
+    repeat = curve.ends is Ends.REPEAT
+    if len(times) == 1:
+        return Track(None, None, times[0], times[0], values[0], values[0], False, scalar)
+    if curve.interpolation is Interpolation.SMOOTH:
+        poly: PPoly = PchipInterpolator(times, values, axis=0, extrapolate=False)
+        poly = PPoly(poly.c, poly.x, extrapolate=False)
+    elif curve.interpolation is Interpolation.LINEAR:
+        slope = np.diff(values, axis=0) / np.diff(times)[:, None]
+        poly = PPoly(np.stack([slope, values[:-1]]), times, extrapolate=False)
+    else:
+        poly = PPoly(values[:-1][None], times, extrapolate=False)
+    # A polynomial evaluated at the last breakpoint uses the last interval: hold makes the last
+    # key exact (see Track.values); ``extrapolate`` lets the antiderivative reach it.
+    poly = PPoly(poly.c, poly.x, extrapolate=True)
+    cumulative = poly.antiderivative()
+    return Track(poly, cumulative, times[0], times[-1], values[0], values[-1], repeat, scalar)
+
+
+def track(value: Any) -> Track | None:
+    """The track of a field's value if it is a curve, else None."""
+    return compile_track(value) if isinstance(value, Curve) else None
+
+
+def value_at(value: Any, t: float) -> Any:
+    """A field's value at time ``t`` s: a plain value as it is, a curve evaluated."""
+    if isinstance(value, Curve):
+        return compile_track(value).at(t)
+    return value
+
+
+def moments(rate: Track, begin: float, end: float, u: np.ndarray, *, nodes: int = 64) -> np.ndarray:
+    """(N,) times in [begin, end] s distributed as a rate curve over it: the cumulative
+    count inverted at the fractions ``u`` (N,) in [0, 1) of the window's total (exact
+    cumulative at ``nodes`` + 1 points, linear between them)."""
+    grid = np.linspace(begin, end, nodes + 1)
+    cumulative = rate.cumulative_at(grid)
+    cumulative = np.maximum.accumulate(cumulative - cumulative[0])  # a rate is never negative
+    total = cumulative[-1]
+    if not total > 0:
+        return begin + (end - begin) * u
+    return np.interp(u * total, cumulative, grid)
+
+
+def integral_of(value: Any, a: float, b: float) -> float:
+    """A scalar field's integral over [a, b] s (a plain value times the span)."""
+    if b <= a:
+        return 0.0
+    if isinstance(value, Curve):
+        return float(compile_track(value).integral(a, b))
+    return float(value) * (b - a)
+
+
+def largest(value: Any) -> float:
+    """The largest value a scalar field takes (a curve's largest key: it never exceeds it)."""
+    return float(max(value.values)) if isinstance(value, Curve) else float(value)
+
+
+def scene_curves(spec: Any, path: str = "") -> list[tuple[str, Curve]]:
+    """Every curve of a spec tree, with its dotted scene path (``emitters.0.rate``,
+    ``solids.2.motion.angle_deg``), in the order the scene gives them."""
+    import dataclasses
+
+    found: list[tuple[str, Curve]] = []
+    if isinstance(spec, Curve):
+        return [(path, spec)]
+    if dataclasses.is_dataclass(spec) and not isinstance(spec, type):
+        for field in dataclasses.fields(spec):
+            found += scene_curves(getattr(spec, field.name), f"{path}.{field.name}" if path else field.name)
+    elif isinstance(spec, tuple) and spec and not isinstance(spec[0], (int, float)) and not _numbers(spec[0]):
+        for i, item in enumerate(spec):
+            if isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], str):  # named tables
+                found += scene_curves(item[1], f"{path}.{item[0]}")
+            else:
+                found += scene_curves(item, f"{path}.{i}")
+    return found
+
+
+def _numbers(item: Any) -> bool:
+    """A tuple of numbers (a vector: a mesh's vertices and a grid's rows hold no curves)."""
+    return isinstance(item, tuple) and bool(item) and isinstance(item[0], (int, float))
