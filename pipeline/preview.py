@@ -3,11 +3,17 @@
 What a run of the scene starts from, as a Rerun recording (rerun-sdk 0.41), so that a scene
 can be placed and aimed before any time is spent on it:
 
-    world/solids/<name>        the solids, as a run records them (static)
+    world/solids/<name>        the solids, as a run records them (static); a moving solid's pose
+                               as a Transform3D on the ``sim_time`` timeline, MOTION_FPS times a
+                               second of the run (at most MOTION_SAMPLES times)
     world/bounds               the simulation bounds (infinite sides cut to the focus box)
     world/emitters/<k>_<kind>  sample launches of each emitter, drawn from its own
                                distributions: start points, launch velocities (arrows of
-                               ARROW_TIME s of flight) and the drag-free paths of a few
+                               ARROW_TIME s of flight) and the drag-free paths of a few, as
+                               they leave at time 0; an emitter whose place follows a curve
+                               (a nozzle's position, an area's center, a lip's offset) is moved
+                               with it by a Transform3D (translation = the curve's value less its
+                               value at 0) on the motion's timeline
     world/winds                the air velocity of all winds (unshielded) on a grid over the
                                focus box, on the ``sim_time`` timeline every WIND_INTERVAL s
                                of the run (gusts and vortices change with time)
@@ -28,8 +34,10 @@ import sim
 from pipeline import files
 from pipeline.scenes import RunSpec
 from pipeline.sinks.base import focus_box
-from pipeline.sinks.rerun import log_solids
+from pipeline.sinks.rerun import log_solids, moving_solids
 from sim import wind
+from sim.curves import Track, integral_of, track
+from sim.spec import AreaSpec, LipSpec, NozzleSpec
 
 #: Sample launches drawn per emitter, and how many of them also show their drag-free path.
 LAUNCHES = 400
@@ -43,6 +51,11 @@ PATH_TIME = 1.5
 WIND_GRID = (7, 7, 5)
 WIND_INTERVAL = 0.1
 WIND_SNAPSHOTS = 100
+#: Poses per second of the run of moving solids and moving emitters, and the most of them.
+MOTION_FPS = 30.0
+MOTION_SAMPLES = 1800
+#: The field that places each kind of emitter (the one a moving emitter's drawing follows).
+PLACE = {NozzleSpec: "position", AreaSpec: "center", LipSpec: "offset"}
 EMITTER_COLORS = np.array([[90, 170, 255], [255, 170, 60], [120, 220, 120], [230, 110, 200]], dtype=np.uint8)
 WIND_COLOR = np.array([170, 190, 210], dtype=np.uint8)
 BOUNDS_COLOR = np.array([140, 140, 140], dtype=np.uint8)
@@ -72,6 +85,7 @@ def preview(run_spec: RunSpec, path: Path, *, seed: int | None = None) -> Path:
             log_bounds(rec, model, low, high)
             for k, (emitter, emitter_spec) in enumerate(zip(model.emitters, spec.emitters)):
                 log_emitter(rec, f"world/emitters/{k}_{emitter_spec.kind}", model, emitter, k, streams.emission)
+            log_motion(rec, model, spec)
             log_winds(rec, model, spec, low, high)
             rec.log("scene", rr.TextDocument(summary(spec), media_type=rr.MediaType.MARKDOWN), static=True)
         finally:
@@ -111,6 +125,33 @@ def log_emitter(rec, entity: str, model: sim.Model, emitter, k: int, rng: np.ran
     rec.log(f"{entity}/paths", rr.LineStrips3D(strips, colors=color), static=True)
 
 
+def motion_times(duration: float) -> np.ndarray:
+    """The times (s) the preview poses moving things at: MOTION_FPS a second from 0 to the run's
+    end, both included, at most MOTION_SAMPLES of them (evenly spread)."""
+    count = min(MOTION_SAMPLES, int(np.floor(duration * MOTION_FPS + 1e-9)) + 1)
+    return np.linspace(0.0, duration, max(count, 2))
+
+
+def log_motion(rec: rr.RecordingStream, model: sim.Model, spec: sim.SceneSpec) -> None:
+    """The moving solids' poses and the moving emitters' shifts over the run (see the module
+    docstring), as Transform3D columns on ``sim_time``; nothing for a scene where nothing moves."""
+    times = motion_times(spec.duration)
+    index = [rr.TimeColumn("sim_time", duration=times)]
+    for solid, path in moving_solids(model):
+        poses = [model.solids.pose(solid, float(t)) for t in times]
+        rotations, offsets = np.array([p[0] for p in poses]), np.array([p[1] for p in poses])
+        rec.send_columns(path, indexes=index, columns=rr.Transform3D.columns(translation=offsets, mat3x3=rotations))
+    for k, emitter_spec in enumerate(spec.emitters):
+        place = track(getattr(emitter_spec, PLACE[type(emitter_spec)]))
+        if isinstance(place, Track):
+            shift = place.values(times) - place.values(np.zeros(1))
+            rec.send_columns(
+                f"world/emitters/{k}_{emitter_spec.kind}",
+                indexes=index,
+                columns=rr.Transform3D.columns(translation=shift),
+            )
+
+
 def log_winds(rec: rr.RecordingStream, model: sim.Model, spec: sim.SceneSpec, low, high) -> None:
     """The unshielded air velocity on a grid over the focus box, at snapshots through the run;
     arrows scaled so the fastest air reaches one grid cell."""
@@ -131,7 +172,7 @@ def log_winds(rec: rr.RecordingStream, model: sim.Model, spec: sim.SceneSpec, lo
 
 def summary(spec: sim.SceneSpec) -> str:
     """What the scene asks for, in a few lines of Markdown."""
-    emitted = sum(e.rate * max(0.0, min(e.stop, spec.duration) - e.start) for e in spec.emitters)
+    emitted = sum(integral_of(e.rate, e.start, min(e.stop, spec.duration)) for e in spec.emitters)
     lines = [
         f"# {spec.name}",
         spec.description or "",

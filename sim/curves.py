@@ -12,6 +12,8 @@ over a step gives its drop count).
 
 from __future__ import annotations
 
+import bisect
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,13 +24,46 @@ from sim.spec.curve import Curve, Ends, Interpolation
 
 
 @dataclass(frozen=True)
+class Pieces:
+    """A piecewise polynomial: breakpoints ``x`` (K,) and coefficients ``c`` (degree + 1, K - 1,
+    D), highest power first, in powers of (t - x[i]) on [x[i], x[i + 1]] (scipy's PPoly layout,
+    evaluated here by Horner's rule without its per-call overhead: an emitter asks a few times a
+    step). Exact at every breakpoint but the last (t - x[i] = 0 leaves the constant term)."""
+
+    x: np.ndarray
+    c: np.ndarray
+
+    @classmethod
+    def of(cls, poly: PPoly) -> Pieces:
+        return cls(np.asarray(poly.x, dtype=float), np.asarray(poly.c, dtype=float))
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        """(N, D) at ``t`` (N,), each in [x[0], x[-1]]."""
+        i = np.clip(np.searchsorted(self.x, t, side="right") - 1, 0, len(self.x) - 2)
+        d = (t - self.x[i])[:, None]
+        value = self.c[0, i]
+        for k in range(1, len(self.c)):
+            value = value * d + self.c[k, i]
+        return value
+
+    def one(self, t: float) -> np.ndarray:
+        """(D,) at one time ``t`` in [x[0], x[-1]] (the same rule, without the arrays of N)."""
+        i = min(max(bisect.bisect_right(self.x, t) - 1, 0), len(self.x) - 2)
+        d = t - float(self.x[i])
+        value = self.c[0, i]
+        for k in range(1, len(self.c)):
+            value = value * d + self.c[k, i]
+        return value
+
+
+@dataclass(frozen=True)
 class Track:
     """A compiled curve of D components: ``poly`` a piecewise polynomial over the keys' span
     [``first``, ``last``] (its antiderivative ``cumulative`` from ``first``), the end values,
     and whether the span repeats."""
 
-    poly: PPoly | None  # None: a single key (a constant)
-    cumulative: PPoly | None
+    poly: Pieces | None  # None: a single key (a constant)
+    cumulative: Pieces | None
     first: float
     last: float
     start_value: np.ndarray  # (D,)
@@ -55,9 +90,27 @@ class Track:
         return np.where((t >= self.last)[:, None], self.end_value, inside)
 
     def at(self, t: float) -> Any:
-        """The value at time ``t`` s: a float for a scalar curve, else a (D,) array."""
-        value = self.values(np.array([t]))[0]
-        return float(value[0]) if self.scalar else value
+        """The value at time ``t`` s: a float for a scalar curve, else a (D,) array (as
+        :meth:`values`, for one time)."""
+        if self.poly is None or (not self.repeat and t <= self.first):
+            value = self.start_value
+        elif not self.repeat and t >= self.last:
+            value = self.end_value
+        else:
+            value = self.poly.one(self.first + (t - self.first) % self.period if self.repeat else t)
+        return float(value[0]) if self.scalar else value.copy()
+
+    def _from_first(self, t: float) -> np.ndarray:
+        """(D,) integral from ``first`` to one time ``t`` (as :meth:`_integral_from_first`)."""
+        if self.poly is None:
+            return (t - self.first) * self.start_value
+        assert self.cumulative is not None
+        if self.repeat:
+            cycles = math.floor((t - self.first) / self.period)
+            wrapped = self.first + (t - self.first) % self.period
+            return cycles * self.cumulative.one(self.last) + self.cumulative.one(wrapped)
+        inside = self.cumulative.one(min(max(t, self.first), self.last))
+        return inside + min(t - self.first, 0.0) * self.start_value + max(t - self.last, 0.0) * self.end_value
 
     def _integral_from_first(self, t: np.ndarray) -> np.ndarray:
         """(N, D) integral from ``first`` to ``t`` (negative before ``first``)."""
@@ -66,7 +119,7 @@ class Track:
         assert self.cumulative is not None
         if self.repeat:
             cycles = np.floor((t - self.first) / self.period)
-            whole = np.asarray(self.cumulative(np.array([self.last])))[0]
+            whole = self.cumulative(np.array([self.last]))[0]
             return cycles[:, None] * whole + np.asarray(self.cumulative(self._wrap(t)))
         inside = np.asarray(self.cumulative(np.clip(t, self.first, self.last)))
         before = np.minimum(t - self.first, 0.0)[:, None] * self.start_value
@@ -75,8 +128,7 @@ class Track:
 
     def integral(self, a: float, b: float) -> Any:
         """The integral over [a, b] s (float for a scalar curve)."""
-        ends = self._integral_from_first(np.array([a, b], dtype=float))
-        value = ends[1] - ends[0]
+        value = self._from_first(b) - self._from_first(a)
         return float(value[0]) if self.scalar else value
 
     def cumulative_at(self, t: np.ndarray) -> np.ndarray:
@@ -88,10 +140,10 @@ class Track:
         smooth curve; exact for a linear one; a step curve's jumps are not slopes)."""
         if self.poly is None:
             return 0.0
-        derivative = self.poly.derivative()
+        derivative = Pieces.of(PPoly(self.poly.c, self.poly.x).derivative())
         x = self.poly.x
         t = (x[:-1, None] + (x[1:] - x[:-1])[:, None] * np.linspace(0.0, 1.0, samples)[None, :]).ravel()
-        return float(np.max(np.abs(np.asarray(derivative(t))), initial=0.0))
+        return float(np.max(np.abs(derivative(t)), initial=0.0))
 
 
 def compile_track(curve: Curve) -> Track:
@@ -115,7 +167,7 @@ def compile_track(curve: Curve) -> Track:
     # key exact (see Track.values); ``extrapolate`` lets the antiderivative reach it.
     poly = PPoly(poly.c, poly.x, extrapolate=True)
     cumulative = poly.antiderivative()
-    return Track(poly, cumulative, times[0], times[-1], values[0], values[-1], repeat, scalar)
+    return Track(Pieces.of(poly), Pieces.of(cumulative), times[0], times[-1], values[0], values[-1], repeat, scalar)
 
 
 def track(value: Any) -> Track | None:
@@ -130,7 +182,7 @@ def value_at(value: Any, t: float) -> Any:
     return value
 
 
-def moments(rate: Track, begin: float, end: float, u: np.ndarray, *, nodes: int = 64) -> np.ndarray:
+def moments(rate: Track, begin: float, end: float, u: np.ndarray, *, nodes: int = 16) -> np.ndarray:
     """(N,) times in [begin, end] s distributed as a rate curve over it: the cumulative
     count inverted at the fractions ``u`` (N,) in [0, 1) of the window's total (exact
     cumulative at ``nodes`` + 1 points, linear between them)."""

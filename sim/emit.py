@@ -73,12 +73,14 @@ def _now(emitter, name: str, times: np.ndarray | None):
 def orthonormal_basis(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unit ``w`` along ``direction`` (3,) or (n, 3) and two unit vectors ``u``, ``v``
     perpendicular to it."""
-    if direction.ndim == 2:
-        w = direction / np.linalg.norm(direction, axis=1, keepdims=True)
-        helper = np.where((np.abs(w[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
-        u = np.cross(w, helper)
-        u /= np.linalg.norm(u, axis=1, keepdims=True)
-        return w, u, np.cross(w, u)
+    if direction.ndim == 2:  # per drop: the same construction, written out (np.cross pays per call)
+        w = direction / np.sqrt(np.einsum("ij,ij->i", direction, direction))[:, None]
+        w0, w1, w2 = w[:, 0], w[:, 1], w[:, 2]
+        first = np.abs(w0) < 0.9  # helper (1, 0, 0) there, else (0, 1, 0)
+        u = np.column_stack([np.where(first, 0.0, -w2), np.where(first, w2, 0.0), np.where(first, -w1, w0)])
+        u /= np.sqrt(np.einsum("ij,ij->i", u, u))[:, None]
+        v = np.column_stack([w1 * u[:, 2] - w2 * u[:, 1], w2 * u[:, 0] - w0 * u[:, 2], w0 * u[:, 1] - w1 * u[:, 0]])
+        return w, u, v
     w = direction / np.linalg.norm(direction)
     helper = np.array([1.0, 0.0, 0.0]) if abs(w[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     u = np.cross(w, helper)

@@ -262,8 +262,10 @@ def focus_box(model: sim.Model) -> tuple[np.ndarray, np.ndarray]:
             arc = emitter.position + velocity * t + 0.5 * model.gravity * t**2
             points.append(arc[arc[:, 2] >= emitter.position[2] - 0.5])
     solids = model.solids
-    for center, radius in zip(solids.sphere_center, solids.sphere_radius):
-        points.append(np.array([center - radius, center + radius]))
+    parts = (solids, *(mover.body for mover in solids.movers))  # moving solids where the scene places them
+    for part in parts:
+        for center, radius in zip(part.sphere_center, part.sphere_radius):
+            points.append(np.array([center - radius, center + radius]))
     for _, vertices, _ in solids.meshes:
         points.append(vertices)
     bounds_low = np.where(np.isfinite(model.bounds_min), model.bounds_min, -10.0)
@@ -274,7 +276,7 @@ def focus_box(model: sim.Model) -> tuple[np.ndarray, np.ndarray]:
     low, high = cloud.min(axis=0), cloud.max(axis=0)
     pad = 0.15 * max(float(np.max(high - low)), 0.5)
     low, high = low - pad, high + pad
-    for point in solids.plane_point:  # the floor the water falls to
+    for point in (point for part in parts for point in part.plane_point):  # the floor the water falls to
         low, high = np.minimum(low, point), np.maximum(high, point)
     return np.maximum(low, bounds_low), np.minimum(high, bounds_high)
 
@@ -299,14 +301,19 @@ def plane_quad(
 
 def solid_drawables(model: sim.Model) -> list[dict]:
     """Each solid as something drawable: {"name", "kind", "absorb", and either "vertices" (V, 3)
-    + "triangles" (T, 3) or "center" (3,) + "radius"}."""
+    + "triangles" (T, 3) or "center" (3,) + "radius"}; a moving solid where the scene places it
+    (its pose at time t: ``model.solids.pose(index, t)``), with "moves": True."""
     solids = model.solids
     drawables = []
     meshes = {index: (vertices, triangles) for index, vertices, triangles in solids.meshes}
-    spheres = {int(s): (c, r) for s, c, r in zip(solids.sphere_solid, solids.sphere_center, solids.sphere_radius)}
-    planes = {int(s): (p, n) for s, p, n in zip(solids.plane_solid, solids.plane_point, solids.plane_normal)}
+    spheres: dict[int, tuple[np.ndarray, float]] = {}
+    planes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for part in (solids, *(mover.body for mover in solids.movers)):  # moving ones where the scene places them
+        spheres |= {int(s): (c, r) for s, c, r in zip(part.sphere_solid, part.sphere_center, part.sphere_radius)}
+        planes |= {int(s): (p, n) for s, p, n in zip(part.plane_solid, part.plane_point, part.plane_normal)}
     for index, (name, kind) in enumerate(zip(solids.names, solids.kinds)):
         item = {"name": name, "kind": kind, "absorb": bool(model.materials.absorb[index])}
+        item["moves"] = solids.mover(index) is not None
         if index in spheres:
             item["center"], item["radius"] = spheres[index][0], float(spheres[index][1])
         elif index in planes:

@@ -23,7 +23,16 @@ Topics (log time = simulation time in ns):
     /events/records   JSON (schema falls.EventRecord): per step and kind, count and summary
     /stats            JSON (schema falls.StepStats): every declared statistic of every step
                       (:mod:`sim.events`), each described in the schema
-    /solids           foxglove.SceneUpdate, once at t = 0 (a pool as its region's outline)
+    /solids           foxglove.SceneUpdate, once at t = 0 (a pool as its region's outline):
+                      each solid where the scene places it, entity id = its name, in the frame
+                      ``world``, or a moving solid in a frame of its own, ``solids/<name>``
+                      (frame-locked: it moves with its frame)
+    /tf               foxglove.FrameTransforms, only in scenes with moving solids: at t = 0 and
+                      at every water frame, parent ``world`` to child ``solids/<name>`` for
+                      each moving solid, its pose at that time (``model.solids.pose``: a point
+                      the scene places at x is at R x + offset; translation = offset, rotation
+                      = R as a quaternion). Foxglove's 3D panel moves the solids by it; the
+                      geometry is sent once
     /audio/impacts    foxglove.RawAudio: the run's sound (impacts.wav) in blocks of
                       :data:`AUDIO_BLOCK_SECONDS`, 16-bit PCM (the one format Foxglove plays),
                       each stamped with its start; written when the run closes, as the sound
@@ -220,6 +229,92 @@ def surface_topic(name: str) -> str:
     return f"/pools/{name}/surface"
 
 
+def quaternion(rotation: np.ndarray) -> tuple[float, float, float, float]:
+    """(x, y, z, w) unit quaternion of the rotation matrix ``rotation`` (3, 3), w >= 0."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(rotation).as_quat(canonical=True)
+    return float(x), float(y), float(z), float(w)
+
+
+def solid_frame(name: str) -> str:
+    """The frame of the moving solid ``name`` (its pose over time is on /tf)."""
+    return f"solids/{name}"
+
+
+def solid_entity(item: dict, outline: np.ndarray | None, frame_id: str = "world"):
+    """The foxglove.SceneEntity of a solid drawable (:func:`pipeline.sinks.base.solid_drawables`)
+    where the scene places it, in ``frame_id``: a pool as its ``outline``, a sphere, or a
+    triangle list."""
+    from foxglove.messages import (
+        Color,
+        LinePrimitive,
+        LinePrimitiveLineType,
+        Point3,
+        Pose,
+        Quaternion,
+        SceneEntity,
+        SpherePrimitive,
+        TriangleListPrimitive,
+        Vector3,
+    )
+
+    r, g, b, a = map(float, (POOL_COLOR if item["absorb"] else SOLID_COLOR) / 255.0)
+    color = Color(r=r, g=g, b=b, a=a)
+    spheres, triangles, lines = [], [], []
+    if outline is not None:  # its surface moves: /pools/<name>/surface
+        lines.append(
+            LinePrimitive(
+                type=LinePrimitiveLineType.LineStrip,
+                pose=Pose(position=Vector3(), orientation=Quaternion(w=1.0)),
+                thickness=2.0,
+                scale_invariant=True,
+                points=[Point3(x=x, y=y, z=z) for x, y, z in outline.tolist()],
+                color=color,
+            )
+        )
+    elif "radius" in item:
+        x, y, z = map(float, item["center"])
+        size = 2 * float(item["radius"])
+        pose = Pose(position=Vector3(x=x, y=y, z=z), orientation=Quaternion(w=1.0))
+        spheres.append(SpherePrimitive(pose=pose, size=Vector3(x=size, y=size, z=size), color=color))
+    else:
+        points = [Point3(x=x, y=y, z=z) for x, y, z in np.asarray(item["vertices"], dtype=float).tolist()]
+        triangles.append(
+            TriangleListPrimitive(
+                pose=Pose(position=Vector3(), orientation=Quaternion(w=1.0)),
+                points=points,
+                color=color,
+                indices=[int(i) for i in np.asarray(item["triangles"]).ravel()],
+            )
+        )
+    return SceneEntity(
+        frame_id=frame_id, id=item["name"], frame_locked=True, spheres=spheres, triangles=triangles, lines=lines
+    )
+
+
+def solid_transforms(model: sim.Model, moving: list[tuple[int, str]], time: float, stamp: int):
+    """foxglove.FrameTransforms of the ``moving`` solids ((index, name)) at ``time`` s, stamped
+    ``stamp`` ns: world to each one's frame (:func:`solid_frame`), its pose then."""
+    from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Vector3
+
+    transforms = []
+    for index, name in moving:
+        rotation, offset = model.solids.pose(index, time)
+        x, y, z = map(float, offset)
+        qx, qy, qz, qw = quaternion(rotation)
+        transforms.append(
+            FrameTransform(
+                timestamp=_timestamp(stamp),
+                parent_frame_id="world",
+                child_frame_id=solid_frame(name),
+                translation=Vector3(x=x, y=y, z=z),
+                rotation=Quaternion(x=qx, y=qy, z=qz, w=qw),
+            )
+        )
+    return FrameTransforms(transforms=transforms)
+
+
 def _point_cloud(drawn: Drawn, stamp: int):
     return cloud(mist_records(drawn), stamp)
 
@@ -356,6 +451,12 @@ class McapSink:
                 self.channels[surface_topic(basin.name)] = GridChannel(surface_topic(basin.name), context=fox)
         self.channels["/events/log"] = LogChannel("/events/log", context=fox)
         self.channels["/solids"] = SceneUpdateChannel("/solids", context=fox)
+        drawables = solid_drawables(context.model)
+        self.moving = [(index, item["name"]) for index, item in enumerate(drawables) if item["moves"]]
+        if self.moving:  # the moving solids' frames only in scenes that have them
+            from foxglove.channels import FrameTransformsChannel
+
+            self.channels["/tf"] = FrameTransformsChannel("/tf", context=fox)
         self.channels["/audio/impacts"] = RawAudioChannel("/audio/impacts", context=fox)
         for topic, schema in (("/stats", stats_schema()), ("/events/records", EVENT_SCHEMA)):
             self.channels[topic] = foxglove.Channel(topic, schema=schema, context=fox)
@@ -380,6 +481,8 @@ class McapSink:
                 self.writer.close()
                 raise
         self.channels["/solids"].log(self._solids(), log_time=0)
+        if self.moving:
+            self.channels["/tf"].log(solid_transforms(context.model, self.moving, 0.0, 0), log_time=0)
         self.last_stamp = 0
         self.steps = 0
         self.pending: queue.Queue = queue.Queue(maxsize=8)
@@ -408,62 +511,13 @@ class McapSink:
         self.pending.put(messages)
 
     def _solids(self):
-        from foxglove.messages import (
-            Color,
-            LinePrimitive,
-            LinePrimitiveLineType,
-            Point3,
-            Pose,
-            Quaternion,
-            SceneEntity,
-            SceneUpdate,
-            SpherePrimitive,
-            TriangleListPrimitive,
-            Vector3,
-        )
+        from foxglove.messages import SceneUpdate
 
-        entities = []
         outlines = pool_outlines(self.context.model)
-        for index, item in enumerate(solid_drawables(self.context.model)):
-            r, g, b, a = map(float, (POOL_COLOR if item["absorb"] else SOLID_COLOR) / 255.0)
-            color = Color(r=r, g=g, b=b, a=a)
-            spheres, triangles, lines = [], [], []
-            if index in outlines:  # its surface moves: /pools/<name>/surface
-                lines.append(
-                    LinePrimitive(
-                        type=LinePrimitiveLineType.LineStrip,
-                        pose=Pose(position=Vector3(), orientation=Quaternion(w=1.0)),
-                        thickness=2.0,
-                        scale_invariant=True,
-                        points=[Point3(x=x, y=y, z=z) for x, y, z in outlines[index].tolist()],
-                        color=color,
-                    )
-                )
-            elif "radius" in item:
-                x, y, z = map(float, item["center"])
-                size = 2 * float(item["radius"])
-                pose = Pose(position=Vector3(x=x, y=y, z=z), orientation=Quaternion(w=1.0))
-                spheres.append(SpherePrimitive(pose=pose, size=Vector3(x=size, y=size, z=size), color=color))
-            else:
-                points = [Point3(x=x, y=y, z=z) for x, y, z in np.asarray(item["vertices"], dtype=float).tolist()]
-                triangles.append(
-                    TriangleListPrimitive(
-                        pose=Pose(position=Vector3(), orientation=Quaternion(w=1.0)),
-                        points=points,
-                        color=color,
-                        indices=[int(i) for i in np.asarray(item["triangles"]).ravel()],
-                    )
-                )
-            entities.append(
-                SceneEntity(
-                    frame_id="world",
-                    id=item["name"],
-                    frame_locked=True,
-                    spheres=spheres,
-                    triangles=triangles,
-                    lines=lines,
-                )
-            )
+        entities = [
+            solid_entity(item, outlines.get(index), solid_frame(item["name"]) if item["moves"] else "world")
+            for index, item in enumerate(solid_drawables(self.context.model))
+        ]
         return SceneUpdate(entities=entities)
 
     def write(self, frame: StepFrame) -> None:
@@ -482,6 +536,9 @@ class McapSink:
                     messages.append((topic, stamp, functools.partial(_point_cloud, drawn, stamp)))
             for grid in frame.drawing.surfaces(self.context.model.solids.pools):
                 messages.append((surface_topic(grid.name), stamp, functools.partial(surface_grid, grid, stamp)))
+            if water is not None and self.moving:
+                transforms = functools.partial(solid_transforms, self.context.model, self.moving, frame.time, stamp)
+                messages.append(("/tf", stamp, transforms))
         impacts = frame.events.impacts
         if len(impacts):
             records = np.empty(len(impacts), dtype=IMPACT_DTYPE)

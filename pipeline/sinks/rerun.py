@@ -4,7 +4,10 @@ Entities:
     world                      Z-up view coordinates (static)
     world/solids/<name>        meshes, ellipsoids, plane patches (static); a pool only as the
                                outline of its region at its level (LineStrips3D), so that its
-                               still polygon does not hide the moving surface
+                               still polygon does not hide the moving surface. A moving solid's
+                               geometry is static where the scene places it, and its pose a
+                               Transform3D (translation = offset, mat3x3 = R of
+                               ``model.solids.pose``) on the same entity at every water frame
     world/water                Arrows3D per recorded frame (see pipeline.frames): vector = the
                                step's displacement (or the path since the previous frame), ending
                                at the drop's position; colour by particle state
@@ -16,6 +19,11 @@ Entities:
     world/events/{impacts,splits,coalescences}   Points3D of the event sites, every step
     metrics/<group>/<stat>     scalar series (send_columns) of every declared statistic, by its
                                group (particles, events, mist, removed, overflow, mass, energy, ...)
+    plots/curves/<path>        every curve of the scene (its dotted scene path, such as
+                               ``emitters.0.rate``; :func:`sim.curves.scene_curves`) as a scalar
+                               series (send_columns) of its value at each step's end: one value a
+                               row, or the three components of a vector curve; a tab each in the
+                               blueprint (scenes without curves have neither)
     events                     TextLog of notable events
     audio/impacts              the run's sound as a WAV (AssetAudio), handed over by the
                                runner when the audio sink made it (see embed_audio)
@@ -46,6 +54,7 @@ from pipeline.sinks.base import (
     surface_colors,
     time_ns,
 )
+from sim.curves import Track, compile_track, scene_curves
 
 if TYPE_CHECKING:
     from pipeline.viewer import LiveStream
@@ -104,13 +113,49 @@ def surface_path(name: str) -> str:
     return f"world/pools/{name}/surface"
 
 
+def solid_path(name: str) -> str:
+    """The entity of the solid ``name`` (a moving solid's pose is a Transform3D on it)."""
+    return f"world/solids/{name}"
+
+
+def moving_solids(model: sim.Model) -> list[tuple[int, str]]:
+    """(solid index, entity) of each moving solid, in the scene's order."""
+    return [(index, solid_path(item["name"])) for index, item in enumerate(solid_drawables(model)) if item["moves"]]
+
+
+def transform(pose: tuple[np.ndarray, np.ndarray]) -> rr.Transform3D:
+    """The Transform3D of a solid's pose (R, offset): a point the scene places at x is drawn at
+    R x + offset (Rerun applies mat3x3 and then the translation, from the entity to its parent)."""
+    rotation, offset = pose
+    return rr.Transform3D(translation=offset, mat3x3=rotation)
+
+
+def curve_path(path: str) -> str:
+    """The entity of the scene's curve at the dotted scene path ``path``."""
+    return f"plots/curves/{rr.escape_entity_path_part(path)}"
+
+
+def curve_tracks(spec: sim.SceneSpec) -> list[tuple[str, Track]]:
+    """(dotted scene path, compiled track) of every curve of the scene."""
+    return [(path, compile_track(curve)) for path, curve in scene_curves(spec)]
+
+
+def curve_style(path: str, track: Track) -> rr.SeriesLines:
+    """The lines of a curve's plot: one named by its path, or its x, y and z."""
+    if track.scalar:
+        return rr.SeriesLines(names=path, colors=SERIES_COLORS[0])
+    count = len(track.start_value)
+    names = ["x", "y", "z"][:count] if count <= 3 else [str(k) for k in range(count)]
+    return rr.SeriesLines(names=names, colors=SERIES_COLORS[np.arange(count) % len(SERIES_COLORS)])
+
+
 def log_solids(rec: rr.RecordingStream, model: sim.Model) -> None:
     """The solids as static entities ``world/solids/<name>``: spheres as ellipsoids, the rest
     (planes as patches, polygons, meshes) as triangle meshes, absorbing solids in the pool
     colour; a pool as its outline (its surface moves: see :meth:`RerunSink._log_surfaces`)."""
     outlines = pool_outlines(model)
     for index, item in enumerate(solid_drawables(model)):
-        path = f"world/solids/{item['name']}"
+        path = solid_path(item["name"])
         color = POOL_COLOR if item["absorb"] else SOLID_COLOR
         if index in outlines:
             rec.log(
@@ -162,6 +207,8 @@ class RerunSink:
         self.arrow_radius = spec.arrow_radius
         self.mist_radius = spec.mist_display_radius
         self.mist_base = context.model.mist.radius
+        self.moving = moving_solids(context.model)
+        self.curves = curve_tracks(context.run.scene)
         self.rec = rr.RecordingStream("falls", recording_id=context.recording_id)
         self.rec.set_log_time_enabled(False)  # only simulation timelines: reproducible files
         sinks: list[rr.FileSink | rr.GrpcSink | rr.GrpcServerSink] = [
@@ -185,6 +232,8 @@ class RerunSink:
             for k, name in enumerate(names):
                 style = rr.SeriesLines(names=name, colors=SERIES_COLORS[k % len(SERIES_COLORS)])
                 self.rec.log(f"metrics/{group}/{name}", style, static=True)
+        for path, track in self.curves:
+            self.rec.log(curve_path(path), curve_style(path, track), static=True)
         self.series: dict[str, list[float]] = {name: [] for name in self.group}
         self.series_steps: list[int] = []
         self.series_times: list[float] = []
@@ -210,6 +259,8 @@ class RerunSink:
             plots[0],
             *(rrb.Horizontal(*plots[k : k + 2]) for k in range(1, len(plots), 2)),
         ]
+        if self.curves:  # a tab per curve: each on its own scale (a rate in the thousands, a shift in m)
+            rows.append(rrb.Tabs(*(rrb.TimeSeriesView(origin=curve_path(path), name=path) for path, _ in self.curves)))
         side = rrb.Vertical(
             *rows,
             rrb.TextLogView(origin="events", name="Event log"),
@@ -271,6 +322,9 @@ class RerunSink:
                 surface_path(grid.name),
                 rr.Mesh3D.from_fields(vertex_positions=grid.vertices, vertex_colors=surface_colors(grid)),
             )
+        if water is not None:  # logged with the frame, so a live view moves the solids with the water
+            for index, path in self.moving:
+                rec.log(path, transform(self.context.model.solids.pose(index, frame.time)))
 
     def _log_events(self, frame: StepFrame) -> None:
         rec, events = self.rec, frame.events
@@ -301,6 +355,13 @@ class RerunSink:
                 columns=rr.Scalars.columns(scalars=np.asarray(values)),
             )
             values.clear()
+        for path, track in self.curves:
+            curve = track.values(np.asarray(self.series_times))
+            self.rec.send_columns(
+                curve_path(path),
+                indexes=indexes,
+                columns=rr.Scalars.columns(scalars=curve[:, 0] if track.scalar else curve),
+            )
         self.series_steps.clear()
         self.series_times.clear()
         if self.log_lines:

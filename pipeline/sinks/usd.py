@@ -7,7 +7,12 @@ frames) and ``/World/Pools/<name>``, each pool's surface as a ``UsdGeomMesh`` wh
 (the inside cells' centres at z = level + wave height), ``extent`` and vertex
 ``primvars:displayColor`` (water blue to white by the foam per cell) are sampled at the water
 frames and whose triangles are fixed; the pool's still polygon in ``/World/Solids`` is made
-invisible (it would hide the surface). Time codes are the water's
+invisible (it would hide the surface). A moving solid's prim keeps its geometry where the scene
+places it (a sphere about its own origin) and has a single ``xformOp:transform`` (matrix4d)
+sampled at the water frames: its pose at the frame's time (``model.solids.pose``: a point the
+scene places at x is at R x + offset), written in USD's row-vector convention (a point p is
+moved as p M: the upper 3 x 3 of M is R transposed, its last row the translation, for a sphere
+R c + offset with c its centre), so that DCC tools play the motion. Time codes are the water's
 frame numbers (``timeCodesPerSecond`` = ``recording.fps``): the frame recorded at the step
 ending nearest simulated time k / fps has time code k (mist frames, at their lower rate, land on
 the same axis); recording every step (fps >= 1 / dt) samples at t fps instead. Z is up and the
@@ -67,6 +72,16 @@ WATER_COLOR = (0.16, 0.43, 1.0)
 MIST_COLOR = (0.88, 0.92, 0.96)
 FOAM_COLOR = (0.98, 0.99, 1.0)
 BUBBLE_COLOR = (0.67, 0.86, 1.0)
+
+
+def row_matrix(pose: tuple[np.ndarray, np.ndarray], center: np.ndarray | None = None) -> np.ndarray:
+    """(4, 4) USD matrix (row vectors: p' = p M) of a solid's pose (R, offset) for a prim whose
+    points the scene places (or, with ``center``, a sphere about its own origin at ``center``)."""
+    rotation, offset = pose
+    matrix = np.eye(4)
+    matrix[:3, :3] = rotation.T
+    matrix[3, :3] = offset if center is None else rotation @ center + offset
+    return matrix
 
 
 def time_code(time: float, fps: float, dt: float) -> float:
@@ -144,6 +159,8 @@ class UsdSink:
 
         UsdGeom.Scope.Define(self.stage, "/World/Solids")
         used: set[str] = set()
+        #: (solid index, its xformOp:transform, a sphere's centre or None) of each moving solid.
+        self.movers: list[tuple[int, UsdGeom.XformOp, np.ndarray | None]] = []
         outlines = pool_outlines(self.context.model)
         for index, item in enumerate(solid_drawables(self.context.model)):
             name = _prim_name(item["name"], used)
@@ -152,7 +169,11 @@ class UsdSink:
             if "radius" in item:
                 sphere = UsdGeom.Sphere.Define(self.stage, path)
                 sphere.CreateRadiusAttr(item["radius"])
-                UsdGeom.XformCommonAPI(sphere).SetTranslate(Gf.Vec3d(*map(float, item["center"])))
+                center = np.asarray(item["center"], dtype=float)
+                if item["moves"]:  # its centre moves with it: the transform's samples place it
+                    self.movers.append((index, sphere.AddTransformOp(), center))
+                else:
+                    UsdGeom.XformCommonAPI(sphere).SetTranslate(Gf.Vec3d(*map(float, center)))
                 radius = item["radius"]
                 sphere.CreateExtentAttr([(-radius, -radius, -radius), (radius, radius, radius)])
                 sphere.CreateDisplayColorAttr([color])
@@ -169,6 +190,8 @@ class UsdSink:
             mesh.CreateDisplayColorAttr([color])
             if index in outlines:  # a pool: its moving surface is /World/Pools/<name>
                 mesh.MakeInvisible()
+            if item["moves"]:
+                self.movers.append((index, mesh.AddTransformOp(), None))
 
     def write(self, frame: StepFrame) -> None:
         if frame.drawing is None:
@@ -185,7 +208,16 @@ class UsdSink:
                 self._sample(name, drawn, code)
         for grid in drawing.surfaces(self.context.model.solids.pools):
             self._sample_surface(grid, code)
+        if drawing.water is not None:
+            self._sample_movers(frame.time, code)
         self.frames += 1
+
+    def _sample_movers(self, time: float, code: float) -> None:
+        from pxr import Gf
+
+        for index, op, center in self.movers:
+            matrix = row_matrix(self.context.model.solids.pose(index, time), center)
+            op.Set(Gf.Matrix4d(matrix.tolist()), code)
 
     def _sample_surface(self, grid: PoolGrid, code: float) -> None:
         from pxr import Vt

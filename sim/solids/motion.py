@@ -21,6 +21,7 @@ relative to it (:mod:`sim.impacts`).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -56,8 +57,11 @@ def across(axis: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def rotation_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
-    """(3, 3) R with R p = :func:`rotate` (p, axis, angle)."""
-    return rotate(np.eye(3), axis, angle).T
+    """(3, 3) R with R p = :func:`rotate` (p, axis, angle): cos a I + sin a [k]x + (1 - cos a) k k^T."""
+    cos, sin = math.cos(angle), math.sin(angle)
+    k0, k1, k2 = axis
+    cross = np.array([[0.0, -k2, k1], [k2, 0.0, -k0], [-k1, k0, 0.0]])
+    return cos * np.eye(3) + sin * cross + (1.0 - cos) * np.outer(axis, axis)
 
 
 @dataclass(frozen=True)
@@ -116,9 +120,13 @@ class Rigid:
         """(N, 3) world ``points`` at step fractions ``tau`` (N,) where the scene placed them."""
         return self.pivot + rotate(points - self.pivot - self._shift(tau), self.axis, -self._angle(tau))
 
-    def to_world(self, points: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        """(N, 3) body ``points`` where they are at step fractions ``tau`` (N,)."""
-        return self.pivot + self._shift(tau) + rotate(points - self.pivot, self.axis, self._angle(tau))
+    def to_world(self, points: np.ndarray, tau: np.ndarray, direction: int | None = None) -> np.ndarray:
+        """(N, 3) body ``points`` where they are at step fractions ``tau`` (N,); rows from
+        ``direction`` on are directions (normals): turned only."""
+        turned = rotate(points - self.pivot, self.axis, self._angle(tau)) + self.pivot + self._shift(tau)
+        if direction is not None:
+            turned[direction:] = rotate(points[direction:], self.axis, self._angle(tau[direction:]))
+        return turned
 
     def turn(self, directions: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """(N, 3) body ``directions`` (normals) as they point at step fractions ``tau``."""
@@ -140,38 +148,35 @@ class Rigid:
         return (s1 - s0) / self.dt + spin * across(self.axis, arm)
 
     def swept_ball(self) -> tuple[np.ndarray, float]:
-        """A ball holding the solid over the whole step: centre (3,) m and radius m."""
-        tau = np.array([0.0, 0.5, 1.0])
-        at = self.to_world(np.repeat(self.centre[None], 3, axis=0), tau)
-        arm = float(np.linalg.norm(np.cross(self.axis, self.centre - self.pivot)))
-        travel = float(np.linalg.norm(self.shift_ends[1] - self.shift_ends[0]))
-        turn = abs(self.angle_ends[1] - self.angle_ends[0])
-        return at[1], self.reach + 0.5 * (travel + arm * turn) + 1e-9 * (1.0 + self.reach)
+        """A ball holding the solid over the whole step: centre (3,) m and radius m (the body's
+        ball at mid-step, grown by half the path of its centre: its shift plus its arc)."""
+        (a0, a1), (s0, s1) = self.angle_ends, self.shift_ends
+        arm = self.centre - self.pivot
+        middle = self.pivot + 0.5 * (s0 + s1) + rotation_matrix(self.axis, 0.5 * (a0 + a1)) @ arm
+        radial = float(np.sqrt(max(arm @ arm - (arm @ self.axis) ** 2, 0.0)))
+        travel = float(np.sqrt((s1 - s0) @ (s1 - s0)))
+        return middle, self.reach + 0.5 * (travel + radial * abs(a1 - a0)) + 1e-9 * (1.0 + self.reach)
 
-    def hits(self, start, path, radius, active, tau0, tau1):
+    def hits(self, start, path, radius, rows, tau0, tau1):
         """Contacts of the moves ``start`` + s ``path`` (N, 3), s in [0, 1], of drops of
-        ``radius`` (N,) whose moves span step fractions ``tau0`` .. ``tau1`` (N,): rows (K,)
-        among ``active``, fraction s (K,), world normal (K, 3) and contact centre (K, 3)."""
-        from sim.solids.sweep import first_hits, near_sphere
+        ``radius`` (N,) whose moves span step fractions ``tau0`` .. ``tau1`` (N,), among
+        ``rows`` (ascending; those that may come near, :func:`sim.solids.sweep.movers_near`):
+        rows (K,), fraction s (K,), world normal (K, 3) and contact centre (K, 3)."""
+        from sim.solids.sweep import first_hits
 
-        if np.isfinite(self.reach):
-            centre, ball = self.ball
-            found = np.empty(len(start), dtype=np.intp)
-            rows = found[: near_sphere(start, path, radius, centre, ball, found)]
-            rows = rows[active[rows]]
-        else:
-            rows = np.flatnonzero(active)
-        if len(rows) == 0:
+        k = len(rows)
+        if k == 0:
             return rows, np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
         t0, t1 = tau0[rows], tau1[rows]
-        begin = self.to_body(start[rows], t0)
-        end = self.to_body(start[rows] + path[rows], t1)
-        found_hits = first_hits(self.body, begin, end - begin, radius[rows])
-        k = found_hits.rows
-        fraction = found_hits.fraction
-        tau = t0[k] + fraction * (t1[k] - t0[k])
-        normal = vec.unit(self.turn(found_hits.normal, tau))
-        return rows[k], fraction, normal, self.to_world(found_hits.contact, tau)
+        ends = self.to_body(np.concatenate([start[rows], start[rows] + path[rows]]), np.concatenate([t0, t1]))
+        begin, end = ends[:k], ends[k:]
+        found = first_hits(self.body, begin, end - begin, radius[rows])
+        if len(found.rows) == 0:
+            return found.rows, found.fraction, found.normal, found.contact
+        tau = t0[found.rows] + found.fraction * (t1[found.rows] - t0[found.rows])
+        m = len(tau)
+        turned = self.to_world(np.concatenate([found.contact, found.normal]), np.concatenate([tau, tau]), direction=m)
+        return rows[found.rows], found.fraction, vec.unit(turned[m:]), turned[:m]
 
 
 def compile_rigid(spec: MotionSpec, solid: int, body: Solids, centre: np.ndarray, reach: float) -> Rigid:

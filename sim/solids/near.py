@@ -18,8 +18,12 @@ def near_surface(solids: Solids, points: np.ndarray, reach: np.ndarray) -> np.nd
     near = np.zeros(len(points), dtype=bool)
     if len(points) == 0 or solids.count == 0:
         return near
-    for mover in solids.movers:  # as it stands mid-step
-        near |= near_surface(mover.body, mover.to_body(points, np.full(len(points), 0.5)), reach)
+    for mover in solids.movers:  # as it stands mid-step, for the points within its swept ball
+        centre, ball = mover.ball
+        rows = np.flatnonzero(vec.norm(points - centre) < ball + reach) if np.isfinite(ball) else np.arange(len(points))
+        if len(rows):
+            body = mover.to_body(points[rows], np.full(len(rows), 0.5))
+            near[rows] |= near_surface(mover.body, body, reach[rows])
     for center, sphere_radius in zip(solids.sphere_center, solids.sphere_radius):
         gap = points - center
         near |= vec.norm(gap) < sphere_radius + reach

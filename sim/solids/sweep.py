@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from sim import vec
 from sim.jit import B1, F1, F2, I1, float64, helper, int64, kernel, void
@@ -186,8 +187,8 @@ def first_hits(
         active = np.ones(n, dtype=bool)
     if solids.movers:
         tau0, tau1 = (np.broadcast_to(np.asarray(s, dtype=float), (n,)) for s in span)
-        for mover in solids.movers:
-            rows, fraction, normal, contact = mover.hits(start, path, radius, active, tau0, tau1)
+        for mover, near in movers_near(solids.movers, start, path, radius, active):
+            rows, fraction, normal, contact = mover.hits(start, path, radius, near, tau0, tau1)
             found.offer(rows, fraction, normal, mover.solid, contact)
     if len(solids.sphere_solid) or len(solids.plane_solid):
         index = np.flatnonzero(active)
@@ -212,6 +213,52 @@ def first_hits(
         keep = active[rows]
         found.offer(rows[keep], fraction[keep], normal[keep], standing.basin.solid, contact[keep])
     return found.earliest()
+
+
+#: Moving solids up to this many are culled one by one (a compiled pass over the moves each);
+#: more share one tree over their swept balls.
+FEW_MOVERS = 4
+
+
+def movers_near(movers: tuple, start: np.ndarray, path: np.ndarray, radius: np.ndarray, active: np.ndarray):
+    """(mover, rows) for each moving solid some ``active`` move may reach: the rows (ascending)
+    whose move, from ``start`` by ``path``, comes within its drop's ``radius`` of the solid's
+    swept ball over the step (:meth:`sim.solids.motion.Rigid.swept_ball`; every row for a
+    plane). A superset of the contacts: the exact test is the mover's."""
+    bounded = [m for m in movers if np.isfinite(m.ball[1])]
+    for mover in movers:
+        if not np.isfinite(mover.ball[1]):
+            yield mover, np.flatnonzero(active)
+    if len(bounded) <= FEW_MOVERS:
+        found = np.empty(len(start), dtype=np.intp)
+        for mover in bounded:
+            centre, ball = mover.ball
+            rows = found[: near_sphere(start, path, radius, centre, ball, found)]
+            rows = rows[active[rows]]
+            if len(rows):
+                yield mover, rows.copy()
+        return
+    index = np.flatnonzero(active)
+    if len(index) == 0:
+        return
+    middle = start[index] + 0.5 * path[index]
+    half = 0.5 * np.sqrt(np.einsum("ij,ij->i", path[index], path[index]))
+    centres = np.array([m.ball[0] for m in bounded])
+    balls = np.array([m.ball[1] for m in bounded])
+    reach = float(balls.max() + half.max() + radius[index].max())
+    pairs = build_tree(middle).sparse_distance_matrix(
+        cKDTree(centres), reach * (1 + 1e-9) + 1e-9, output_type="ndarray"
+    )
+    i, j = pairs["i"], pairs["j"]
+    # The exact bound: |middle - centre| - half < ball + r (with near_sphere's slack).
+    close = pairs["v"] - half[i] < (balls[j] + radius[index[i]]) * (1 + 1e-9) + 1e-9
+    i, j = i[close], j[close]
+    order = np.lexsort((i, j))
+    i, j = i[order], j[order]
+    bounds = np.searchsorted(j, np.arange(len(bounded) + 1))
+    for k, mover in enumerate(bounded):
+        if bounds[k + 1] > bounds[k]:
+            yield mover, index[i[bounds[k] : bounds[k + 1]]]
 
 
 #: Barycentric tolerance of the inside-the-triangle test.
