@@ -13,8 +13,9 @@ over a step gives its drop count).
 from __future__ import annotations
 
 import bisect
+import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -33,6 +34,11 @@ class Pieces:
     x: np.ndarray
     c: np.ndarray
 
+    @functools.cached_property
+    def breaks(self) -> list[float]:
+        """``x`` as floats, for a bisection at one time."""
+        return [float(v) for v in self.x]
+
     @classmethod
     def of(cls, poly: PPoly) -> Pieces:
         return cls(np.asarray(poly.x, dtype=float), np.asarray(poly.c, dtype=float))
@@ -48,8 +54,8 @@ class Pieces:
 
     def one(self, t: float) -> np.ndarray:
         """(D,) at one time ``t`` in [x[0], x[-1]] (the same rule, without the arrays of N)."""
-        i = min(max(bisect.bisect_right(self.x, t) - 1, 0), len(self.x) - 2)
-        d = t - float(self.x[i])
+        i = min(max(bisect.bisect_right(self.breaks, t) - 1, 0), len(self.x) - 2)
+        d = t - self.breaks[i]
         value = self.c[0, i]
         for k in range(1, len(self.c)):
             value = value * d + self.c[k, i]
@@ -70,6 +76,8 @@ class Track:
     end_value: np.ndarray  # (D,)
     repeat: bool
     scalar: bool
+    _recent: dict = field(default_factory=dict, compare=False, repr=False)
+    _recent_integrals: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def period(self) -> float:
@@ -91,7 +99,19 @@ class Track:
 
     def at(self, t: float) -> Any:
         """The value at time ``t`` s: a float for a scalar curve, else a (D,) array (as
-        :meth:`values`, for one time)."""
+        :meth:`values`, for one time). The last two asked are kept: a step's end is the next
+        step's start."""
+        cache = self._recent
+        if t in cache:
+            value = cache[t]
+            return value if self.scalar else value.copy()
+        value = self._at(t)
+        if len(cache) >= 2:
+            cache.pop(next(iter(cache)))
+        cache[t] = value
+        return value if self.scalar else value.copy()
+
+    def _at(self, t: float) -> Any:
         if self.poly is None or (not self.repeat and t <= self.first):
             value = self.start_value
         elif not self.repeat and t >= self.last:
@@ -101,7 +121,16 @@ class Track:
         return float(value[0]) if self.scalar else value.copy()
 
     def _from_first(self, t: float) -> np.ndarray:
-        """(D,) integral from ``first`` to one time ``t`` (as :meth:`_integral_from_first`)."""
+        """(D,) integral from ``first`` to one time ``t`` (as :meth:`_integral_from_first`; the
+        last two asked are kept, as by :meth:`at`)."""
+        cache = self._recent_integrals
+        if t not in cache:
+            if len(cache) >= 2:
+                cache.pop(next(iter(cache)))
+            cache[t] = self._integrate_to(t)
+        return cache[t]
+
+    def _integrate_to(self, t: float) -> np.ndarray:
         if self.poly is None:
             return (t - self.first) * self.start_value
         assert self.cumulative is not None
@@ -182,19 +211,6 @@ def value_at(value: Any, t: float) -> Any:
     return value
 
 
-def moments(rate: Track, begin: float, end: float, u: np.ndarray, *, nodes: int = 16) -> np.ndarray:
-    """(N,) times in [begin, end] s distributed as a rate curve over it: the cumulative
-    count inverted at the fractions ``u`` (N,) in [0, 1) of the window's total (exact
-    cumulative at ``nodes`` + 1 points, linear between them)."""
-    grid = np.linspace(begin, end, nodes + 1)
-    cumulative = rate.cumulative_at(grid)
-    cumulative = np.maximum.accumulate(cumulative - cumulative[0])  # a rate is never negative
-    total = cumulative[-1]
-    if not total > 0:
-        return begin + (end - begin) * u
-    return np.interp(u * total, cumulative, grid)
-
-
 def integral_of(value: Any, a: float, b: float) -> float:
     """A scalar field's integral over [a, b] s (a plain value times the span)."""
     if b <= a:
@@ -218,8 +234,8 @@ def scene_curves(spec: Any, path: str = "") -> list[tuple[str, Curve]]:
     if isinstance(spec, Curve):
         return [(path, spec)]
     if dataclasses.is_dataclass(spec) and not isinstance(spec, type):
-        for field in dataclasses.fields(spec):
-            found += scene_curves(getattr(spec, field.name), f"{path}.{field.name}" if path else field.name)
+        for member in dataclasses.fields(spec):
+            found += scene_curves(getattr(spec, member.name), f"{path}.{member.name}" if path else member.name)
     elif isinstance(spec, tuple) and spec and not isinstance(spec[0], (int, float)) and not _numbers(spec[0]):
         for i, item in enumerate(spec):
             if isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], str):  # named tables

@@ -5,10 +5,12 @@ the fraction to the next step. A drop is launched at a uniformly random moment i
 and flies only from there, so that its first flight is moved, searched and swept against the
 solids like every other motion (nothing is placed where it could not have flown).
 
-An emitter's values may follow curves (:mod:`sim.curves`): a rate curve owes its integral
-over the step, launched at moments distributed as the rate inside it (a rate that rises during
-a step launches more of its drops late), and every other curved value (speed, direction,
-position, spread, drop size, ...) is taken at each drop's own launch moment.
+An emitter's values may follow curves (:mod:`sim.curves`): a rate curve owes its exact
+integral over the step, launched at moments distributed as the rate inside it (a rate that
+rises during a step launches more of its drops late), and every other curved value (speed,
+direction, position, spread, drop size, ...) is taken at each drop's own launch moment. Inside
+a step both follow the straight line between the curve's values at the step's ends (within
+O(dt^2) of the curve, exact for a linear one): two values a step per curve, however many drops.
 """
 
 from __future__ import annotations
@@ -54,20 +56,37 @@ class Emitter(Protocol):
     def drops(self) -> DropSizeSpec: ...
 
     def sample(
-        self, n: int, *, rng: np.random.Generator, times: np.ndarray | None = None
+        self, n: int, *, rng: np.random.Generator, launch: Launch | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """(n, 3) positions m and (n, 3) velocities m/s at the moment of launch (curved values
-        taken at the launch ``times`` (n,) s)."""
+        taken at the drops' ``launch`` moments)."""
         ...
 
 
-def _now(emitter, name: str, times: np.ndarray | None):
-    """An emitter's value ``name``: its plain value, or its curve at ``times`` ((n,) or (n, 3))."""
+@dataclass(frozen=True)
+class Launch:
+    """Drops launched at ``times`` (n,) s inside the step window [``begin``, ``end``]: a curve's
+    value at each, on the straight line between its values at the window's ends."""
+
+    times: np.ndarray
+    begin: float
+    end: float
+
+    def value(self, track: Track) -> np.ndarray:
+        """(n,) for a scalar curve, else (n, D)."""
+        first, last = np.asarray(track.at(self.begin)), np.asarray(track.at(self.end))
+        share = (self.times - self.begin) / (self.end - self.begin)
+        values = first + np.multiply.outer(share, last - first)
+        return values
+
+
+def _now(emitter, name: str, launch: Launch | None):
+    """An emitter's value ``name``: its plain value, or its curve at the ``launch`` moments
+    ((n,) or (n, 3))."""
     track = emitter.tracks.get(name)
-    if track is None or times is None:
+    if track is None or launch is None:
         return getattr(emitter, name)
-    values = track.values(times)
-    return values[:, 0] if track.scalar else values
+    return launch.value(track)
 
 
 def orthonormal_basis(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -113,13 +132,13 @@ class Nozzle:
     nozzle_radius: float
     tracks: dict[str, Track]
 
-    def sample(self, n: int, *, rng: np.random.Generator, times: np.ndarray | None = None):
+    def sample(self, n: int, *, rng: np.random.Generator, launch: Launch | None = None):
         w, u, v = self.basis
-        if "direction" in self.tracks and times is not None:
-            w, u, v = orthonormal_basis(_now(self, "direction", times))
+        if "direction" in self.tracks and launch is not None:
+            w, u, v = orthonormal_basis(_now(self, "direction", launch))
         cos_spread = self.cos_spread
-        if "spread_deg" in self.tracks and times is not None:
-            cos_spread = np.cos(np.radians(_now(self, "spread_deg", times)))
+        if "spread_deg" in self.tracks and launch is not None:
+            cos_spread = np.cos(np.radians(_now(self, "spread_deg", launch)))
         # Uniform on the spherical cap of half-angle spread about w.
         cos_theta = 1.0 - rng.random(n) * (1.0 - cos_spread)
         sin_theta = np.sqrt(np.maximum(0.0, 1.0 - cos_theta**2))
@@ -127,10 +146,10 @@ class Nozzle:
         directions = (
             cos_theta[:, None] * w + (sin_theta * np.cos(phi))[:, None] * u + (sin_theta * np.sin(phi))[:, None] * v
         )
-        speed = _now(self, "speed", times) * (1.0 + self.speed_jitter * rng.standard_normal(n))
+        speed = _now(self, "speed", launch) * (1.0 + self.speed_jitter * rng.standard_normal(n))
         rho = self.nozzle_radius * np.sqrt(rng.random(n))
         psi = rng.random(n) * 2 * np.pi
-        positions = _now(self, "position", times) + (rho * np.cos(psi))[:, None] * u + (rho * np.sin(psi))[:, None] * v
+        positions = _now(self, "position", launch) + (rho * np.cos(psi))[:, None] * u + (rho * np.sin(psi))[:, None] * v
         return positions, directions * np.maximum(speed, 0.0)[:, None]
 
 
@@ -151,18 +170,18 @@ class Lip:
     thickness: float
     tracks: dict[str, Track]
 
-    def sample(self, n: int, *, rng: np.random.Generator, times: np.ndarray | None = None):
+    def sample(self, n: int, *, rng: np.random.Generator, launch: Launch | None = None):
         segment = np.minimum(np.searchsorted(self.segment_cdf, rng.random(n), side="right"), len(self.segment_cdf) - 1)
         along = rng.random(n)[:, None]
         positions = self.segment_start[segment] + along * self.segment_vector[segment]
         positions[:, 2] += self.thickness * (rng.random(n) - 0.5)
-        if "offset" in self.tracks and times is not None:
-            positions += _now(self, "offset", times)
+        if "offset" in self.tracks and launch is not None:
+            positions += _now(self, "offset", launch)
         elif np.any(self.offset):
             positions += self.offset
-        speed = _now(self, "speed", times)
+        speed = _now(self, "speed", launch)
         speed = speed[:, None] if np.ndim(speed) else speed
-        velocities = speed * self.outward[segment] + _now(self, "velocity", times)
+        velocities = speed * self.outward[segment] + _now(self, "velocity", launch)
         return positions, velocities + self.jitter * rng.standard_normal((n, 3))
 
 
@@ -178,13 +197,13 @@ class Area:
     jitter: float
     tracks: dict[str, Track]
 
-    def sample(self, n: int, *, rng: np.random.Generator, times: np.ndarray | None = None):
+    def sample(self, n: int, *, rng: np.random.Generator, launch: Launch | None = None):
         offsets = (rng.random((n, 2)) - 0.5) * self.size
         positions = np.repeat(self.center[None, :], n, axis=0)
-        if "center" in self.tracks and times is not None:
-            positions = _now(self, "center", times)
+        if "center" in self.tracks and launch is not None:
+            positions = _now(self, "center", launch)
         positions[:, :2] += offsets
-        return positions, _now(self, "velocity", times) + self.jitter * rng.standard_normal((n, 3))
+        return positions, _now(self, "velocity", launch) + self.jitter * rng.standard_normal((n, 3))
 
 
 #: The fields of each emitter kind that may follow a curve (``drops.radius`` for all).
@@ -290,10 +309,18 @@ def emission_counts(emitters, carry: np.ndarray, t0: float, dt: float) -> tuple[
 
 
 def _moments(emitter: Emitter, begin: float, end: float, u: np.ndarray) -> np.ndarray:
-    """Launch moments in [begin, end) s: uniform for a steady rate, distributed as a rate curve."""
-    if isinstance(emitter.rate, Track):
-        return curves.moments(emitter.rate, begin, end, u)
-    return begin + (end - begin) * u
+    """Launch moments in [begin, end) s for uniform fractions ``u``: uniform for a steady rate;
+    for a rate curve, distributed as its straight line r0 + (r1 - r0) s between its values at
+    the window's ends (the inverse of that cumulative, s = u (r0 + r1) / (r0 + sqrt(r0^2 +
+    u (r1^2 - r0^2))), written without the difference r1 - r0 in a denominator)."""
+    rate = emitter.rate
+    if not isinstance(rate, Track):
+        return begin + (end - begin) * u
+    r0, r1 = max(rate.at(begin), 0.0), max(rate.at(end), 0.0)
+    if not r0 + r1 > 0:
+        return begin + (end - begin) * u
+    share = u * (r0 + r1) / (r0 + np.sqrt(r0 * r0 + u * (r1 * r1 - r0 * r0)))
+    return begin + (end - begin) * share
 
 
 def launch(model: Model, state: State, paths: Paths, dt: float, *, rng) -> dict[str, int]:
@@ -316,9 +343,10 @@ def launch(model: Model, state: State, paths: Paths, dt: float, *, rng) -> dict[
             continue
         if emitter.tracks:  # curved: the moments first, every curved value taken at its drop's
             moment = _moments(emitter, begin, end, rng.random(count))
-            position, velocity = emitter.sample(count, rng=rng, times=moment)
+            at = Launch(moment, begin, end)
+            position, velocity = emitter.sample(count, rng=rng, launch=at)
             radius_track = emitter.tracks.get("drops.radius")
-            median = None if radius_track is None else radius_track.values(moment)[:, 0]
+            median = None if radius_track is None else at.value(radius_track)
             radius = sample_radius(emitter.drops, count, rng=rng, median=median)
         else:
             position, velocity = emitter.sample(count, rng=rng)

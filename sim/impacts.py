@@ -314,11 +314,11 @@ def _carry(solids, paths: Paths, rows, resting, relative, hits: SolidHits, absor
     rest of their step is the straight chord to where that takes them in the frame at the
     step's end (the chord the swept test sees), so that a drop resting on a turning paddle
     rides it instead of meeting it again at once (:mod:`sim.solids.motion`)."""
-    for mover in solids.movers:
-        mine = np.flatnonzero((hits.solid == mover.solid) & (absorb != ImpactOutcome.ABSORB))
-        if len(mine):
-            end = mover.carried(resting[mine], relative[mine], hits.time[mine])
-            paths.restart_to(rows[mine], resting[mine], end, hits.time[mine])
+    which = solids.mover_index[hits.solid]
+    mine = np.flatnonzero((which >= 0) & (absorb != ImpactOutcome.ABSORB))
+    if len(mine):
+        end = solids.frames.carried(resting[mine], relative[mine], which[mine], hits.time[mine])
+        paths.restart_to(rows[mine], resting[mine], end, hits.time[mine])
 
 
 def split(

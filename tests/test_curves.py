@@ -124,7 +124,7 @@ def test_curved_emitter_values_are_taken_at_each_drops_launch_moment(rng):
                             "spread_deg": 0, "direction": [[0, [0, 0, 1]], [1, [1, 0, 0]]]}])  # fmt: skip
     nozzle = emit.compile_emitter(spec.emitters[0])
     times = rng.uniform(0.0, 1.0, 500)
-    position, velocity = nozzle.sample(500, rng=rng, times=times)
+    position, velocity = nozzle.sample(500, rng=rng, launch=emit.Launch(times, 0.0, 1.0))
     np.testing.assert_allclose(position[:, 0], 2 * times, atol=1e-12)
     speed = PchipInterpolator([0, 1], [1, 9])(times)
     np.testing.assert_allclose(np.linalg.norm(velocity, axis=1), speed, rtol=1e-12)

@@ -5,7 +5,9 @@ the centroids of large groups."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -96,6 +98,8 @@ class Solids:
     #: The moving solids (:class:`sim.solids.motion.Rigid`, each with its own geometry; the
     #: arrays above hold the resting ones only), posed for a step by :meth:`moving_at`.
     movers: tuple = ()
+    #: The movers' poses over the step as arrays (:class:`sim.solids.motion.Frames`).
+    frames: Any = None
 
     def standing_as(self, standing: tuple) -> Solids:
         """These solids with the pools' surfaces ``standing`` (one per pool)."""
@@ -103,7 +107,10 @@ class Solids:
 
     def moving_at(self, t0: float, dt: float) -> Solids:
         """These solids with the moving ones posed for the step [t0, t0 + dt]."""
-        return dataclasses.replace(self, movers=tuple(mover.at_step(t0, dt) for mover in self.movers))
+        from sim.solids.motion import Frames
+
+        movers = tuple(mover.at_step(t0, dt) for mover in self.movers)
+        return dataclasses.replace(self, movers=movers, frames=Frames.of(movers))
 
     def mover(self, solid: int):
         """The :class:`~sim.solids.motion.Rigid` of solid index ``solid``, or None if it rests."""
@@ -114,13 +121,20 @@ class Solids:
         ``tau`` (K,); None when none of them moves."""
         if not self.movers:
             return None
-        velocity = None
-        for mover in self.movers:
-            mine = np.flatnonzero(solid == mover.solid)
-            if len(mine):
-                velocity = np.zeros_like(contact) if velocity is None else velocity
-                velocity[mine] = mover.velocity(contact[mine], tau[mine])
+        which = self.mover_index[solid]
+        moving = np.flatnonzero(which >= 0)
+        if len(moving) == 0:
+            return None
+        velocity = np.zeros_like(contact)
+        velocity[moving] = self.frames.velocity(contact[moving], which[moving], tau[moving])
         return velocity
+
+    @functools.cached_property
+    def mover_index(self) -> np.ndarray:
+        """(S,) each solid's index among the movers, -1 for a resting one."""
+        index = np.full(len(self.names), -1, dtype=np.intp)
+        index[[m.solid for m in self.movers]] = np.arange(len(self.movers))
+        return index
 
     def pose(self, solid: int, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(R (3, 3), offset (3,)): where solid ``solid`` is at time ``t`` s (a point the scene

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from sim import curves, vec
+from sim import curves
 from sim.curves import Track
 
 if TYPE_CHECKING:
@@ -41,19 +41,9 @@ MAX_TURN_DEG = 2.0
 
 def rotate(points: np.ndarray, axis: np.ndarray, angle: np.ndarray | float) -> np.ndarray:
     """(N, 3) ``points`` turned by ``angle`` (N,) or scalar rad about the unit ``axis`` (3,)
-    through the origin (Rodrigues: p cos a + (k x p) sin a + k (k . p)(1 - cos a))."""
-    cos, sin = np.cos(angle), np.sin(angle)
-    if np.ndim(angle):
-        cos, sin = cos[:, None], sin[:, None]
-    along = (points @ axis)[:, None] * axis
-    return points * cos + across(axis, points) * sin + along * (1.0 - cos)
-
-
-def across(axis: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(N, 3) axis x points, for a (3,) ``axis`` (np.cross pays a transpose per call)."""
-    k0, k1, k2 = axis
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    return np.column_stack([k1 * z - k2 * y, k2 * x - k0 * z, k0 * y - k1 * x])
+    through the origin (:func:`rotate_rows` with one axis)."""
+    n = len(points)
+    return rotate_rows(points, np.broadcast_to(axis, (n, 3)), np.broadcast_to(np.asarray(angle, dtype=float), (n,)))
 
 
 def rotation_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -100,83 +90,103 @@ class Rigid:
 
     def at_step(self, t0: float, dt: float) -> Rigid:
         """This solid with the step [t0, t0 + dt]'s pose ends."""
-        posed = dataclasses.replace(
-            self,
-            dt=dt,
-            angle_ends=(self.turned(t0), self.turned(t0 + dt)),
-            shift_ends=(self.shifted(t0), self.shifted(t0 + dt)),
+        angles = (self.turned(t0), self.turned(t0 + dt))
+        shifts = (self.shifted(t0), self.shifted(t0 + dt))
+        ball = swept_ball(self.centre, self.reach, self.pivot, self.axis, angles, shifts)
+        return dataclasses.replace(self, dt=dt, angle_ends=angles, shift_ends=shifts, ball=ball)
+
+
+def swept_ball(centre, reach: float, pivot, axis, angles, shifts) -> tuple[np.ndarray, float]:
+    """A ball holding a solid (its body's ball: ``centre``, ``reach``) over a step of turns
+    ``angles`` and shifts ``shifts`` at its ends: the ball at mid-step, grown by half the path
+    of its centre (its shift plus its arc)."""
+    (a0, a1), (s0, s1) = angles, shifts
+    arm = centre - pivot
+    middle = pivot + 0.5 * (s0 + s1) + rotation_matrix(axis, 0.5 * (a0 + a1)) @ arm
+    radial = math.sqrt(max(float(arm @ arm - (arm @ axis) ** 2), 0.0))
+    travel = math.sqrt(float((s1 - s0) @ (s1 - s0)))
+    return middle, reach + 0.5 * (travel + radial * abs(a1 - a0)) + 1e-9 * (1.0 + reach)
+
+
+def rotate_rows(points: np.ndarray, axes: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """(N, 3) ``points`` each turned by its ``angle`` (N,) rad about its unit axis ``axes``
+    (N, 3) through the origin (Rodrigues: p cos a + (k x p) sin a + k (k . p)(1 - cos a))."""
+    cos, sin = np.cos(angle)[:, None], np.sin(angle)[:, None]
+    k0, k1, k2 = axes[:, 0], axes[:, 1], axes[:, 2]
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    cross = np.column_stack([k1 * z - k2 * y, k2 * x - k0 * z, k0 * y - k1 * x])
+    along = (k0 * x + k1 * y + k2 * z)[:, None] * axes
+    return points * cos + cross * sin + along * (1.0 - cos)
+
+
+@dataclass(frozen=True)
+class Frames:
+    """The step's poses of the moving solids as arrays over them (M,), so that many (point,
+    solid) pairs move between the world and the solids' frames in one pass."""
+
+    axis: np.ndarray  # (M, 3)
+    pivot: np.ndarray  # (M, 3)
+    angle0: np.ndarray  # (M,) rad at the step's start
+    angle1: np.ndarray
+    shift0: np.ndarray  # (M, 3) m
+    shift1: np.ndarray
+    dt: float
+
+    @classmethod
+    def of(cls, movers: tuple[Rigid, ...]) -> Frames:
+        column = lambda get: np.array([get(m) for m in movers], dtype=float)  # noqa: E731
+        return cls(
+            axis=column(lambda m: m.axis).reshape(-1, 3),
+            pivot=column(lambda m: m.pivot).reshape(-1, 3),
+            angle0=column(lambda m: m.angle_ends[0]),
+            angle1=column(lambda m: m.angle_ends[1]),
+            shift0=column(lambda m: m.shift_ends[0]).reshape(-1, 3),
+            shift1=column(lambda m: m.shift_ends[1]).reshape(-1, 3),
+            dt=movers[0].dt if movers else 1.0,
         )
-        return dataclasses.replace(posed, ball=posed.swept_ball())
 
-    def _angle(self, tau: np.ndarray) -> np.ndarray:
-        a0, a1 = self.angle_ends
-        return a0 + tau * (a1 - a0)
+    def _pose(self, which: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a0, a1 = self.angle0[which], self.angle1[which]
+        s0, s1 = self.shift0[which], self.shift1[which]
+        return a0 + tau * (a1 - a0), s0 + tau[:, None] * (s1 - s0)
 
-    def _shift(self, tau: np.ndarray) -> np.ndarray:
-        s0, s1 = self.shift_ends
-        return s0 + tau[:, None] * (s1 - s0)
+    def to_body(self, points: np.ndarray, which: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """(N, 3) world ``points`` of solids ``which`` (N,) (indices into the movers) at step
+        fractions ``tau`` (N,), where the scene placed them ."""
+        angle, shift = self._pose(which, tau)
+        pivot = self.pivot[which]
+        return pivot + rotate_rows(points - pivot - shift, self.axis[which], -angle)
 
-    def to_body(self, points: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        """(N, 3) world ``points`` at step fractions ``tau`` (N,) where the scene placed them."""
-        return self.pivot + rotate(points - self.pivot - self._shift(tau), self.axis, -self._angle(tau))
+    def to_world(self, points: np.ndarray, which: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """(N, 3) body ``points`` of solids ``which`` where they are at ``tau``."""
+        angle, shift = self._pose(which, tau)
+        pivot = self.pivot[which]
+        return rotate_rows(points - pivot, self.axis[which], angle) + pivot + shift
 
-    def to_world(self, points: np.ndarray, tau: np.ndarray, direction: int | None = None) -> np.ndarray:
-        """(N, 3) body ``points`` where they are at step fractions ``tau`` (N,); rows from
-        ``direction`` on are directions (normals): turned only."""
-        turned = rotate(points - self.pivot, self.axis, self._angle(tau)) + self.pivot + self._shift(tau)
-        if direction is not None:
-            turned[direction:] = rotate(points[direction:], self.axis, self._angle(tau[direction:]))
-        return turned
+    def turn(self, directions: np.ndarray, which: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """(N, 3) body ``directions`` of solids ``which`` as they point at ``tau``."""
+        angle, _ = self._pose(which, tau)
+        return rotate_rows(directions, self.axis[which], angle)
 
-    def turn(self, directions: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        """(N, 3) body ``directions`` (normals) as they point at step fractions ``tau``."""
-        return rotate(directions, self.axis, self._angle(tau))
+    def velocity(self, points: np.ndarray, which: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """(N, 3) m/s of the material of solids ``which`` at world ``points`` at ``tau``: the
+        shift's rate plus omega x the arm from the (moved) axis."""
+        _, shift = self._pose(which, tau)
+        axis = self.axis[which]
+        arm = points - self.pivot[which] - shift
+        spin = ((self.angle1 - self.angle0)[which] / self.dt)[:, None]
+        k0, k1, k2 = axis[:, 0], axis[:, 1], axis[:, 2]
+        x, y, z = arm[:, 0], arm[:, 1], arm[:, 2]
+        cross = np.column_stack([k1 * z - k2 * y, k2 * x - k0 * z, k0 * y - k1 * x])
+        return (self.shift1 - self.shift0)[which] / self.dt + spin * cross
 
-    def carried(self, points: np.ndarray, relative: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        """(N, 3) m: where world ``points`` at step fractions ``tau`` moving at ``relative``
-        (N, 3) m/s in the solid's frame are at the step's end (straight in the frame)."""
-        body = self.to_body(points, tau)
-        drift = rotate(relative, self.axis, -self._angle(tau)) * ((1.0 - tau) * self.dt)[:, None]
-        return self.to_world(body + drift, np.ones(len(tau)))
-
-    def velocity(self, points: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        """(N, 3) m/s of the solid's material at world ``points`` at step fractions ``tau``:
-        the shift's rate plus omega x the arm from the (moved) axis."""
-        (a0, a1), (s0, s1) = self.angle_ends, self.shift_ends
-        arm = points - self.pivot - self._shift(tau)
-        spin = (a1 - a0) / self.dt
-        return (s1 - s0) / self.dt + spin * across(self.axis, arm)
-
-    def swept_ball(self) -> tuple[np.ndarray, float]:
-        """A ball holding the solid over the whole step: centre (3,) m and radius m (the body's
-        ball at mid-step, grown by half the path of its centre: its shift plus its arc)."""
-        (a0, a1), (s0, s1) = self.angle_ends, self.shift_ends
-        arm = self.centre - self.pivot
-        middle = self.pivot + 0.5 * (s0 + s1) + rotation_matrix(self.axis, 0.5 * (a0 + a1)) @ arm
-        radial = float(np.sqrt(max(arm @ arm - (arm @ self.axis) ** 2, 0.0)))
-        travel = float(np.sqrt((s1 - s0) @ (s1 - s0)))
-        return middle, self.reach + 0.5 * (travel + radial * abs(a1 - a0)) + 1e-9 * (1.0 + self.reach)
-
-    def hits(self, start, path, radius, rows, tau0, tau1):
-        """Contacts of the moves ``start`` + s ``path`` (N, 3), s in [0, 1], of drops of
-        ``radius`` (N,) whose moves span step fractions ``tau0`` .. ``tau1`` (N,), among
-        ``rows`` (ascending; those that may come near, :func:`sim.solids.sweep.movers_near`):
-        rows (K,), fraction s (K,), world normal (K, 3) and contact centre (K, 3)."""
-        from sim.solids.sweep import first_hits
-
-        k = len(rows)
-        if k == 0:
-            return rows, np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
-        t0, t1 = tau0[rows], tau1[rows]
-        ends = self.to_body(np.concatenate([start[rows], start[rows] + path[rows]]), np.concatenate([t0, t1]))
-        begin, end = ends[:k], ends[k:]
-        found = first_hits(self.body, begin, end - begin, radius[rows])
-        if len(found.rows) == 0:
-            return found.rows, found.fraction, found.normal, found.contact
-        tau = t0[found.rows] + found.fraction * (t1[found.rows] - t0[found.rows])
-        m = len(tau)
-        turned = self.to_world(np.concatenate([found.contact, found.normal]), np.concatenate([tau, tau]), direction=m)
-        return rows[found.rows], found.fraction, vec.unit(turned[m:]), turned[:m]
+    def carried(self, points: np.ndarray, relative: np.ndarray, which: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """(N, 3) m: where world ``points`` of solids ``which`` at ``tau``, moving at ``relative``
+        (N, 3) m/s in their frames, are at the step's end (straight in the frames)."""
+        body = self.to_body(points, which, tau)
+        angle, _ = self._pose(which, tau)
+        drift = rotate_rows(relative, self.axis[which], -angle) * ((1.0 - tau) * self.dt)[:, None]
+        return self.to_world(body + drift, which, np.ones(len(tau)))
 
 
 def compile_rigid(spec: MotionSpec, solid: int, body: Solids, centre: np.ndarray, reach: float) -> Rigid:

@@ -8,7 +8,7 @@ import numpy as np
 from sim import vec
 from sim.jit import B1, F1, F2, I1, float64, helper, kernel, void
 from sim.solids.compiled import Solids
-from sim.solids.sweep import near_group, tree_candidates
+from sim.solids.sweep import movers_near, near_group, tree_candidates
 
 
 def near_surface(solids: Solids, points: np.ndarray, reach: np.ndarray) -> np.ndarray:
@@ -18,12 +18,12 @@ def near_surface(solids: Solids, points: np.ndarray, reach: np.ndarray) -> np.nd
     near = np.zeros(len(points), dtype=bool)
     if len(points) == 0 or solids.count == 0:
         return near
-    for mover in solids.movers:  # as it stands mid-step, for the points within its swept ball
-        centre, ball = mover.ball
-        rows = np.flatnonzero(vec.norm(points - centre) < ball + reach) if np.isfinite(ball) else np.arange(len(points))
-        if len(rows):
-            body = mover.to_body(points[rows], np.full(len(rows), 0.5))
-            near[rows] |= near_surface(mover.body, body, reach[rows])
+    if solids.movers:  # each as it stands mid-step, for the points within its swept ball
+        still = np.zeros_like(points)
+        every = np.ones(len(points), dtype=bool)
+        for k, rows in movers_near(solids.movers, points, still, reach, every):
+            body = solids.frames.to_body(points[rows], np.full(len(rows), k), np.full(len(rows), 0.5))
+            near[rows] |= near_surface(solids.movers[k].body, body, reach[rows])
     for center, sphere_radius in zip(solids.sphere_center, solids.sphere_radius):
         gap = points - center
         near |= vec.norm(gap) < sphere_radius + reach

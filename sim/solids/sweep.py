@@ -187,9 +187,7 @@ def first_hits(
         active = np.ones(n, dtype=bool)
     if solids.movers:
         tau0, tau1 = (np.broadcast_to(np.asarray(s, dtype=float), (n,)) for s in span)
-        for mover, near in movers_near(solids.movers, start, path, radius, active):
-            rows, fraction, normal, contact = mover.hits(start, path, radius, near, tau0, tau1)
-            found.offer(rows, fraction, normal, mover.solid, contact)
+        _moving(solids, start, path, radius, active, tau0, tau1, found)
     if len(solids.sphere_solid) or len(solids.plane_solid):
         index = np.flatnonzero(active)
         # Testing everyone and dropping the inactive is cheaper than gathering most rows.
@@ -215,36 +213,72 @@ def first_hits(
     return found.earliest()
 
 
+def _moving(solids: Solids, start, path, radius, active, tau0, tau1, found: _Candidates) -> None:
+    """Each drop's earliest hit on each moving solid: its moves (from ``start`` by ``path``
+    over step fractions ``tau0`` .. ``tau1``) carried into the solids' frames at both ends, in
+    one pass over every (drop, solid) pair that may meet, and swept there as chords against
+    the solids' own geometry (:mod:`sim.solids.motion`); the contacts carried back."""
+    near = list(movers_near(solids.movers, start, path, radius, active))
+    if not near:
+        return
+    frames = solids.frames
+    rows = np.concatenate([r for _, r in near])
+    which = np.concatenate([np.full(len(r), k) for k, r in near])
+    p, t0, t1 = len(rows), tau0[rows], tau1[rows]
+    ends = frames.to_body(np.concatenate([start[rows], start[rows] + path[rows]]), np.r_[which, which], np.r_[t0, t1])
+    begin, chord = ends[:p], ends[p:] - ends[:p]
+    pairs, fraction, normal, contact, lo = [], [], [], [], 0
+    for k, mine in near:
+        hi = lo + len(mine)
+        hits = first_hits(solids.movers[k].body, begin[lo:hi], chord[lo:hi], radius[mine])
+        pairs.append(lo + hits.rows)
+        fraction.append(hits.fraction)
+        normal.append(hits.normal)
+        contact.append(hits.contact)
+        lo = hi
+    pair = np.concatenate(pairs)
+    if len(pair) == 0:
+        return
+    f = np.concatenate(fraction)
+    tau = t0[pair] + f * (t1[pair] - t0[pair])
+    at = frames.to_world(np.concatenate(contact), which[pair], tau)
+    facing = vec.unit(frames.turn(np.concatenate(normal), which[pair], tau))
+    sizes = np.cumsum([0] + [len(x) for x in pairs])
+    for (k, _), a, b in zip(near, sizes[:-1], sizes[1:]):
+        if b > a:
+            found.offer(rows[pair[a:b]], f[a:b], facing[a:b], solids.movers[k].solid, at[a:b])
+
+
 #: Moving solids up to this many are culled one by one (a compiled pass over the moves each);
 #: more share one tree over their swept balls.
 FEW_MOVERS = 4
 
 
 def movers_near(movers: tuple, start: np.ndarray, path: np.ndarray, radius: np.ndarray, active: np.ndarray):
-    """(mover, rows) for each moving solid some ``active`` move may reach: the rows (ascending)
+    """(k, rows) for each moving solid ``movers[k]`` some ``active`` move may reach: the rows (ascending)
     whose move, from ``start`` by ``path``, comes within its drop's ``radius`` of the solid's
     swept ball over the step (:meth:`sim.solids.motion.Rigid.swept_ball`; every row for a
     plane). A superset of the contacts: the exact test is the mover's."""
-    bounded = [m for m in movers if np.isfinite(m.ball[1])]
-    for mover in movers:
+    bounded = [k for k, m in enumerate(movers) if np.isfinite(m.ball[1])]
+    for k, mover in enumerate(movers):
         if not np.isfinite(mover.ball[1]):
-            yield mover, np.flatnonzero(active)
+            yield k, np.flatnonzero(active)
     if len(bounded) <= FEW_MOVERS:
         found = np.empty(len(start), dtype=np.intp)
-        for mover in bounded:
-            centre, ball = mover.ball
+        for k in bounded:
+            centre, ball = movers[k].ball
             rows = found[: near_sphere(start, path, radius, centre, ball, found)]
             rows = rows[active[rows]]
             if len(rows):
-                yield mover, rows.copy()
+                yield k, rows.copy()
         return
     index = np.flatnonzero(active)
     if len(index) == 0:
         return
     middle = start[index] + 0.5 * path[index]
     half = 0.5 * np.sqrt(np.einsum("ij,ij->i", path[index], path[index]))
-    centres = np.array([m.ball[0] for m in bounded])
-    balls = np.array([m.ball[1] for m in bounded])
+    centres = np.array([movers[k].ball[0] for k in bounded])
+    balls = np.array([movers[k].ball[1] for k in bounded])
     reach = float(balls.max() + half.max() + radius[index].max())
     pairs = build_tree(middle).sparse_distance_matrix(
         cKDTree(centres), reach * (1 + 1e-9) + 1e-9, output_type="ndarray"
@@ -256,9 +290,9 @@ def movers_near(movers: tuple, start: np.ndarray, path: np.ndarray, radius: np.n
     order = np.lexsort((i, j))
     i, j = i[order], j[order]
     bounds = np.searchsorted(j, np.arange(len(bounded) + 1))
-    for k, mover in enumerate(bounded):
-        if bounds[k + 1] > bounds[k]:
-            yield mover, index[i[bounds[k] : bounds[k + 1]]]
+    for n, k in enumerate(bounded):
+        if bounds[n + 1] > bounds[n]:
+            yield k, index[i[bounds[n] : bounds[n + 1]]]
 
 
 #: Barycentric tolerance of the inside-the-triangle test.
