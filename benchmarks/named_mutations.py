@@ -1,6 +1,6 @@
 """Break each mechanism on purpose and check that the fast tests notice.
 
-    python benchmarks/named_mutations.py [NAME ...] [--list]
+    python benchmarks/named_mutations.py [NAME ...] [--list] [--tests FILE ...]
 
 Each mutation below is a small, plausible bug in one mechanism of ``sim/`` (a sign, a dropped
 factor, a step-size assumption, a mechanism switched off). For each one the script copies the
@@ -217,6 +217,53 @@ MUTATIONS = {
         "walk = model.foam.spread * math.sqrt(dt) * (2.0 * uniform - 1.0)",
     ),
     "sweep skips the crest": ("sim/solids/pool.py", "np.ceil(4.0 * reach / cell) + 1", "1"),
+    # Animation (issue 25): curves and moving solids.
+    "moving solids met at rest": (
+        "sim/solids/sweep.py",
+        "        _moving(solids, start, path, radius, active, tau0, tau1, found)",
+        "        pass",
+    ),
+    "impacts on moving solids answered at rest": (
+        "sim/impacts.py",
+        "surface = model.solids.surface_velocity(hits.solid, hits.contact, hits.time)",
+        "surface = None",
+    ),
+    "slides on moving solids at rest": (
+        "sim/contacts.py",
+        "carried = model.solids.surface_velocity(solid, water.position[rows[last]], np.ones(len(last)))",
+        "carried = None",
+    ),
+    "a turn's sense into the solid's frame": (
+        "sim/solids/motion.py",
+        "return pivot + rotate_rows(points - pivot - shift, self.axis[which], -angle)",
+        "return pivot + rotate_rows(points - pivot - shift, self.axis[which], angle)",
+    ),
+    "rate curve taken at the step's start": (
+        "sim/emit.py",
+        "return max(rate.integral(begin, end), 0.0)",
+        "return max(rate.at(begin) * (end - begin), 0.0)",
+    ),
+    "launch moments uniform under a rate curve": (
+        "sim/emit.py",
+        "    if not isinstance(rate, Track):\n        return begin + (end - begin) * u\n    r0",
+        "    if True:\n        return begin + (end - begin) * u\n    r0",
+    ),
+    "curved values taken at the step's start": (
+        "sim/emit.py",
+        "values = first + np.multiply.outer(share, last - first)",
+        "values = first + np.multiply.outer(0.0 * share, last - first)",
+    ),
+    "smooth curves as cubic splines": (
+        "sim/curves.py",
+        "poly: PPoly = PchipInterpolator(times, values, axis=0, extrapolate=False)",
+        "poly: PPoly = __import__('scipy.interpolate').interpolate.CubicSpline(times, values, axis=0)",
+    ),
+    "step curves as linear": (
+        "sim/curves.py",
+        "poly = PPoly(values[:-1][None], times, extrapolate=False)",
+        "poly = PPoly(np.stack([np.diff(values, axis=0) / np.diff(times)[:, None], values[:-1]]), times)",
+    ),
+    "repeating curves held": ("sim/curves.py", "repeat = curve.ends is Ends.REPEAT", "repeat = False"),
 }
 
 
@@ -229,7 +276,7 @@ def mutate(name: str, folder: Path) -> None:
     target.write_text(text.replace(original, mutated))
 
 
-def fast_suite(mutation: str | None) -> tuple[subprocess.CompletedProcess, float]:
+def fast_suite(mutation: str | None, tests: tuple[str, ...] = ()) -> tuple[subprocess.CompletedProcess, float]:
     """Run ``pytest -m "not slow"`` on a copy of the project with ``mutation`` applied (None: the
     unmodified copy, the control): (pytest's completed process, seconds)."""
     with tempfile.TemporaryDirectory() as scratch:
@@ -245,7 +292,7 @@ def fast_suite(mutation: str | None) -> tuple[subprocess.CompletedProcess, float
         env = dict(os.environ, PYTHONPATH=str(folder))
         began = time.perf_counter()
         done = subprocess.run(
-            [sys.executable, "-m", "pytest", "-m", "not slow", "-q", "-p", "no:cacheprovider"],
+            [sys.executable, "-m", "pytest", "-m", "not slow", "-q", "-p", "no:cacheprovider", *tests],
             cwd=folder,
             env=env,
             capture_output=True,
@@ -259,10 +306,10 @@ def failures(done: subprocess.CompletedProcess) -> list[str]:
     return [line.split()[1] for line in done.stdout.splitlines() if line.startswith(("FAILED ", "ERROR "))]
 
 
-def control() -> tuple[str | None, float]:
+def control(tests: tuple[str, ...] = ()) -> tuple[str | None, float]:
     """Run the fast suite unmutated: (None if it passes, else one line saying why there is no
     report; seconds)."""
-    done, seconds = fast_suite(None)
+    done, seconds = fast_suite(None, tests)
     if done.returncode == 0:
         return None, seconds
     failed = failures(done)
@@ -274,13 +321,13 @@ def control() -> tuple[str | None, float]:
     return line, seconds
 
 
-def killed(name: str) -> tuple[bool, float]:
+def killed(name: str, tests: tuple[str, ...] = ()) -> tuple[bool, float]:
     """(whether the fast tests fail with the mutation, seconds).
 
     Only pytest's "tests failed" exit code (1) counts as a kill: a mutation that breaks
     collection (exit code 2, a syntax error) is a broken script, not a caught bug.
     """
-    done, seconds = fast_suite(name)
+    done, seconds = fast_suite(name, tests)
     if done.returncode not in (0, 1):
         raise SystemExit(f"{name}: pytest exited with {done.returncode}\n{done.stdout[-2000:]}")
     return done.returncode == 1, seconds
@@ -290,7 +337,11 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("names", nargs="*", help="mutations to try (default: all)")
     parser.add_argument("--list", action="store_true", help="list the mutations and exit")
+    parser.add_argument(
+        "--tests", nargs="+", default=(), help="run only these test files (a quick look; the report runs them all)"
+    )
     args = parser.parse_args()
+    tests = tuple(args.tests)
     if args.list:
         print("\n".join(MUTATIONS))
         return 0
@@ -298,7 +349,7 @@ def main() -> int:
     unknown = [name for name in names if name not in MUTATIONS]
     if unknown:
         raise SystemExit(f"unknown mutation {unknown[0]!r}; see --list")
-    refusal, seconds = control()
+    refusal, seconds = control(tests)
     if refusal is not None:
         print(refusal, file=sys.stderr)
         return 2
@@ -306,7 +357,7 @@ def main() -> int:
     print("| mutation | result | s |\n|---|---|---|")
     print(f"| (none: the control) | passed | {seconds:.0f} |", flush=True)
     for name in names:
-        caught, seconds = killed(name)
+        caught, seconds = killed(name, tests)
         survivors += not caught
         print(f"| {name} | {'killed' if caught else '**survived**'} | {seconds:.0f} |", flush=True)
     print(f"\n{len(names) - survivors} of {len(names)} killed")

@@ -9,6 +9,7 @@ from conftest import SCENES
 import sim
 import sim.events
 from pipeline import scenes
+from sim.curves import integral_of
 
 #: End-to-end: real runs of bundled scenes and the CLI (``pytest -m 'not slow'`` skips them).
 pytestmark = pytest.mark.slow
@@ -69,9 +70,28 @@ EXPECTED = {
         and r["state"].pools[0].energy > 0
     ),
     "veil": lambda t, r: t["mist_speed"] > 0 and t["removed_bounds"] > 0,
+    # Six jets on repeating rate curves: the run launches each curve's integral (the carry keeps
+    # each emitter within one drop of it), and they splash into the pool.
+    "fountain_show": lambda t, r: (
+        abs(t["emitted"] - launched_by_curves(r["model"].spec)) <= len(r["model"].spec.emitters)
+        and t["splashes"] > 1000
+        and t["foam_born"] > 1000
+    ),
+    # The sheet falls at x = 0.25 m onto the turning wheel, which lifts it and flings it back
+    # over its top: water that reaches x < -0.3 m went there on the paddles.
+    "water_wheel": lambda t, r: (
+        r["impacts_by_solid"][0] > 5000
+        and np.sum(r["state"].water.position[: r["state"].water.count, 0] < -0.3) > 100
+        and t["impacts_absorbed"] > 1000
+    ),
     # The rock read from terrain/gorge.obj is struck all along, and the water reaches the pool.
     "gorge": lambda t, r: r["impacts_by_solid"][0] > 1000 and t["impacts_absorbed"] > 100 and t["splits"] > 0,
 }
+
+
+def launched_by_curves(spec: sim.SceneSpec) -> float:
+    """Drops the emitters owe over the run: each rate's integral over its window."""
+    return sum(integral_of(e.rate, e.start, min(e.stop, spec.duration)) for e in spec.emitters)
 
 
 def test_bundled_scene_shows_what_it_is_designed_to_show(outcome):

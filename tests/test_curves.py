@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import quiet, run
+from conftest import one_line_error, quiet, run
 from scipy.interpolate import PchipInterpolator
 
 import sim
@@ -165,3 +165,40 @@ def test_set_replaces_a_value_with_a_curve_and_the_schema_describes_both_forms(t
     forms = schema["$defs"]["NozzleSpec"]["properties"]["rate"]["anyOf"]
     assert forms[0]["type"] == "number" and forms[1] == {"$ref": "#/$defs/CurveOfNumbers"}
     assert "CurveOfVectors3" in schema["$defs"]
+
+
+JET = """name = "jet"
+duration = 1.0
+dt = 0.01
+max_particles = 1000
+
+[[emitters]]
+kind = "nozzle"
+position = [0, 0, 1]
+"""
+
+
+@pytest.mark.parametrize(
+    ("text", "field", "message"),
+    [
+        ("rate = [[0, 100], [0, 200]]", "emitters.0.rate.keys.1.0", "key times must increase"),
+        ("rate = [[0, 100], [1, -5]]", "emitters.0.rate.keys.1.1", "must be >= 0"),
+        ("spread_deg = { keys = [[0, 1], [1, 95]], interpolation = 'smooth' }", "emitters.0.spread_deg.keys.1.1",
+         "must be >= 0 and <= 90"),
+        ("start = [[0, 0], [1, 1]]", "emitters.0.start", "cannot change during a run"),
+        ("direction = [[0, [1, 0, 0]], [1, [-1, 0, 0]]]", "emitters.0.direction", "passes through zero"),
+        ("rate = { keys = [[0, 1]], ends = 'repeat' }", "emitters.0.rate.ends", "at least 2 keys"),
+        ("rate = { keys = [[0, 1], [1, 2]], interpolation = 'cubic' }", "emitters.0.rate.interpolation", "one of"),
+    ],
+)  # fmt: skip
+def test_a_bad_curve_is_one_line_naming_the_file_and_field(tmp_path, text, field, message):
+    from typer.testing import CliRunner
+
+    from pipeline.commands import app
+
+    path = tmp_path / "jet.toml"
+    path.write_text(JET + text + "\n")
+    result = CliRunner().invoke(app, ["run", str(path), "--out", str(tmp_path / "out")])
+    line = one_line_error(result)
+    assert str(path) in line and field in line and message in line, line
+    assert not (tmp_path / "out").exists()

@@ -130,3 +130,23 @@ def test_a_pose_places_the_solid_where_its_motion_says():
     np.testing.assert_allclose(rotation @ [1, 0, 0] + offset, [0, 1, 3], atol=1e-12)
     rotation, offset = model.solids.pose(0, 0.5)
     np.testing.assert_allclose(rotation @ [1, 0, 0] + offset, [np.sqrt(0.5), np.sqrt(0.5), 1.5], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("solid", "field", "message"),
+    [
+        ({"kind": "sphere", "center": [0, 0, 0], "radius": 0.1, "motion": {"axis": [0, 0, 0], "angle_deg": 10}},
+         "solids.0.motion.axis", "a rotation axis must have a length"),
+        ({"kind": "sphere", "center": [0, 0, 0], "radius": 0.1, "motion": {"angular_velocity_deg": 1000}},
+         "solids.0.motion", "turns up to 4 degrees in a step"),
+        ({"kind": "pool", "level": 0, "min": [-1, -1], "max": [1, 1], "motion": {"translate": [0, 0, 1]}},
+         "solids.0.motion", "a pool cannot move"),
+        ({"kind": "sphere", "center": [0, 0, 0], "radius": 0.1, "motion": {"translate": [[0, [0, 0, 0]],
+          [1, [0, 0, "up"]]]}}, "solids.0.motion.translate", "expected a number"),
+    ],
+)  # fmt: skip
+def test_a_bad_motion_is_refused_with_its_field(solid, field, message):
+    with pytest.raises(sim.SpecError) as caught:
+        quiet(solids=[solid])
+    assert caught.value.path.startswith(field), caught.value
+    assert message in caught.value.message, caught.value

@@ -204,7 +204,7 @@ def _parse_animated(plain: Any, value: Any, path: str) -> Any:
         return parse(plain, value, path)
     else:
         keys, interpolation, ends = value, Interpolation.LINEAR, Ends.HOLD
-    where = f"{path}.keys" if isinstance(value, dict) else path
+    where = f"{path}.keys"  # the bare list is the keys too: one name for a key in every message
     if not isinstance(keys, list) or not 1 <= len(keys) <= MAX_KEYS:
         raise SpecError(where, f"expected 1 to {MAX_KEYS} keys [t, value], got {keys!r}"[:200])
     parsed: list[tuple[float, Any]] = []
