@@ -182,6 +182,8 @@ class Drawing:
     pool_modes: tuple[np.ndarray, ...] = ()
     foam_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     foam_pool: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
+    #: s, the frame's time (a pool whose level follows a curve is drawn at its level then).
+    time: float = 0.0
     _cache: dict = field(default_factory=dict, compare=False, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, compare=False, repr=False)
 
@@ -211,12 +213,12 @@ class Drawing:
         cells, triangles = _triangulation((ny, nx), np.ascontiguousarray(inside).tobytes())
         xs, ys = basin.centres()
         row, column = np.divmod(cells, nx)
-        vertices = np.column_stack(
-            [xs[column], ys[row], basin.level + heights.ravel()[cells].astype(np.float64)]
-        ).astype(np.float32)
+        level = basin.level + basin.rise(self.time)
+        vertices = np.column_stack([xs[column], ys[row], level + heights.ravel()[cells].astype(np.float64)])
+        vertices = vertices.astype(np.float32)
         return PoolGrid(
             name=basin.name,
-            level=float(basin.level),
+            level=float(level),
             origin=low,
             cell=float(basin.cell),
             heights=heights,
@@ -261,6 +263,7 @@ class Framer:
             pool_modes=tuple(surface.height.copy() for surface in state.pools),
             foam_xy=np.array(foam.position[: foam.count, :2], dtype=np.float64),
             foam_pool=np.array(foam.pool[: foam.count], dtype=np.int32),
+            time=state.time,
         )
 
     def _drawn(self, particles: sim.Particles, *, arrows: bool) -> Drawn:

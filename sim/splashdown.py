@@ -36,7 +36,8 @@ class Splashdown:
 
 def standing(model, state: State, dt: float) -> tuple:
     """The pools' surfaces as a step of ``dt`` meets them (:class:`sim.solids.pool.Standing`)."""
-    return tuple(Standing.of(basin, surface, dt) for basin, surface in zip(model.solids.pools, state.pools))
+    pools = zip(model.solids.pools, state.pools)
+    return tuple(Standing.of(basin, surface, dt, state.time) for basin, surface in pools)
 
 
 def splashdown(model, state: State, contacts, dt: float, *, rng: Keyed) -> Splashdown:
@@ -79,7 +80,7 @@ def splashdown(model, state: State, contacts, dt: float, *, rng: Keyed) -> Splas
         surface.energy = waves.energy(basin, surface)
         thrown = mine[ejecta.entry] if len(ejecta.mass) else np.zeros(0, dtype=bool)
         if thrown.any():  # the ejecta stay above the surface as the next step meets it
-            eta = Standing.of(basin, surface, dt).eta
+            eta = Standing.of(basin, surface, dt, state.time + dt).eta
             at = ejecta.position[thrown]
             above = basin.level + waves.sample(basin, eta, at[:, 0], at[:, 1]) + ejecta.radius[thrown] + CONTACT_GAP
             at[:, 2] = np.maximum(at[:, 2], above)

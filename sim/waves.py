@@ -37,11 +37,12 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy import fft
 
-from sim import events
+from sim import curves, events
 from sim.jit import F1, float64, helper, int64, kernel, void
 
 #: Cells along the longest side of a pool whose ``cell`` is 0.
@@ -69,7 +70,8 @@ class Basin:
 
     Attributes:
         solid: the pool's solid index; name: its name.
-        level: m, z of the still surface; depth: m.
+        level: m, z of the still surface at t = 0; depth: m. ``level_track``: the level's
+            curve if it follows one (:meth:`rise` is how far it has moved).
         origin: (2,) m, the grid's (x, y) lower corner; cell: m; shape: (ny, nx).
         inside: (ny, nx) bool, cells whose centre lies in the region.
         polygon: (V, 2) m, the region's outline (a rectangle's four corners for a rectangle).
@@ -94,7 +96,12 @@ class Basin:
     weight: np.ndarray
     density: float
     viscosity: float
+    level_track: Any = None
     _propagators: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def rise(self, time: float) -> float:
+        """m the still level has moved by ``time`` s (0 for a level that stays)."""
+        return 0.0 if self.level_track is None else float(self.level_track.at(time)) - self.level
 
     @property
     def cell_area(self) -> float:
@@ -219,7 +226,8 @@ def compile_basin(spec, solid: int, name: str, physics) -> Basin:
     return Basin(
         solid=solid,
         name=name,
-        level=float(spec.level),
+        level=float(curves.value_at(spec.level, 0.0)),
+        level_track=curves.track(spec.level),
         depth=float(spec.depth),
         origin=origin,
         cell=float(cell),

@@ -75,6 +75,8 @@ def regular(entries: Entries, physics) -> np.ndarray:
     g = float(np.linalg.norm(physics.gravity))
     diameter = 2.0 * entries.radius
     speed = entries.normal_speed()
+    if not g > 0:  # no gravity, no terminal speed: the band (in Fr = U^2 / g D) does not exist
+        return np.zeros(len(speed), dtype=bool)
     weber = physics.water_density * speed * speed * diameter / physics.surface_tension
     froude = speed * speed / (g * diameter)
     low = REGULAR_LOW[0] * froude ** REGULAR_LOW[1]

@@ -8,6 +8,7 @@ import pytest
 from conftest import quiet, run, spawn
 
 import sim
+from pipeline.frames import Drawing
 from sim.solids.motion import rotate
 
 STILL_AIR = {"gravity": [0, 0, 0], "drag": False}
@@ -150,3 +151,24 @@ def test_a_bad_motion_is_refused_with_its_field(solid, field, message):
         quiet(solids=[solid])
     assert caught.value.path.startswith(field), caught.value
     assert message in caught.value.message, caught.value
+
+
+def test_a_pool_whose_level_rises_takes_a_drop_resting_above_it():
+    # The level climbs 0 -> 0.5 m over 1 s (linear): a drop held at z = 0.3 m (no gravity)
+    # enters when the surface reaches its lowest point, 0.3 - r, at t = (0.3 - r) / 0.5, to
+    # within a step (the surface a step meets is the one at its middle).
+    pool = {"kind": "pool", "level": [[0, 0.0], [1, 0.5]], "min": [-1, -1], "max": [1, 1], "depth": 1.0}
+    spec = quiet(dt=2e-3, duration=1.0, physics=STILL_AIR, solids=[pool])
+    r = 1e-3
+    model, state = spawn(spec, np.array([[0.0, 0.0, 0.3]]), np.zeros((1, 3)), np.array([r]))
+    _, state, events = run(spec, 400, state=state, model=model)
+    entered = [e.time for e in events if e["pool_entries"]]
+    assert len(entered) == 1 and state.water.count == 0
+    assert entered[0] == pytest.approx((0.3 - r) / 0.5, abs=1.5 * spec.dt)
+    # Drawn where it stands: a still surface at t = 0.5 s lies at the level's 0.25 m.
+    basin = model.solids.pools[0]
+    grid = Drawing(None, None, pool_modes=(np.zeros(basin.shape),), time=0.5).surfaces(model.solids.pools)[0]
+    assert grid.level == pytest.approx(0.25) and np.allclose(grid.vertices[:, 2], 0.25)
+    rejected = dict(pool, level=[[0, 0.0], [1, 60.0]])
+    with pytest.raises(sim.SpecError, match="at level 0 to 60 m must lie inside the bounds"):
+        quiet(solids=[rejected])

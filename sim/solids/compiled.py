@@ -215,7 +215,7 @@ def _compile(items: list, spec: SceneSpec) -> Solids:
         if isinstance(solid, PoolSpec):  # swept against its moving surface; drawn still here
             pools.append(waves.compile_basin(solid, index, names[-1], spec.physics))
             _, _, outline = waves.region(solid)
-            vertices = np.column_stack([outline, np.full(len(outline), solid.level)])
+            vertices = np.column_stack([outline, np.full(len(outline), pools[-1].level)])
             meshes.append((index, vertices, geometry.triangulate_polygon(vertices)))
             continue
         if isinstance(solid, SphereSpec):

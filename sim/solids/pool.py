@@ -37,14 +37,18 @@ class Standing:
     top: float
 
     @classmethod
-    def of(cls, basin: waves.Basin, surface: waves.Surface, dt: float = 0.0) -> Standing:
-        """The surface a step of ``dt`` s meets: as it stands at the middle of the step
-        (eta + dt / 2 d eta / dt from the step's start), so that a drop near a moving crest
-        or trough is met at the moment it is, to second order in dt."""
+    def of(cls, basin: waves.Basin, surface: waves.Surface, dt: float = 0.0, time: float = 0.0) -> Standing:
+        """The surface a step of ``dt`` s from ``time`` s meets: as it stands at the middle of
+        the step (eta + dt / 2 d eta / dt from the step's start), so that a drop near a moving
+        crest or trough is met at the moment it is, to second order in dt; a level that follows
+        a curve lifts it by its rise at the step's middle."""
         eta = waves.heights(basin, surface)
         if dt > 0:
             eta = eta + 0.5 * dt * waves.rises(basin, surface)
-        return cls(basin, eta, float(eta[basin.inside].max(initial=0.0)))
+        if basin.level_track is not None:
+            eta = eta + basin.rise(time + 0.5 * dt)
+        lowest = 0.0 if basin.level_track is None else -np.inf  # a still level: the top is never below it
+        return cls(basin, eta, float(eta[basin.inside].max(initial=lowest)))
 
     @classmethod
     def still(cls, basin: waves.Basin) -> Standing:

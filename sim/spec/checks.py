@@ -301,10 +301,12 @@ def _check_pools(spec: SceneSpec) -> None:
     for i, pool in spec.pools:
         low, high, _ = waves.region(pool)
         inside = all(spec.bounds.min[a] <= low[a] and high[a] <= spec.bounds.max[a] for a in range(2))
-        if not (inside and spec.bounds.min[2] < pool.level < spec.bounds.max[2]):
+        levels = key_values(pool.level)  # a curve stays between its keys
+        if not (inside and all(spec.bounds.min[2] < level < spec.bounds.max[2] for level in levels)):
+            shown = f"{levels[0]:g}" if len(levels) == 1 else f"{min(levels):g} to {max(levels):g}"
             raise SpecError(
                 f"solids.{i}",
-                f"pool [{low[0]:g}, {high[0]:g}] x [{low[1]:g}, {high[1]:g}] at level {pool.level:g} m must lie "
+                f"pool [{low[0]:g}, {high[0]:g}] x [{low[1]:g}, {high[1]:g}] at level {shown} m must lie "
                 f"inside the bounds {list(spec.bounds.min)} .. {list(spec.bounds.max)}",
             )
         for j, (other_low, other_high) in boxes:

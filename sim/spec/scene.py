@@ -299,13 +299,14 @@ class HeightfieldSpec:
 class PoolSpec:
     """Still water over a region: its surface at z = ``level`` moves as linear
     capillary-gravity waves over a grid of square cells ``cell`` m wide (0: the region's longest
-    side / 128), in water ``depth`` m deep of kinematic ``viscosity``. The region is the
+    side / 128), in water ``depth`` m deep of kinematic ``viscosity`` (a ``level`` that follows a
+    curve raises and lowers the whole surface; the waves keep ``depth``). The region is the
     rectangle [``min``, ``max``] (x, y) or the simple polygon ``vertices`` ((x, y) each). Drops
     that reach the surface enter the pool (see :mod:`sim.waves`, :mod:`sim.splash`,
     :mod:`sim.whitewater`)."""
 
     kind: Literal["pool"]
-    level: float = param(doc="m, height of the still surface")
+    level: float | Curve = param(doc="m, height of the still surface (a curve: a pool that fills or drains)")
     min: Vec2 = (0.0, 0.0)
     max: Vec2 = (0.0, 0.0)
     vertices: tuple[Vec2, ...] = ()
