@@ -109,8 +109,7 @@ class Solids:
         """These solids with the moving ones posed for the step [t0, t0 + dt]."""
         from sim.solids.motion import Frames
 
-        movers = tuple(mover.at_step(t0, dt) for mover in self.movers)
-        return dataclasses.replace(self, movers=movers, frames=Frames.of(movers))
+        return dataclasses.replace(self, frames=Frames.at(self.movers, t0, dt))
 
     def mover(self, solid: int):
         """The :class:`~sim.solids.motion.Rigid` of solid index ``solid``, or None if it rests."""

@@ -20,10 +20,9 @@ relative to it (:mod:`sim.impacts`).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -57,8 +56,8 @@ def rotation_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
 @dataclass(frozen=True)
 class Rigid:
     """A moving solid: its geometry ``body`` (:class:`~sim.solids.compiled.Solids` of this one
-    solid, where the scene places it), its motion, a bounding sphere of the body (``centre``,
-    ``reach``; inf for a plane) and the ends of the current step's pose (see :meth:`at_step`)."""
+    solid, where the scene places it), its motion and a bounding sphere of the body (``centre``,
+    ``reach``; inf for a plane). A step's poses are :class:`Frames`."""
 
     solid: int
     body: Solids
@@ -69,10 +68,6 @@ class Rigid:
     translate: np.ndarray | Track
     centre: np.ndarray
     reach: float
-    dt: float = 1.0
-    angle_ends: tuple[float, float] = (0.0, 0.0)
-    shift_ends: tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.zeros(3))
-    ball: tuple[np.ndarray, float] = (np.zeros(3), float("inf"))  # the step's swept ball
 
     def turned(self, t: float) -> float:
         """rad turned at time ``t`` s."""
@@ -87,25 +82,6 @@ class Rigid:
         """(R (3, 3), offset (3,)): a point placed at x by the scene is at R x + offset at ``t`` s."""
         rotation = rotation_matrix(self.axis, self.turned(t))
         return rotation, self.pivot + self.shifted(t) - rotation @ self.pivot
-
-    def at_step(self, t0: float, dt: float) -> Rigid:
-        """This solid with the step [t0, t0 + dt]'s pose ends."""
-        angles = (self.turned(t0), self.turned(t0 + dt))
-        shifts = (self.shifted(t0), self.shifted(t0 + dt))
-        ball = swept_ball(self.centre, self.reach, self.pivot, self.axis, angles, shifts)
-        return dataclasses.replace(self, dt=dt, angle_ends=angles, shift_ends=shifts, ball=ball)
-
-
-def swept_ball(centre, reach: float, pivot, axis, angles, shifts) -> tuple[np.ndarray, float]:
-    """A ball holding a solid (its body's ball: ``centre``, ``reach``) over a step of turns
-    ``angles`` and shifts ``shifts`` at its ends: the ball at mid-step, grown by half the path
-    of its centre (its shift plus its arc)."""
-    (a0, a1), (s0, s1) = angles, shifts
-    arm = centre - pivot
-    middle = pivot + 0.5 * (s0 + s1) + rotation_matrix(axis, 0.5 * (a0 + a1)) @ arm
-    radial = math.sqrt(max(float(arm @ arm - (arm @ axis) ** 2), 0.0))
-    travel = math.sqrt(float((s1 - s0) @ (s1 - s0)))
-    return middle, reach + 0.5 * (travel + radial * abs(a1 - a0)) + 1e-9 * (1.0 + reach)
 
 
 def rotate_rows(points: np.ndarray, axes: np.ndarray, angle: np.ndarray) -> np.ndarray:
@@ -122,7 +98,9 @@ def rotate_rows(points: np.ndarray, axes: np.ndarray, angle: np.ndarray) -> np.n
 @dataclass(frozen=True)
 class Frames:
     """The step's poses of the moving solids as arrays over them (M,), so that many (point,
-    solid) pairs move between the world and the solids' frames in one pass."""
+    solid) pairs move between the world and the solids' frames in one pass; and the balls that
+    hold each solid over the whole step (its body's ball at mid-step, grown by half the path of
+    its centre: its shift plus its arc; inf for a plane), with a tree over the bounded ones."""
 
     axis: np.ndarray  # (M, 3)
     pivot: np.ndarray  # (M, 3)
@@ -131,19 +109,31 @@ class Frames:
     shift0: np.ndarray  # (M, 3) m
     shift1: np.ndarray
     dt: float
+    centre: np.ndarray  # (M, 3) m, the swept balls
+    radius: np.ndarray  # (M,) m
+    bounded: np.ndarray  # indices of the movers whose ball is finite
+    tree: Any  # cKDTree over centre[bounded]
 
     @classmethod
-    def of(cls, movers: tuple[Rigid, ...]) -> Frames:
+    def at(cls, movers: tuple[Rigid, ...], t0: float, dt: float) -> Frames:
+        """The poses over the step [t0, t0 + dt]."""
+        from scipy.spatial import cKDTree
+
         column = lambda get: np.array([get(m) for m in movers], dtype=float)  # noqa: E731
-        return cls(
-            axis=column(lambda m: m.axis).reshape(-1, 3),
-            pivot=column(lambda m: m.pivot).reshape(-1, 3),
-            angle0=column(lambda m: m.angle_ends[0]),
-            angle1=column(lambda m: m.angle_ends[1]),
-            shift0=column(lambda m: m.shift_ends[0]).reshape(-1, 3),
-            shift1=column(lambda m: m.shift_ends[1]).reshape(-1, 3),
-            dt=movers[0].dt if movers else 1.0,
-        )
+        axis, pivot = column(lambda m: m.axis).reshape(-1, 3), column(lambda m: m.pivot).reshape(-1, 3)
+        angle0, angle1 = column(lambda m: m.turned(t0)), column(lambda m: m.turned(t0 + dt))
+        shift0 = column(lambda m: m.shifted(t0)).reshape(-1, 3)
+        shift1 = column(lambda m: m.shifted(t0 + dt)).reshape(-1, 3)
+        centre, reach = column(lambda m: m.centre).reshape(-1, 3), column(lambda m: m.reach)
+        arm = np.where(np.isfinite(reach)[:, None], centre - pivot, 0.0)
+        middle = pivot + 0.5 * (shift0 + shift1) + rotate_rows(arm, axis, 0.5 * (angle0 + angle1))
+        along = np.einsum("ij,ij->i", arm, axis)
+        radial = np.sqrt(np.maximum(np.einsum("ij,ij->i", arm, arm) - along * along, 0.0))
+        travel = np.sqrt(np.einsum("ij,ij->i", shift1 - shift0, shift1 - shift0))
+        radius = reach + 0.5 * (travel + radial * np.abs(angle1 - angle0)) + 1e-9 * (1.0 + reach)
+        bounded = np.flatnonzero(np.isfinite(radius))
+        tree = cKDTree(middle[bounded]) if len(bounded) else None
+        return cls(axis, pivot, angle0, angle1, shift0, shift1, dt, middle, radius, bounded, tree)
 
     def _pose(self, which: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         a0, a1 = self.angle0[which], self.angle1[which]

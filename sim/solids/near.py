@@ -21,7 +21,7 @@ def near_surface(solids: Solids, points: np.ndarray, reach: np.ndarray) -> np.nd
     if solids.movers:  # each as it stands mid-step, for the points within its swept ball
         still = np.zeros_like(points)
         every = np.ones(len(points), dtype=bool)
-        for k, rows in movers_near(solids.movers, points, still, reach, every):
+        for k, rows in movers_near(solids.frames, points, still, reach, every):
             body = solids.frames.to_body(points[rows], np.full(len(rows), k), np.full(len(rows), 0.5))
             near[rows] |= near_surface(solids.movers[k].body, body, reach[rows])
     for center, sphere_radius in zip(solids.sphere_center, solids.sphere_radius):

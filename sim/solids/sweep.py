@@ -14,7 +14,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from sim import vec
 from sim.jit import B1, F1, F2, I1, float64, helper, int64, kernel, void
@@ -218,7 +217,7 @@ def _moving(solids: Solids, start, path, radius, active, tau0, tau1, found: _Can
     over step fractions ``tau0`` .. ``tau1``) carried into the solids' frames at both ends, in
     one pass over every (drop, solid) pair that may meet, and swept there as chords against
     the solids' own geometry (:mod:`sim.solids.motion`); the contacts carried back."""
-    near = list(movers_near(solids.movers, start, path, radius, active))
+    near = list(movers_near(solids.frames, start, path, radius, active))
     if not near:
         return
     frames = solids.frames
@@ -254,35 +253,30 @@ def _moving(solids: Solids, start, path, radius, active, tau0, tau1, found: _Can
 FEW_MOVERS = 4
 
 
-def movers_near(movers: tuple, start: np.ndarray, path: np.ndarray, radius: np.ndarray, active: np.ndarray):
-    """(k, rows) for each moving solid ``movers[k]`` some ``active`` move may reach: the rows (ascending)
+def movers_near(frames, start: np.ndarray, path: np.ndarray, radius: np.ndarray, active: np.ndarray):
+    """(k, rows) for each moving solid k some ``active`` move may reach: the rows (ascending)
     whose move, from ``start`` by ``path``, comes within its drop's ``radius`` of the solid's
-    swept ball over the step (:meth:`sim.solids.motion.Rigid.swept_ball`; every row for a
-    plane). A superset of the contacts: the exact test is the mover's."""
-    bounded = [k for k, m in enumerate(movers) if np.isfinite(m.ball[1])]
-    for k, mover in enumerate(movers):
-        if not np.isfinite(mover.ball[1]):
-            yield k, np.flatnonzero(active)
+    swept ball over the step (:class:`sim.solids.motion.Frames`; every row for a plane). A
+    superset of the contacts: the exact test is the mover's."""
+    for k in np.flatnonzero(~np.isfinite(frames.radius)):
+        yield int(k), np.flatnonzero(active)
+    bounded = frames.bounded
     if len(bounded) <= FEW_MOVERS:
         found = np.empty(len(start), dtype=np.intp)
         for k in bounded:
-            centre, ball = movers[k].ball
-            rows = found[: near_sphere(start, path, radius, centre, ball, found)]
+            rows = found[: near_sphere(start, path, radius, frames.centre[k], float(frames.radius[k]), found)]
             rows = rows[active[rows]]
             if len(rows):
-                yield k, rows.copy()
+                yield int(k), rows.copy()
         return
     index = np.flatnonzero(active)
     if len(index) == 0:
         return
     middle = start[index] + 0.5 * path[index]
     half = 0.5 * np.sqrt(np.einsum("ij,ij->i", path[index], path[index]))
-    centres = np.array([movers[k].ball[0] for k in bounded])
-    balls = np.array([movers[k].ball[1] for k in bounded])
+    balls = frames.radius[bounded]
     reach = float(balls.max() + half.max() + radius[index].max())
-    pairs = build_tree(middle).sparse_distance_matrix(
-        cKDTree(centres), reach * (1 + 1e-9) + 1e-9, output_type="ndarray"
-    )
+    pairs = build_tree(middle).sparse_distance_matrix(frames.tree, reach * (1 + 1e-9) + 1e-9, output_type="ndarray")
     i, j = pairs["i"], pairs["j"]
     # The exact bound: |middle - centre| - half < ball + r (with near_sphere's slack).
     close = pairs["v"] - half[i] < (balls[j] + radius[index[i]]) * (1 + 1e-9) + 1e-9
@@ -292,7 +286,7 @@ def movers_near(movers: tuple, start: np.ndarray, path: np.ndarray, radius: np.n
     bounds = np.searchsorted(j, np.arange(len(bounded) + 1))
     for n, k in enumerate(bounded):
         if bounds[n + 1] > bounds[n]:
-            yield k, index[i[bounds[n] : bounds[n + 1]]]
+            yield int(k), index[i[bounds[n] : bounds[n + 1]]]
 
 
 #: Barycentric tolerance of the inside-the-triangle test.
