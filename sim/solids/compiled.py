@@ -98,8 +98,10 @@ class Solids:
     #: The moving solids (:class:`sim.solids.motion.Rigid`, each with its own geometry; the
     #: arrays above hold the resting ones only), posed for a step by :meth:`moving_at`.
     movers: tuple = ()
-    #: The movers' poses over the step as arrays (:class:`sim.solids.motion.Frames`).
+    #: The movers' poses over the step as arrays (:class:`sim.solids.motion.Frames`), and the
+    #: triangles of the small ones in one set (:class:`sim.solids.sweep.MoverTriangles`).
     frames: Any = None
+    mover_triangles: Any = None
 
     def standing_as(self, standing: tuple) -> Solids:
         """These solids with the pools' surfaces ``standing`` (one per pool)."""
@@ -188,7 +190,16 @@ def compile_solids(spec: SceneSpec) -> Solids:
     names = tuple(solid.name or f"{solid.kind}_{index}" for index, solid in enumerate(spec.solids))
     kinds = tuple(solid.kind for solid in spec.solids)
     meshes = sorted(solids.meshes + tuple(m for mover in movers for m in mover.body.meshes), key=lambda m: m[0])
-    return dataclasses.replace(solids, names=names, kinds=kinds, meshes=tuple(meshes), movers=tuple(movers))
+    from sim.solids.sweep import MoverTriangles
+
+    return dataclasses.replace(
+        solids,
+        names=names,
+        kinds=kinds,
+        meshes=tuple(meshes),
+        movers=tuple(movers),
+        mover_triangles=MoverTriangles.of(tuple(movers)),
+    )
 
 
 def _bounding_ball(body: Solids) -> tuple[np.ndarray, float]:

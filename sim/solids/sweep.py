@@ -226,14 +226,24 @@ def _moving(solids: Solids, start, path, radius, active, tau0, tau1, found: _Can
     p, t0, t1 = len(rows), tau0[rows], tau1[rows]
     ends = frames.to_body(np.concatenate([start[rows], start[rows] + path[rows]]), np.r_[which, which], np.r_[t0, t1])
     begin, chord = ends[:p], ends[p:] - ends[:p]
+    small = solids.mover_triangles
+    batched = _small_movers_hits(small, which, begin, chord, radius[rows]) if small is not None else None
     pairs, fraction, normal, contact, lo = [], [], [], [], 0
     for k, mine in near:
         hi = lo + len(mine)
-        hits = first_hits(solids.movers[k].body, begin[lo:hi], chord[lo:hi], radius[mine])
-        pairs.append(lo + hits.rows)
-        fraction.append(hits.fraction)
-        normal.append(hits.normal)
-        contact.append(hits.contact)
+        if batched is not None and small.count[k] > 0:  # swept with the other small ones, above
+            best, hit_normal, hit_contact = batched
+            hit = lo + np.flatnonzero(np.isfinite(best[lo:hi]))
+            pairs.append(hit)
+            fraction.append(best[hit])
+            normal.append(hit_normal[hit])
+            contact.append(hit_contact[hit])
+        else:
+            hits = first_hits(solids.movers[k].body, begin[lo:hi], chord[lo:hi], radius[mine])
+            pairs.append(lo + hits.rows)
+            fraction.append(hits.fraction)
+            normal.append(hits.normal)
+            contact.append(hits.contact)
         lo = hi
     pair = np.concatenate(pairs)
     if len(pair) == 0:
@@ -246,6 +256,53 @@ def _moving(solids: Solids, start, path, radius, active, tau0, tau1, found: _Can
     for (k, _), a, b in zip(near, sizes[:-1], sizes[1:]):
         if b > a:
             found.offer(rows[pair[a:b]], f[a:b], facing[a:b], solids.movers[k].solid, at[a:b])
+
+
+@dataclass(frozen=True)
+class MoverTriangles:
+    """The triangles of the moving solids made of a few (at most DENSE_TRIANGLES: rectangles,
+    polygons, paddle wheels), where the scene places them, in one set of arrays: mover k's are
+    ``first[k]`` .. ``first[k] + count[k]`` (count 0: a sphere, a plane or a large mesh, swept
+    on its own). Every (drop, mover) pair is then swept against its mover's triangles in one
+    compiled pass instead of a call per mover."""
+
+    first: np.ndarray  # (M,)
+    count: np.ndarray  # (M,)
+    a: np.ndarray
+    normal: np.ndarray
+    dual1: np.ndarray
+    dual2: np.ndarray
+
+    @classmethod
+    def of(cls, movers: tuple) -> MoverTriangles | None:
+        groups = []
+        for mover in movers:
+            body = mover.body
+            (group,) = body.triangle_groups if len(body.triangle_groups) == 1 else (None,)
+            simple = group is not None and not group.trees and not len(body.sphere_solid) and not len(body.plane_solid)
+            groups.append(group if simple else None)
+        if not any(g is not None for g in groups):
+            return None
+        count = np.array([len(g.a) if g is not None else 0 for g in groups], dtype=np.intp)
+        first = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.intp)
+        kept = [g for g in groups if g is not None]
+        stack = lambda name: np.concatenate([getattr(g, name) for g in kept])  # noqa: E731
+        return cls(first, count, stack("a"), stack("normal"), stack("dual1"), stack("dual2"))
+
+
+def _small_movers_hits(small: MoverTriangles, which: np.ndarray, begin, chord, radius):
+    """Each pair's earliest hit on its mover's triangles (pairs of movers with none: inf):
+    (best (P,) fraction, normal (P, 3), contact (P, 3)), as :func:`sweep_boxes` finds them (the
+    same exact test per triangle, ties to the lower triangle)."""
+    per = small.count[which]
+    pair = np.repeat(np.arange(len(which)), per)
+    offset = np.arange(len(pair)) - np.repeat(np.cumsum(per) - per, per)
+    triangle = small.first[which][pair] + offset
+    best, chosen = np.full(len(which), np.inf), np.full(len(which), -1, dtype=np.int64)
+    normal, contact = np.empty((len(which), 3)), np.empty((len(which), 3))
+    geometry = (small.a, small.normal, small.dual1, small.dual2)
+    sweep_pairs(pair, triangle, begin, chord, radius, *geometry, best, chosen, normal, contact)
+    return best, normal, contact
 
 
 #: Moving solids up to this many are culled one by one (a compiled pass over the moves each);
