@@ -99,16 +99,8 @@ class Track:
 
     def at(self, t: float) -> Any:
         """The value at time ``t`` s: a float for a scalar curve, else a (D,) array (as
-        :meth:`values`, for one time). The last two asked are kept: a step's end is the next
-        step's start."""
-        cache = self._recent
-        if t in cache:
-            value = cache[t]
-            return value if self.scalar else value.copy()
-        value = self._at(t)
-        if len(cache) >= 2:
-            cache.pop(next(iter(cache)))
-        cache[t] = value
+        :meth:`values`, for one time; the last two asked are kept, :func:`_remembered`)."""
+        value = _remembered(self._recent, t, self._at)
         return value if self.scalar else value.copy()
 
     def _at(self, t: float) -> Any:
@@ -121,14 +113,9 @@ class Track:
         return float(value[0]) if self.scalar else value.copy()
 
     def _from_first(self, t: float) -> np.ndarray:
-        """(D,) integral from ``first`` to one time ``t`` (as :meth:`_integral_from_first`; the
-        last two asked are kept, as by :meth:`at`)."""
-        cache = self._recent_integrals
-        if t not in cache:
-            if len(cache) >= 2:
-                cache.pop(next(iter(cache)))
-            cache[t] = self._integrate_to(t)
-        return cache[t]
+        """(D,) integral from ``first`` to one time ``t`` (negative before ``first``; the last
+        two asked are kept, :func:`_remembered`)."""
+        return _remembered(self._recent_integrals, t, self._integrate_to)
 
     def _integrate_to(self, t: float) -> np.ndarray:
         if self.poly is None:
@@ -141,28 +128,10 @@ class Track:
         inside = self.cumulative.one(min(max(t, self.first), self.last))
         return inside + min(t - self.first, 0.0) * self.start_value + max(t - self.last, 0.0) * self.end_value
 
-    def _integral_from_first(self, t: np.ndarray) -> np.ndarray:
-        """(N, D) integral from ``first`` to ``t`` (negative before ``first``)."""
-        if self.poly is None:
-            return (t - self.first)[:, None] * self.start_value
-        assert self.cumulative is not None
-        if self.repeat:
-            cycles = np.floor((t - self.first) / self.period)
-            whole = self.cumulative(np.array([self.last]))[0]
-            return cycles[:, None] * whole + np.asarray(self.cumulative(self._wrap(t)))
-        inside = np.asarray(self.cumulative(np.clip(t, self.first, self.last)))
-        before = np.minimum(t - self.first, 0.0)[:, None] * self.start_value
-        after = np.maximum(t - self.last, 0.0)[:, None] * self.end_value
-        return inside + before + after
-
     def integral(self, a: float, b: float) -> Any:
         """The integral over [a, b] s (float for a scalar curve)."""
         value = self._from_first(b) - self._from_first(a)
         return float(value[0]) if self.scalar else value
-
-    def cumulative_at(self, t: np.ndarray) -> np.ndarray:
-        """(N,) integral of a scalar curve from its first key to each of ``t``."""
-        return self._integral_from_first(np.asarray(t, dtype=float))[:, 0]
 
     def largest_slope(self, samples: int = 64) -> float:
         """The largest |dv/dt| over the keys' span (sampled densely in each interval for a
@@ -173,6 +142,16 @@ class Track:
         x = self.poly.x
         t = (x[:-1, None] + (x[1:] - x[:-1])[:, None] * np.linspace(0.0, 1.0, samples)[None, :]).ravel()
         return float(np.max(np.abs(derivative(t)), initial=0.0))
+
+
+def _remembered(cache: dict, t: float, compute) -> Any:
+    """``compute(t)``, kept in ``cache`` with the one asked before it: a step's end is the next
+    step's start, so a curve asked at both ends of every step computes each time once."""
+    if t not in cache:
+        if len(cache) >= 2:
+            cache.pop(next(iter(cache)))
+        cache[t] = compute(t)
+    return cache[t]
 
 
 def compile_track(curve: Curve) -> Track:

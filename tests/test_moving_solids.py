@@ -9,7 +9,7 @@ from conftest import quiet, run, spawn
 
 import sim
 from pipeline.frames import Drawing
-from sim.solids.motion import rotate
+from sim.solids.motion import rotate_rows
 
 STILL_AIR = {"gravity": [0, 0, 0], "drag": False}
 
@@ -74,7 +74,8 @@ def test_nothing_tunnels_through_a_wheels_paddle_at_its_tip_speed(rng):
     for k in range(round(0.025 / spec.dt)):  # a quarter turn and more
         simulation.step()
         water = simulation.state.water
-        body = rotate(water.position[: water.count], axis, -40.0 * (k + 1) * spec.dt)  # into the paddle's frame
+        n = water.count  # into the paddle's frame
+        body = rotate_rows(water.position[:n], np.tile(axis, (n, 1)), np.full(n, -40.0 * (k + 1) * spec.dt))
         reach = (body[:, 0] > 0) & (body[:, 0] < 0.5) & (np.abs(body[:, 2]) < 0.1)
         assert np.all(body[reach, 1] > 0), f"step {k}: {np.sum(body[reach, 1] <= 0)} drops behind the paddle"
 

@@ -38,13 +38,6 @@ if TYPE_CHECKING:
 MAX_TURN_DEG = 2.0
 
 
-def rotate(points: np.ndarray, axis: np.ndarray, angle: np.ndarray | float) -> np.ndarray:
-    """(N, 3) ``points`` turned by ``angle`` (N,) or scalar rad about the unit ``axis`` (3,)
-    through the origin (:func:`rotate_rows` with one axis)."""
-    n = len(points)
-    return rotate_rows(points, np.broadcast_to(axis, (n, 3)), np.broadcast_to(np.asarray(angle, dtype=float), (n,)))
-
-
 def rotation_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
     """(3, 3) R with R p = :func:`rotate` (p, axis, angle): cos a I + sin a [k]x + (1 - cos a) k k^T."""
     cos, sin = math.cos(angle), math.sin(angle)
