@@ -39,7 +39,7 @@ MAX_TURN_DEG = 2.0
 
 
 def rotation_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
-    """(3, 3) R with R p = :func:`rotate` (p, axis, angle): cos a I + sin a [k]x + (1 - cos a) k k^T."""
+    """(3, 3) R turning by ``angle`` rad about the unit ``axis``: cos a I + sin a [k]x + (1 - cos a) k k^T."""
     cos, sin = math.cos(angle), math.sin(angle)
     k0, k1, k2 = axis
     cross = np.array([[0.0, -k2, k1], [k2, 0.0, -k0], [-k1, k0, 0.0]])
