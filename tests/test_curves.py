@@ -156,8 +156,7 @@ def test_set_replaces_a_value_with_a_curve_and_the_schema_describes_both_forms(t
     from pipeline.schema import scene_schema
 
     source = tmp_path / "jet.toml"
-    source.write_text('name = "jet"\nduration = 1.0\ndt = 0.01\nmax_particles = 1000\n'
-                      '[[emitters]]\nkind = "nozzle"\nposition = [0, 0, 0]\n')  # fmt: skip
+    source.write_text(JET)
     run_spec = scenes.load(source, ("emitters.0.rate={keys = [[0, 0], [1, 500]], interpolation = 'step'}",))
     rate = run_spec.scene.emitters[0].rate
     assert rate == Curve(((0.0, 0.0), (1.0, 500.0)), Interpolation.STEP, Ends.HOLD)
