@@ -245,13 +245,29 @@ MUTATIONS = {
     ),
     "launch moments uniform under a rate curve": (
         "sim/emit.py",
-        "    if not isinstance(rate, Track):\n        return begin + (end - begin) * u\n    r0",
-        "    if True:\n        return begin + (end - begin) * u\n    r0",
+        "    return max(rate.at(t), 0.0) if isinstance(rate, Track) else 1.0",
+        "    return 1.0",
     ),
     "curved values taken at the step's start": (
         "sim/emit.py",
-        "values = first + np.multiply.outer(share, last - first)",
-        "values = first + np.multiply.outer(0.0 * share, last - first)",
+        "        share = self.share if first.ndim == 1 else self.share[:, None]",
+        "        share = 0.0 * (self.share if first.ndim == 1 else self.share[:, None])",
+    ),
+    "a curved lip's or area's values taken at the step's start": (
+        "sim/emit.py",
+        "        return first + np.multiply.outer(self.share, last - first)",
+        "        return first + np.multiply.outer(0.0 * self.share, last - first)",
+    ),
+    "curved nozzles launched together all take the first's values": (
+        "sim/emit.py",
+        "        return first[self.owner] + share * (last - first)[self.owner]",
+        "        return first[0] + share * (last - first)[0]",
+    ),
+    "the movers' grid looks only in each move's middle cell": (
+        "sim/solids/sweep.py",
+        "            low[d] = min(max(int((middle[d] - reach - lo[d]) / size), 0), cells[d] - 1)\n"
+        "            high[d] = min(max(int((middle[d] + reach - lo[d]) / size), 0), cells[d] - 1)",
+        "            low[d] = min(max(int((middle[d] - lo[d]) / size), 0), cells[d] - 1)\n            high[d] = low[d]",
     ),
     "smooth curves as cubic splines": (
         "sim/curves.py",

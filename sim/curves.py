@@ -52,14 +52,21 @@ class Pieces:
             value = value * d + self.c[k, i]
         return value
 
+    @functools.cached_property
+    def _rows(self) -> list[list[list[float]]]:
+        """``c`` as floats by interval, then power, then component, for :meth:`one`."""
+        return np.transpose(self.c, (1, 0, 2)).tolist()
+
     def one(self, t: float) -> np.ndarray:
-        """(D,) at one time ``t`` in [x[0], x[-1]] (the same rule, without the arrays of N)."""
+        """(D,) at one time ``t`` in [x[0], x[-1]]: the same rule in Python floats (the same
+        IEEE operations, without numpy's per-call cost on arrays of three)."""
         i = min(max(bisect.bisect_right(self.breaks, t) - 1, 0), len(self.x) - 2)
         d = t - self.breaks[i]
-        value = self.c[0, i]
-        for k in range(1, len(self.c)):
-            value = value * d + self.c[k, i]
-        return value
+        powers = self._rows[i]
+        value = powers[0]
+        for power in powers[1:]:
+            value = [v * d + c for v, c in zip(value, power)]
+        return np.array(value)
 
 
 @dataclass(frozen=True)
@@ -124,9 +131,15 @@ class Track:
         if self.repeat:
             cycles = math.floor((t - self.first) / self.period)
             wrapped = self.first + (t - self.first) % self.period
-            return cycles * self.cumulative.one(self.last) + self.cumulative.one(wrapped)
+            return cycles * self._cycle + self.cumulative.one(wrapped)
         inside = self.cumulative.one(min(max(t, self.first), self.last))
         return inside + min(t - self.first, 0.0) * self.start_value + max(t - self.last, 0.0) * self.end_value
+
+    @functools.cached_property
+    def _cycle(self) -> np.ndarray:
+        """(D,) the integral over one repeat of the keys' span."""
+        assert self.cumulative is not None
+        return self.cumulative.one(self.last)
 
     def integral(self, a: float, b: float) -> Any:
         """The integral over [a, b] s (float for a scalar curve)."""
@@ -145,9 +158,12 @@ class Track:
 
 
 def _remembered(cache: dict, t: float, compute) -> Any:
-    """``compute(t)``, kept in ``cache`` with the one asked before it: a step's end is the next
-    step's start, so a curve asked at both ends of every step computes each time once."""
-    if t not in cache:
+    """``compute(t)``, kept in ``cache`` with the other time asked last (the least recently
+    asked goes): a step's end is the next step's start, so a curve asked at both ends of
+    every step, in either order, computes each time once."""
+    if t in cache:
+        cache[t] = cache.pop(t)  # now the most recent
+    else:
         if len(cache) >= 2:
             cache.pop(next(iter(cache)))
         cache[t] = compute(t)

@@ -15,6 +15,7 @@ O(dt^2) of the curve, exact for a linear one): two values a step per curve, howe
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -65,19 +66,43 @@ class Emitter(Protocol):
 
 @dataclass(frozen=True)
 class Launch:
-    """Drops launched at ``times`` (n,) s inside the step window [``begin``, ``end``]: a curve's
-    value at each, on the straight line between its values at the window's ends."""
+    """Drops launched at ``times`` (n,) s by K emitters: drop i by emitter ``owner[i]``, inside
+    its step window [``begin[k]``, ``end[k]``] (K,). A curve's value at each drop's moment is
+    on the straight line between its values at its emitter's window's ends."""
 
     times: np.ndarray
-    begin: float
-    end: float
+    begin: np.ndarray
+    end: np.ndarray
+    owner: np.ndarray
+
+    @classmethod
+    def of(cls, times: np.ndarray, begin: float, end: float) -> Launch:
+        """The drops of one emitter, launched at ``times`` inside [begin, end]."""
+        return cls(times, np.array([begin]), np.array([end]), np.zeros(len(times), dtype=np.intp))
+
+    @functools.cached_property
+    def share(self) -> np.ndarray:
+        """(n,) each drop's moment as a fraction of its window."""
+        begin, end = self.begin[self.owner], self.end[self.owner]
+        return (self.times - begin) / (end - begin)
 
     def value(self, track: Track) -> np.ndarray:
-        """(n,) for a scalar curve, else (n, D)."""
-        first, last = np.asarray(track.at(self.begin)), np.asarray(track.at(self.end))
-        share = (self.times - self.begin) / (self.end - self.begin)
-        values = first + np.multiply.outer(share, last - first)
-        return values
+        """One emitter's curve at the drops' moments: (n,) for a scalar curve, else (n, D)."""
+        first, last = np.asarray(track.at(self.begin[0])), np.asarray(track.at(self.end[0]))
+        return first + np.multiply.outer(self.share, last - first)
+
+    def along(self, emitters, name: str, plain) -> np.ndarray:
+        """Each drop's value of field ``name`` of its emitter (``emitters[owner]``): its curve
+        at the drop's moment, or ``plain(emitter)``; (n,) or (n, D)."""
+        first = np.array([_at(e, name, plain, t) for e, t in zip(emitters, self.begin)], dtype=float)
+        last = np.array([_at(e, name, plain, t) for e, t in zip(emitters, self.end)], dtype=float)
+        share = self.share if first.ndim == 1 else self.share[:, None]
+        return first[self.owner] + share * (last - first)[self.owner]
+
+
+def _at(emitter, name: str, plain, t: float):
+    track = emitter.tracks.get(name)
+    return plain(emitter) if track is None else track.at(t)
 
 
 def _now(emitter, name: str, launch: Launch | None):
@@ -107,15 +132,24 @@ def orthonormal_basis(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
     return w, u, np.cross(w, u)
 
 
-def sample_radius(
-    drops: DropSizeSpec, n: int, *, rng: np.random.Generator, median: np.ndarray | None = None
-) -> np.ndarray:
-    """(n,) m log-normal radii clipped to the spec's range (``median`` (n,) m: a curved
-    median at each drop's launch, the default range a quarter to four times it)."""
-    radius: Any = drops.radius if median is None else median  # a curve's median comes as ``median``
+def sample_radius(drops: DropSizeSpec, n: int, *, rng: np.random.Generator) -> np.ndarray:
+    """(n,) m log-normal radii clipped to the spec's range (a steady median)."""
+    radius = float(drops.radius)  # type: ignore[arg-type]  # a curved median is launched_radius's
     low = drops.min_radius or radius / 4
     high = drops.max_radius if np.isfinite(drops.max_radius) else radius * 4
     return np.clip(radius * np.exp(drops.spread * rng.standard_normal(n)), low, high)
+
+
+def launched_radius(emitters, launch: Launch, *, rng: np.random.Generator) -> np.ndarray:
+    """(n,) m radii of drops of curved ``emitters``: :func:`sample_radius`'s law with each
+    drop's own emitter's spread and range, about its median at the drop's moment (a curved
+    median's default range a quarter to four times it)."""
+    median = launch.along(emitters, "drops.radius", lambda e: e.drops.radius)
+    spec = lambda get: np.array([get(e.drops) for e in emitters], dtype=float)[launch.owner]  # noqa: E731
+    low = spec(lambda d: d.min_radius)
+    high = spec(lambda d: d.max_radius)
+    low, high = np.where(low > 0, low, median / 4), np.where(np.isfinite(high), high, median * 4)
+    return np.clip(median * np.exp(spec(lambda d: d.spread) * rng.standard_normal(len(median))), low, high)
 
 
 @dataclass(frozen=True)
@@ -133,24 +167,43 @@ class Nozzle:
     tracks: dict[str, Track]
 
     def sample(self, n: int, *, rng: np.random.Generator, launch: Launch | None = None):
-        w, u, v = self.basis
-        if "direction" in self.tracks and launch is not None:
-            w, u, v = orthonormal_basis(_now(self, "direction", launch))
-        cos_spread = self.cos_spread
-        if "spread_deg" in self.tracks and launch is not None:
-            cos_spread = np.cos(np.radians(_now(self, "spread_deg", launch)))
-        # Uniform on the spherical cap of half-angle spread about w.
-        cos_theta = 1.0 - rng.random(n) * (1.0 - cos_spread)
-        sin_theta = np.sqrt(np.maximum(0.0, 1.0 - cos_theta**2))
-        phi = rng.random(n) * 2 * np.pi
-        directions = (
-            cos_theta[:, None] * w + (sin_theta * np.cos(phi))[:, None] * u + (sin_theta * np.sin(phi))[:, None] * v
-        )
-        speed = _now(self, "speed", launch) * (1.0 + self.speed_jitter * rng.standard_normal(n))
-        rho = self.nozzle_radius * np.sqrt(rng.random(n))
-        psi = rng.random(n) * 2 * np.pi
-        positions = _now(self, "position", launch) + (rho * np.cos(psi))[:, None] * u + (rho * np.sin(psi))[:, None] * v
-        return positions, directions * np.maximum(speed, 0.0)[:, None]
+        if launch is not None:
+            return sample_nozzles((self,), launch, rng=rng)
+        steady = (self.cos_spread, self.speed, self.speed_jitter, self.nozzle_radius, self.position)
+        return nozzle_draws(n, rng, self.basis, *steady)
+
+
+def sample_nozzles(nozzles, launch: Launch, *, rng: np.random.Generator):
+    """The drops of curved ``nozzles`` (:attr:`Launch.owner` indexes them) in one pass: each
+    drop's direction, spread, speed and position at its moment, then :func:`nozzle_draws`."""
+    per = lambda get: np.array([get(e) for e in nozzles], dtype=float)[launch.owner]  # noqa: E731
+    basis = orthonormal_basis(launch.along(nozzles, "direction", lambda e: e.basis[0]))
+    spread = launch.along(nozzles, "spread_deg", lambda e: 0.0)
+    curved_spread = per(lambda e: "spread_deg" in e.tracks) > 0
+    cos_spread = np.where(curved_spread, np.cos(np.radians(spread)), per(lambda e: e.cos_spread))
+    speed = launch.along(nozzles, "speed", lambda e: e.speed)
+    position = launch.along(nozzles, "position", lambda e: e.position)
+    jitter, disc = per(lambda e: e.speed_jitter), per(lambda e: e.nozzle_radius)
+    return nozzle_draws(len(launch.times), rng, basis, cos_spread, speed, jitter, disc, position)
+
+
+def nozzle_draws(n: int, rng: np.random.Generator, basis, cos_spread, speed, speed_jitter, nozzle_radius, position):
+    """(n, 3) positions and velocities of nozzle drops: directions uniform on the spherical cap
+    of half-angle spread about ``basis``'s w (cos_spread), speeds jittered, launched from a disc
+    of ``nozzle_radius`` about ``position``. Each value is one nozzle's (a float, (3,)) or the
+    drops' own ((n,), (n, 3)): one nozzle, or the drops of many in one pass."""
+    w, u, v = basis
+    cos_theta = 1.0 - rng.random(n) * (1.0 - cos_spread)
+    sin_theta = np.sqrt(np.maximum(0.0, 1.0 - cos_theta**2))
+    phi = rng.random(n) * 2 * np.pi
+    directions = (
+        cos_theta[:, None] * w + (sin_theta * np.cos(phi))[:, None] * u + (sin_theta * np.sin(phi))[:, None] * v
+    )
+    speed = speed * (1.0 + speed_jitter * rng.standard_normal(n))
+    rho = nozzle_radius * np.sqrt(rng.random(n))
+    psi = rng.random(n) * 2 * np.pi
+    positions = position + (rho * np.cos(psi))[:, None] * u + (rho * np.sin(psi))[:, None] * v
+    return positions, directions * np.maximum(speed, 0.0)[:, None]
 
 
 @dataclass(frozen=True)
@@ -308,19 +361,24 @@ def emission_counts(emitters, carry: np.ndarray, t0: float, dt: float) -> tuple[
     return counts, new_carry, windows
 
 
-def _moments(emitter: Emitter, begin: float, end: float, u: np.ndarray) -> np.ndarray:
-    """Launch moments in [begin, end) s for uniform fractions ``u``: uniform for a steady rate;
-    for a rate curve, distributed as its straight line r0 + (r1 - r0) s between its values at
-    the window's ends (the inverse of that cumulative, s = u (r0 + r1) / (r0 + sqrt(r0^2 +
-    u (r1^2 - r0^2))), written without the difference r1 - r0 in a denominator)."""
+def _rate_at(emitter: Emitter, t: float) -> float:
     rate = emitter.rate
-    if not isinstance(rate, Track):
-        return begin + (end - begin) * u
-    r0, r1 = max(rate.at(begin), 0.0), max(rate.at(end), 0.0)
-    if not r0 + r1 > 0:
-        return begin + (end - begin) * u
+    return max(rate.at(t), 0.0) if isinstance(rate, Track) else 1.0
+
+
+def _moments(emitters, owner: np.ndarray, begin: np.ndarray, end: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Launch moments for uniform fractions ``u`` (n,) of drops of ``emitters[owner]`` inside
+    their windows [begin, end] (K,) s: uniform for a steady rate; for a rate curve,
+    distributed as its straight line r0 + (r1 - r0) s between its values at the window's
+    ends (the inverse of that cumulative, s = u (r0 + r1) / (r0 + sqrt(r0^2 + u (r1^2 -
+    r0^2))), written without the difference r1 - r0 in a denominator; a steady rate is the
+    line r0 = r1, s = u)."""
+    r0 = np.array([_rate_at(e, t) for e, t in zip(emitters, begin)])[owner]
+    r1 = np.array([_rate_at(e, t) for e, t in zip(emitters, end)])[owner]
+    still = ~(r0 + r1 > 0)  # a rate curve at zero at both ends: uniform
+    r0, r1 = np.where(still, 1.0, r0), np.where(still, 1.0, r1)
     share = u * (r0 + r1) / (r0 + np.sqrt(r0 * r0 + u * (r1 * r1 - r0 * r0)))
-    return begin + (end - begin) * share
+    return begin[owner] + (end - begin)[owner] * share
 
 
 def launch(model: Model, state: State, paths: Paths, dt: float, *, rng) -> dict[str, int]:
@@ -328,31 +386,43 @@ def launch(model: Model, state: State, paths: Paths, dt: float, *, rng) -> dict[
 
     Each new drop's flight starts at its launch position, velocity and moment (a fraction of
     the step, in ``paths``); the motion then carries it to the end of the step. Drops beyond
-    the water capacity are counted, not made. Returns the step's counts.
+    the water capacity are counted, not made. Steady emitters launch in the scene's order;
+    then the curved ones: every curved nozzle's drops in one pass (a fountain show's dozens
+    of jets cost one set of array operations, not one each), then each curved lip and area.
+    Returns the step's counts.
     """
     water = state.water
     t0 = state.time
     counts, state.emitter_carry, windows = emission_counts(model.emitters, state.emitter_carry, t0, dt)
     emitted = refused = 0
-    for emitter, count, (begin, end) in zip(model.emitters, counts, windows):
-        room = water.capacity - water.count
+    nozzles: list[tuple] = []
+    others: list[tuple] = []
+    for emitter, count, window in zip(model.emitters, counts, windows):
+        room = water.capacity - water.count - emitted
         if count > room:
             refused += count - room
             count = room
         if count <= 0:
             continue
-        if emitter.tracks:  # curved: the moments first, every curved value taken at its drop's
-            moment = _moments(emitter, begin, end, rng.random(count))
-            at = Launch(moment, begin, end)
-            position, velocity = emitter.sample(count, rng=rng, launch=at)
-            radius_track = emitter.tracks.get("drops.radius")
-            median = None if radius_track is None else at.value(radius_track)
-            radius = sample_radius(emitter.drops, count, rng=rng, median=median)
-        else:
-            position, velocity = emitter.sample(count, rng=rng)
-            radius = sample_radius(emitter.drops, count, rng=rng)
-            moment = begin + (end - begin) * rng.random(count)
+        emitted += count
+        if emitter.tracks:
+            (nozzles if isinstance(emitter, Nozzle) else others).append((emitter, count, window))
+            continue
+        position, velocity = emitter.sample(count, rng=rng)
+        radius = sample_radius(emitter.drops, count, rng=rng)
+        moment = window[0] + (window[1] - window[0]) * rng.random(count)
         rows = state.add_water(position, velocity, radius, model.water_mass(radius))
         paths.emitted(rows, position, velocity, np.clip((moment - t0) / dt, 0.0, 1.0))
-        emitted += count
+    for group in ([nozzles] if nozzles else []) + [[one] for one in others]:
+        emitters = tuple(e for e, _, _ in group)
+        owner = np.repeat(np.arange(len(group)), [count for _, count, _ in group])
+        begin, end = np.array([w[0] for _, _, w in group]), np.array([w[1] for _, _, w in group])
+        at = Launch(_moments(emitters, owner, begin, end, rng.random(len(owner))), begin, end, owner)
+        if len(group) > 1:
+            position, velocity = sample_nozzles(emitters, at, rng=rng)
+        else:
+            position, velocity = emitters[0].sample(len(owner), rng=rng, launch=at)
+        radius = launched_radius(emitters, at, rng=rng)
+        rows = state.add_water(position, velocity, radius, model.water_mass(radius))
+        paths.emitted(rows, position, velocity, np.clip((at.times - t0) / dt, 0.0, 1.0))
     return {EMITTED: emitted, OVERFLOW_EMISSION: refused}

@@ -124,13 +124,69 @@ def test_curved_emitter_values_are_taken_at_each_drops_launch_moment(rng):
                             "spread_deg": 0, "direction": [[0, [0, 0, 1]], [1, [1, 0, 0]]]}])  # fmt: skip
     nozzle = emit.compile_emitter(spec.emitters[0])
     times = rng.uniform(0.0, 1.0, 500)
-    position, velocity = nozzle.sample(500, rng=rng, launch=emit.Launch(times, 0.0, 1.0))
+    position, velocity = nozzle.sample(500, rng=rng, launch=emit.Launch.of(times, 0.0, 1.0))
     np.testing.assert_allclose(position[:, 0], 2 * times, atol=1e-12)
     speed = PchipInterpolator([0, 1], [1, 9])(times)
     np.testing.assert_allclose(np.linalg.norm(velocity, axis=1), speed, rtol=1e-12)
     direction = np.column_stack([times, np.zeros(500), 1 - times])
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     np.testing.assert_allclose(velocity / speed[:, None], direction, atol=1e-12)
+
+
+def test_curved_nozzles_launched_together_each_follow_their_own_curves():
+    # Curved nozzles launch in one pass: every drop must still take its own nozzle's values at
+    # its own moment (s: the fraction of the 0.1 s step): nozzle k sits at x = k (a drop's
+    # owner), launches straight up at speed (k + 1)(1 + s) (the third: steady speed 2, a
+    # spread curve 0 -> 40 deg) with radius (k + 1) mm (the first: a median curve 1 -> 2 mm),
+    # no jitter, each from a rate curve 2000 (k + 1) -> 4000 /s.
+    def nozzle(k, **values):
+        return {"kind": "nozzle", "position": [k, 0, 0], "direction": [0, 0, 1], "nozzle_radius": 0,
+                "speed_jitter": 0, "spread_deg": 0, "rate": [[0, 2000 * (k + 1)], [0.1, 4000]],
+                "drops": {"radius": (k + 1) * 1e-3, "spread": 0}} | values  # fmt: skip
+
+    speed = lambda k: [[0, k + 1], [0.1, 2 * (k + 1)]]  # noqa: E731
+    spec = quiet(dt=0.1, duration=1.0, max_particles=10_000, physics={"gravity": [0, 0, 0], "drag": False},
+                 emitters=[nozzle(0, speed=speed(0), drops={"radius": [[0, 1e-3], [0.1, 2e-3]], "spread": 0}),
+                           nozzle(1, speed=speed(1)), nozzle(2, speed=2.0, spread_deg=[[0, 0], [0.1, 40]])])  # fmt: skip
+    model, state = sim.build(spec, rng=np.random.default_rng(3))
+    paths = sim.paths.Paths.of(state.water)
+    emit.launch(model, state, paths, 0.1, rng=np.random.default_rng(4))
+    n = paths.count
+    assert n == 300 + 400 + 500  # each rate's integral over the step: 0.1 (2000 (k + 1) + 4000) / 2
+    owner, t = np.rint(paths.start[:n, 0]).astype(int), paths.launch[:n]
+    water = state.water
+    fast = np.linalg.norm(water.velocity[:n], axis=1)
+    for k in (0, 1):
+        mine = owner == k
+        assert mine.sum() == (300, 400)[k]
+        np.testing.assert_allclose(fast[mine], (k + 1) * (1 + t[mine]), rtol=1e-12)
+        np.testing.assert_allclose(water.velocity[:n][mine, :2], 0.0, atol=1e-12)  # straight up
+    np.testing.assert_allclose(water.radius[:n][owner == 0], 1e-3 * (1 + t[owner == 0]), rtol=1e-12)
+    np.testing.assert_allclose(water.radius[:n][owner == 1], 2e-3, rtol=1e-12)
+    third = owner == 2
+    np.testing.assert_allclose(fast[third], 2.0, rtol=1e-12)
+    angle = np.degrees(np.arccos(np.clip(water.velocity[:n][third, 2] / 2.0, -1, 1)))
+    assert np.all(angle <= 40 * t[third] + 1e-6) and angle.max() > 20  # inside the cone of its moment
+
+
+def test_a_curved_lip_and_area_take_their_values_at_each_drops_moment(rng):
+    # A crest along y raised by offset z = 2 s over the unit step fraction s, speed 1 + s
+    # outward (+x: right of walking +y), and a rain area whose centre slides to x = 4 s falling at -(1 + 3 s) m/s:
+    # no jitter, no thickness, so each drop's launch fixes its moment's values exactly.
+    lip = {"kind": "lip", "points": [[0, 0, 0], [0, 1, 0]], "jitter": 0, "thickness": 0,
+           "offset": [[0, [0, 0, 0]], [1, [0, 0, 2]]], "speed": [[0, 1], [1, 2]]}  # fmt: skip
+    area = {"kind": "area", "center": [[0, [0, 0, 5]], [1, [4, 0, 5]]], "size": [0.5, 0.5], "jitter": 0,
+            "velocity": [[0, [0, 0, -1]], [1, [0, 0, -4]]]}  # fmt: skip
+    spec = quiet(emitters=[lip, area])
+    times = rng.uniform(0.0, 1.0, 400)
+    for compiled in map(emit.compile_emitter, spec.emitters):
+        position, velocity = compiled.sample(400, rng=rng, launch=emit.Launch.of(times, 0.0, 1.0))
+        if isinstance(compiled, emit.Lip):
+            np.testing.assert_allclose(position[:, 2], 2 * times, atol=1e-12)
+            np.testing.assert_allclose(velocity, np.column_stack([1 + times, 0 * times, 0 * times]), atol=1e-12)
+        else:
+            assert np.all(np.abs(position[:, 0] - 4 * times) <= 0.25 + 1e-12)
+            np.testing.assert_allclose(velocity[:, 2], -(1 + 3 * times), atol=1e-12)
 
 
 def test_a_wind_follows_its_speed_and_direction_curves():

@@ -173,3 +173,30 @@ def test_a_pool_whose_level_rises_takes_a_drop_resting_above_it():
     rejected = dict(pool, level=[[0, 0.0], [1, 60.0]])
     with pytest.raises(sim.SpecError, match="at level 0 to 60 m must lie inside the bounds"):
         quiet(solids=[rejected])
+
+
+def test_the_movers_broad_phase_finds_every_pair_a_brute_force_finds(rng):
+    # balls_near bins many movers' swept balls in a grid: it must find exactly the (drop, ball)
+    # pairs with |middle - centre| - half < ball + r (the bound's 1e-9 slack aside), for balls
+    # of very different sizes and moves from slow to far longer than a cell.
+    from sim.solids.sweep import balls_near
+
+    n, b = 3000, 60
+    centre = rng.uniform(-5, 5, (b, 3))
+    ball = np.exp(rng.uniform(np.log(0.01), np.log(1.5), b))
+    start = rng.uniform(-7, 7, (n, 3))
+    path = rng.normal(0, 1, (n, 3)) * np.exp(rng.uniform(np.log(1e-3), np.log(4.0), n))[:, None]
+    radius = rng.uniform(1e-4, 0.05, n)
+    index = np.flatnonzero(rng.random(n) < 0.8)
+    row, mover = np.empty(1, dtype=np.int64), np.empty(1, dtype=np.int64)
+    found = balls_near(centre, ball, index, start, path, radius, row, mover)  # counted beyond the room
+    row, mover = np.empty(found, dtype=np.int64), np.empty(found, dtype=np.int64)
+    assert balls_near(centre, ball, index, start, path, radius, row, mover) == found
+    middle, half = start[index] + 0.5 * path[index], 0.5 * np.linalg.norm(path[index], axis=1)
+    gap = np.linalg.norm(middle[:, None] - centre[None], axis=2) - half[:, None] - ball - radius[index][:, None]
+    got = set(zip(row.tolist(), mover.tolist()))
+    assert len(got) == found  # each pair once
+    inside = {(int(index[i]), int(j)) for i, j in zip(*np.nonzero(gap < -1e-6))}
+    outside = {(int(index[i]), int(j)) for i, j in zip(*np.nonzero(gap > 1e-6))}
+    assert inside <= got and not (got & outside)
+    assert len(inside) > 300 and len(outside) > 100_000  # both sides of the bound are tried

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -93,7 +93,7 @@ class Frames:
     """The step's poses of the moving solids as arrays over them (M,), so that many (point,
     solid) pairs move between the world and the solids' frames in one pass; and the balls that
     hold each solid over the whole step (its body's ball at mid-step, grown by half the path of
-    its centre: its shift plus its arc; inf for a plane), with a tree over the bounded ones."""
+    its centre: its shift plus its arc; inf for a plane)."""
 
     axis: np.ndarray  # (M, 3)
     pivot: np.ndarray  # (M, 3)
@@ -105,13 +105,10 @@ class Frames:
     centre: np.ndarray  # (M, 3) m, the swept balls
     radius: np.ndarray  # (M,) m
     bounded: np.ndarray  # indices of the movers whose ball is finite
-    tree: Any  # cKDTree over centre[bounded]
 
     @classmethod
     def at(cls, movers: tuple[Rigid, ...], t0: float, dt: float) -> Frames:
         """The poses over the step [t0, t0 + dt]."""
-        from scipy.spatial import cKDTree
-
         column = lambda get: np.array([get(m) for m in movers], dtype=float)  # noqa: E731
         axis, pivot = column(lambda m: m.axis).reshape(-1, 3), column(lambda m: m.pivot).reshape(-1, 3)
         angle0, angle1 = column(lambda m: m.turned(t0)), column(lambda m: m.turned(t0 + dt))
@@ -125,8 +122,7 @@ class Frames:
         travel = np.sqrt(np.einsum("ij,ij->i", shift1 - shift0, shift1 - shift0))
         radius = reach + 0.5 * (travel + radial * np.abs(angle1 - angle0)) + 1e-9 * (1.0 + reach)
         bounded = np.flatnonzero(np.isfinite(radius))
-        tree = cKDTree(middle[bounded]) if len(bounded) else None
-        return cls(axis, pivot, angle0, angle1, shift0, shift1, dt, middle, radius, bounded, tree)
+        return cls(axis, pivot, angle0, angle1, shift0, shift1, dt, middle, radius, bounded)
 
     def _pose(self, which: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         a0, a1 = self.angle0[which], self.angle1[which]

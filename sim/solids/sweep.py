@@ -329,21 +329,117 @@ def movers_near(frames, start: np.ndarray, path: np.ndarray, radius: np.ndarray,
     index = np.flatnonzero(active)
     if len(index) == 0:
         return
-    middle = start[index] + 0.5 * path[index]
-    half = 0.5 * np.sqrt(np.einsum("ij,ij->i", path[index], path[index]))
-    balls = frames.radius[bounded]
-    reach = float(balls.max() + half.max() + radius[index].max())
-    pairs = build_tree(middle).sparse_distance_matrix(frames.tree, reach * (1 + 1e-9) + 1e-9, output_type="ndarray")
-    i, j = pairs["i"], pairs["j"]
-    # The exact bound: |middle - centre| - half < ball + r (with near_sphere's slack).
-    close = pairs["v"] - half[i] < (balls[j] + radius[index[i]]) * (1 + 1e-9) + 1e-9
-    i, j = i[close], j[close]
-    order = np.lexsort((i, j))
-    i, j = i[order], j[order]
-    bounds = np.searchsorted(j, np.arange(len(bounded) + 1))
+    centre, balls = frames.centre[bounded], frames.radius[bounded]
+    capacity = 4 * len(index) + 64
+    while True:  # pairs beyond the capacity are counted, not written: grow and ask again
+        row, mover = np.empty(capacity, dtype=np.int64), np.empty(capacity, dtype=np.int64)
+        found = balls_near(centre, balls, index, start, path, radius, row, mover)
+        if found <= capacity:
+            break
+        capacity = found
+    # Found by drop (ascending) and then by ball: a stable sort by ball keeps each one's rows ascending.
+    order = np.argsort(mover[:found], kind="stable")
+    row, mover = row[:found][order], mover[:found][order]
+    bounds = np.searchsorted(mover, np.arange(len(bounded) + 1))
     for n, k in enumerate(bounded):
         if bounds[n + 1] > bounds[n]:
-            yield int(k), index[i[bounds[n] : bounds[n + 1]]]
+            yield int(k), row[bounds[n] : bounds[n + 1]]
+
+
+#: Cells a side, at most, of the grid :func:`balls_near` bins the balls in.
+GRID_CELLS = 64
+
+
+@kernel(int64(F2, F1, I1, F2, F2, F1, I1, I1))
+def balls_near(centre, ball, index, start, path, radius, row, mover) -> int:
+    """The (row, ball) pairs, rows from ``index``, whose move from ``start`` by ``path`` (N, 3)
+    may bring a drop of ``radius`` within reach of ball b (``centre`` (B, 3), radius ``ball``
+    (B,)): |middle - centre| - half < ball + r, with middle the move's midpoint and half half
+    its length (a relative slack of 1e-9: the caller's test is exact). Written to ``row`` and
+    ``mover`` by row (in ``index``'s order) and then by ball; returns how many there are
+    (beyond the arrays' length, counted only).
+
+    The balls are binned in a uniform grid of at most GRID_CELLS a side over their bounding
+    box (cells at least the largest ball's diameter), each in every cell its box meets; a
+    move looks in the cells its own box meets, each ball once. Overlapping intervals meet a
+    common cell (the cell of a shared point: the binning is monotonic), so no pair is lost."""
+    count = len(ball)
+    slack = 2e-9
+    lo = np.empty(3)
+    hi = np.empty(3)
+    for d in range(3):
+        lo[d] = np.inf
+        hi[d] = -np.inf
+    largest = 0.0
+    for b in range(count):
+        grown = ball[b] * (1 + slack) + slack
+        largest = max(largest, grown)
+        for d in range(3):
+            lo[d] = min(lo[d], centre[b, d] - grown)
+            hi[d] = max(hi[d], centre[b, d] + grown)
+    size = 2 * largest
+    for d in range(3):
+        size = max(size, (hi[d] - lo[d]) / GRID_CELLS)
+    cells = np.empty(3, dtype=np.int64)
+    for d in range(3):
+        cells[d] = min(int((hi[d] - lo[d]) / size) + 1, GRID_CELLS)
+    first = np.zeros(cells[0] * cells[1] * cells[2] + 1, dtype=np.int64)
+    span = np.empty((count, 6), dtype=np.int64)
+    for b in range(count):  # each ball's cell range, and the count per cell
+        grown = ball[b] * (1 + slack) + slack
+        for d in range(3):
+            span[b, d] = min(max(int((centre[b, d] - grown - lo[d]) / size), 0), cells[d] - 1)
+            span[b, 3 + d] = min(max(int((centre[b, d] + grown - lo[d]) / size), 0), cells[d] - 1)
+        for x in range(span[b, 0], span[b, 3] + 1):
+            for y in range(span[b, 1], span[b, 4] + 1):
+                for z in range(span[b, 2], span[b, 5] + 1):
+                    first[(x * cells[1] + y) * cells[2] + z + 1] += 1
+    for c in range(len(first) - 1):
+        first[c + 1] += first[c]
+    filled = first[:-1].copy()
+    members = np.empty(first[-1], dtype=np.int64)
+    for b in range(count):
+        for x in range(span[b, 0], span[b, 3] + 1):
+            for y in range(span[b, 1], span[b, 4] + 1):
+                for z in range(span[b, 2], span[b, 5] + 1):
+                    c = (x * cells[1] + y) * cells[2] + z
+                    members[filled[c]] = b
+                    filled[c] += 1
+    seen = np.full(count, -1, dtype=np.int64)
+    middle = np.empty(3)
+    low = np.empty(3, dtype=np.int64)
+    high = np.empty(3, dtype=np.int64)
+    found = 0
+    for n in range(len(index)):
+        i = index[n]
+        half = 0.5 * (path[i, 0] * path[i, 0] + path[i, 1] * path[i, 1] + path[i, 2] * path[i, 2]) ** 0.5
+        reach = half + radius[i] * (1 + slack) + slack
+        inside = True
+        for d in range(3):
+            middle[d] = start[i, d] + 0.5 * path[i, d]
+            if middle[d] + reach < lo[d] or middle[d] - reach > hi[d]:
+                inside = False
+            low[d] = min(max(int((middle[d] - reach - lo[d]) / size), 0), cells[d] - 1)
+            high[d] = min(max(int((middle[d] + reach - lo[d]) / size), 0), cells[d] - 1)
+        if not inside:
+            continue
+        for x in range(low[0], high[0] + 1):
+            for y in range(low[1], high[1] + 1):
+                for z in range(low[2], high[2] + 1):
+                    c = (x * cells[1] + y) * cells[2] + z
+                    for m in range(first[c], first[c + 1]):
+                        b = members[m]
+                        if seen[b] == n:
+                            continue
+                        seen[b] = n
+                        r0, r1, r2 = middle[0] - centre[b, 0], middle[1] - centre[b, 1], middle[2] - centre[b, 2]
+                        distance = (r0 * r0 + r1 * r1 + r2 * r2) ** 0.5
+                        if distance - half < (ball[b] + radius[i]) * (1 + 1e-9) + 1e-9:
+                            if found < len(row):
+                                row[found] = i
+                                mover[found] = b
+                            found += 1
+    return found
 
 
 #: Barycentric tolerance of the inside-the-triangle test.
