@@ -236,15 +236,18 @@ def resolve(model: Model, state: State, paths: Paths, search: StepSearch, dt: fl
         rounds += 1
         log.record(struck, met)
         # ... and the drops they sent on new paths are tested again, against solids and drops.
-        changed = np.unique(np.concatenate([struck.changed, met.changed]))
-        moved = np.union1d(moved, changed)
+        is_changed = np.zeros(water.count, dtype=bool)  # a mask, not isin: one gather per test
+        is_changed[struck.changed] = True
+        is_changed[met.changed] = True
+        changed = np.flatnonzero(is_changed)
         paths.moved[changed] = True
-        kept = ~take_hit & ~np.isin(hits.rows, changed)
+        moved = np.flatnonzero(paths.moved[: water.count])  # every row a contact changed this step
+        kept = ~take_hit & ~is_changed[hits.rows]
         hits = hits.take(kept).join(_solid_hits(model, paths, changed, radius))
         if rounds < MAX_ROUNDS:
-            kept = ~take_pair & ~np.isin(touches.i, changed) & ~np.isin(touches.j, changed)
+            kept = ~take_pair & ~is_changed[touches.i] & ~is_changed[touches.j]
             kept &= ~paths.absorbed[touches.i] & ~paths.absorbed[touches.j]  # a drop taken meets no other
-            fresh = _candidates_near(search, paths, radius, changed[paths.active(changed)], moved)
+            fresh = _candidates_near(search, paths, radius, changed[paths.active(changed)], moved, is_changed)
             touches = touches.take(kept).join(_touches(fresh, paths, radius))
     _fall_on(model, water, paths, log, np.setdiff1d(moved, stopped), dt)
     count = water.count
@@ -303,11 +306,12 @@ def _fall_on(model: Model, water, paths: Paths, log: _Log, rows: np.ndarray, dt:
 
 
 def _candidates_near(
-    search: StepSearch, paths: Paths, radius: np.ndarray, changed: np.ndarray, moved: np.ndarray
+    search: StepSearch, paths: Paths, radius: np.ndarray, changed: np.ndarray, moved: np.ndarray, is_changed
 ) -> np.ndarray:
-    """(P, 2) candidate pairs of drops on new paths (``changed``) with any other drop: the
-    searched drops near them whose paths are still the searched ones, and the ``moved``
-    drops (whose paths changed in this step, split children among them)."""
+    """(P, 2) candidate pairs of drops on new paths (``changed``; ``is_changed`` (N,) bool
+    marks the round's changed rows) with any other drop: the searched drops near them whose
+    paths are still the searched ones, and the ``moved`` drops (whose paths changed in this
+    step, split children among them)."""
     if len(changed) == 0 or not search.enabled:
         return np.zeros((0, 2), dtype=np.intp)
     centre, reach = search.frame(*paths.lines(changed), radius[changed])
@@ -319,5 +323,5 @@ def _candidates_near(
     if len(moving) > 1:
         centre, reach = search.frame(*paths.lines(moving), radius[moving])
         among = moving[search.among(centre, reach)]
-        found.append(among[np.isin(among[:, 0], changed) | np.isin(among[:, 1], changed)])
+        found.append(among[is_changed[among[:, 0]] | is_changed[among[:, 1]]])
     return unique_pairs(np.concatenate(found))
