@@ -406,13 +406,21 @@ def check(
         documents[name] = document
         return document
 
-    measured = measure(paths, overrides, lambda spec: required(spec.scene.name, "")["seeds"], run_members)
-    differences = []
-    for name, (_, runs, identity) in measured.items():
-        document = required(name, "scene ")
+    def comparable(name: str, identity: Identity, what: str) -> dict:
+        document = required(name, what)
         refused = mismatch(document, *identity)
         if refused and not force:
             where = folder / (name + ".json")
             raise CheckError(f"{where}: cannot compare {name!r}: {refused} (--force compares anyway)")
-        differences.extend(compare(document, runs))
+        return document
+
+    def seeds_of(spec: scenes.RunSpec) -> list[int]:
+        # Refused before anything runs: the scene's hash, duration and overrides are known now.
+        identity = (spec.source_hash, spec.scene.step_count * spec.scene.dt, tuple(overrides or ()))
+        return comparable(spec.scene.name, identity, "")["seeds"]
+
+    measured = measure(paths, overrides, seeds_of, run_members)
+    differences = []
+    for name, (_, runs, identity) in measured.items():
+        differences.extend(compare(comparable(name, identity, "scene "), runs))
     return differences, len(measured)

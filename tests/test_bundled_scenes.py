@@ -18,13 +18,16 @@ BUNDLED = sorted(p.stem for p in SCENES.glob("*.toml"))
 
 
 def simulate(name: str) -> dict:
+    """The scene's whole run, stepped as a run steps it (:class:`sim.Simulation`: its pair
+    lists kept between steps; the events are those of bare steps, only sooner)."""
     spec = scenes.load(SCENES / f"{name}.toml").scene
     rng = np.random.default_rng(spec.seed)
     model, state = sim.build(spec, rng=rng)
     totals: dict[str, float] = {}
     impacts_by_solid = np.zeros(model.solids.count, dtype=int)
+    simulation = sim.Simulation(model, state, rng)
     for _ in range(spec.step_count):
-        result = sim.step(model, state, spec.dt, rng=rng)
+        result = simulation.step()
         state = result.state
         for key, value in sim.step_statistics(state, result.events).items():
             totals[key] = totals.get(key, 0) + value
@@ -105,9 +108,9 @@ def test_veil_wind_blows_sparse_drops_further_than_the_dense_sheet():
     spec = scenes.load(SCENES / "veil.toml").scene
     rng = np.random.default_rng(spec.seed)
     model, state = sim.build(spec, rng=rng)
-    for _ in range(300):
-        state = sim.step(model, state, spec.dt, rng=rng).state
-    water = state.water
+    simulation = sim.Simulation(model, state, rng)
+    simulation.run(300)
+    water = simulation.state.water
     fallen = water.live("position")[:, 2] < 6.0
     drift = water.live("position")[fallen, 1]
     # The wind is +y: the front of the drift distribution is far ahead of the sheet's middle.

@@ -339,11 +339,14 @@ def test_sweep_on_a_dask_cluster_matches_the_process_pool(tmp_path):
 # --- baselines and checks ----------------------------------------------------------------------
 
 
-def test_check_passes_on_the_stored_baselines_and_refuses_other_overrides():
-    # The stored baseline of the quickest bundled scene matches (exactly on the CPU it was made
-    # on, by the band elsewhere; CI's `falls check scenes/` covers them all); a regression is
-    # shown on a short baseline in the next test.
-    result = falls("check", SCENES / "fountain.toml", "--baseline", ROOT / "baselines")
+def test_check_passes_on_a_matching_baseline_and_refuses_other_overrides(tmp_path):
+    # A baseline of the same scene text, duration and overrides matches, and says so in one
+    # line (CI's `falls check scenes/ --baseline baselines` runs the stored ones in full); one
+    # made without the runs' overrides is refused before anything runs. A regression is shown
+    # on a short baseline in the next tests.
+    folder, short = tmp_path / "baselines", ("--set", "duration=0.2")
+    assert falls("baseline", SCENES / "fountain.toml", "--baseline", folder, "--seeds", 1, *short).exit_code == 0
+    result = falls("check", SCENES / "fountain.toml", "--baseline", folder, *short)
     assert result.exit_code == 0, result.output
     assert result.output.strip().endswith("match the baselines")
     assert "┃" not in result.output  # no empty table when everything matched

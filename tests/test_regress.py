@@ -6,6 +6,9 @@ import os
 import subprocess
 import sys
 
+import pytest
+from conftest import ROOT, SCENES
+
 from pipeline import regress
 
 RUNS = {3: {"impacts": 100.0, "mass_water": 0.5}, 4: {"impacts": 110.0, "mass_water": 0.52}}
@@ -49,3 +52,13 @@ def test_exact_on_the_same_platform_and_by_the_band_elsewhere():
         differences = regress.compare(elsewhere, last_bits)
         assert {d.mode for d in differences} == {"band"} and not any(d.failed for d in differences)
         assert [d.statistic for d in regress.compare(elsewhere, changed) if d.failed] == ["impacts"]
+
+
+def test_a_check_that_cannot_compare_is_refused_before_anything_runs():
+    # The scene's hash, duration and overrides are known before its runs: a baseline they do
+    # not match is refused at once, not after minutes of seeds.
+    def never(members):
+        raise AssertionError(f"ran {len(members)} members")
+
+    with pytest.raises(regress.CheckError, match=r"cannot compare 'fountain'.*bounce_speed=3"):
+        regress.check([SCENES / "fountain.toml"], ROOT / "baselines", ["collision.bounce_speed=3"], never)
