@@ -12,6 +12,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import bench_cold_start
 import bench_scenes
 import bench_step
+import profile_scenes
 
 pytestmark = pytest.mark.slow
 
@@ -28,6 +29,16 @@ def test_bench_scenes_measures_a_bundled_scene_with_and_without_recording():
     row = bench_scenes.measure(SCENES / "fountain.toml", threads=1, duration=0.2, profile=3)
     assert row["bare"] > 0 and row["recorded"] > 0 and row["mb"] > 0 and row["kb_frame"] > 0
     assert "function calls" in row["profile"]
+
+
+def test_profile_scenes_splits_a_run_into_its_mechanisms():
+    seconds = profile_scenes.profile(SCENES / "fountain.toml", duration=0.2, threads=1, warm=False)
+    # Every part is a function of the step that ran: none is missing, and the parts of the step
+    # and of the contact rounds fit inside what holds them.
+    assert all(seconds[label] > 0 for label in ("step", "emission", "water motion", "contacts", "  touches"))
+    assert seconds["step"] <= seconds["run"] and seconds["contacts"] <= seconds["step"]
+    rounds = [seconds[label] for label, _, _ in profile_scenes.PARTS if label.startswith("  ")]
+    assert sum(rounds) <= seconds["contacts"] * (1 + 1e-9)
 
 
 def test_a_warm_numba_cache_compiles_nothing_where_an_empty_one_compiles_each_kernel_once(tmp_path):
