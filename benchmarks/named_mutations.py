@@ -263,6 +263,16 @@ MUTATIONS = {
         "        return first[self.owner] + share * (last - first)[self.owner]",
         "        return first[0] + share * (last - first)[0]",
     ),
+    "a large mesh's grid looks only in each move's last cell": (
+        "sim/solids/sweep.py",
+        "low_cell[d] = min(max(int(np.floor((box[d] - slack - origin[d]) / size)), 0), cells[d] - 1)",
+        "low_cell[d] = min(max(int(np.floor((box[3 + d] + slack - origin[d]) / size)), 0), cells[d] - 1)",
+    ),
+    "a large mesh's long triangles left out of its grid": (
+        "sim/solids/sweep.py",
+        "        for t in large:\n            if _boxes_meet(box, low, high, t):",
+        "        for t in large[:0]:\n            if _boxes_meet(box, low, high, t):",
+    ),
     "the movers' grid looks only in each move's middle cell": (
         "sim/solids/sweep.py",
         "            low[d] = min(max(int((middle[d] - reach - lo[d]) / size), 0), cells[d] - 1)\n"

@@ -50,8 +50,9 @@ MESH_BYTES_PER_FILE_BYTE = 25
 #: 257^2 to 1025^2 samples; a 4097 x 4097 DEM takes ~14 GB).
 GRID_SAMPLE_BYTES = 1000
 #: Memory a mesh triangle and a vertex cost in a run: the scene's numbers, the solid's arrays
-#: and search trees (~500 B a triangle measured on a 330k-triangle sphere).
-TRIANGLE_BYTES = 500
+#: and search trees (~500 B a triangle measured on a 330k-triangle sphere), and the swept
+#: test's grid (30-60 B a triangle on 80k-330k-triangle spheres and a 320k-triangle terrain).
+TRIANGLE_BYTES = 560
 VERTEX_BYTES = 200
 
 #: Judges the size in bytes of a file before it is read; raises to refuse it.

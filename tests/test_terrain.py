@@ -196,3 +196,51 @@ def test_the_core_reads_no_files():
     data = {"name": "x", "duration": 1, "dt": 0.01, "max_particles": 10, "solids": [{"kind": "mesh", "file": "a.obj"}]}
     with pytest.raises(sim.SpecError, match="read by the scene loader"):
         sim.SceneSpec.from_dict(data)
+
+
+def test_a_large_meshs_grid_finds_the_hits_of_testing_every_triangles_box(rng):
+    # A large group is culled through a grid of its triangles' boxes (sweep_grid); it must give
+    # each move exactly the earliest hit of testing every box (sweep_boxes), tie-breaks and
+    # contacts included: a bumpy ground of 20 000 triangles with a few long cliff faces (the
+    # grid's "large" ones), moves from slow mist to 10 m/s drops, starts on and off it.
+    from sim.solids.compiled import _triangle_group
+    from sim.solids.sweep import sweep_boxes, sweep_grid
+
+    side = 100
+    x, y = np.meshgrid(np.linspace(-5, 5, side + 1), np.linspace(-5, 5, side + 1))
+    z = 0.3 * np.sin(1.3 * x) * np.cos(0.7 * y)
+    vertices = np.column_stack([x.ravel(), y.ravel(), z.ravel()])
+    k = np.arange(side)[:, None] * (side + 1) + np.arange(side)[None, :]
+    quads = k.ravel()
+    triangles = np.r_[np.column_stack([quads, quads + 1, quads + side + 2]),
+                      np.column_stack([quads, quads + side + 2, quads + side + 1])]  # fmt: skip
+    cliff = len(vertices) + np.array([[0, 1, 2], [0, 2, 3]])
+    vertices = np.r_[vertices, [[-5, 2, -1], [5, 2, -1], [5, 2, 3], [-5, 2, 3]]]
+    group = _triangle_group(0, vertices, np.r_[triangles, cliff])
+    assert group.grid is not None and len(group.grid.large) == 2
+    n = 4000
+    start = rng.uniform(-6, 6, (n, 3))
+    start[:, 2] = 0.3 * np.sin(1.3 * start[:, 0]) * np.cos(0.7 * start[:, 1]) + rng.uniform(-0.02, 0.05, n)
+    start[: n // 8, 1] = 2 + rng.uniform(-0.05, 0.05, n // 8)  # at the cliff
+    path = rng.normal(0, 1, (n, 3)) * np.exp(rng.uniform(np.log(1e-4), np.log(0.08), n))[:, None]
+    radius = rng.uniform(1e-5, 3e-3, n)
+    rows = np.arange(n)
+    geometry, boxes = (group.a, group.normal, group.dual1, group.dual2), (group.low, group.high)
+    grid = group.grid
+    found = []
+    for sweep in ("boxes", "grid"):
+        best, chosen = np.full(n, np.inf), np.full(n, -1, dtype=np.int64)
+        normal, contact = np.zeros((n, 3)), np.zeros((n, 3))
+        if sweep == "boxes":
+            sweep_boxes(rows, start, path, radius, radius.max(), *geometry, *boxes, best, chosen, normal, contact)
+        else:
+            cells = (grid.origin, grid.size, grid.cells, grid.first, grid.members, grid.large)
+            seen = np.full(len(group.a), -1, dtype=np.int64)
+            sweep_grid(
+                rows, start, path, radius, radius.max(), *geometry, *boxes, *cells, seen, best, chosen, normal, contact
+            )
+        found.append((best, chosen, normal, contact))
+    for by_boxes, by_grid in zip(*found):
+        assert np.array_equal(by_boxes, by_grid)
+    assert 200 < np.isfinite(found[0][0]).sum() < n  # moves that hit and moves that miss
+    assert np.isin(found[0][1], len(triangles) + np.arange(2)).any()  # the cliff is hit too

@@ -29,6 +29,10 @@ from sim.spec import (
 DENSE_TRIANGLES = 256
 #: Ratio of triangle sizes that share one centroid tree.
 SIZE_CLASS = 2.0
+#: Most cells of a large group's grid per triangle (:func:`triangle_grid`); a triangle whose
+#: box spans more than GRID_SPAN cells on an axis is one every move tests by its box.
+GRID_CELLS_PER_TRIANGLE = 8
+GRID_SPAN = 4
 
 
 @dataclass(frozen=True)
@@ -56,6 +60,51 @@ def centroid_trees(centroid: np.ndarray, corners: np.ndarray) -> tuple[CentroidT
 
 
 @dataclass(frozen=True)
+class TriangleGrid:
+    """A large group's triangles binned by their bounding boxes in a uniform grid of ``cells``
+    (3,) cubes of side ``size`` m from ``origin`` (3,): cell c = (x ny + y) nz + z holds
+    ``members[first[c]:first[c + 1]]`` (ascending), every triangle whose box meets it, but the
+    ``large`` ones, whose box spans more than GRID_SPAN cells on some axis (a cliff's faces):
+    every move tests those by their boxes."""
+
+    origin: np.ndarray
+    size: float
+    cells: np.ndarray
+    first: np.ndarray
+    members: np.ndarray
+    large: np.ndarray
+
+
+def _cell(x: np.ndarray, origin: np.ndarray, size: float, cells: np.ndarray) -> np.ndarray:
+    """Cell indices (clipped to the grid) along each axis of points ``x`` (N, 3)."""
+    return np.clip(np.floor((x - origin) / size), 0, cells - 1).astype(np.int64)
+
+
+def triangle_grid(low: np.ndarray, high: np.ndarray) -> TriangleGrid:
+    """The grid of triangles with boxes ``low``..``high`` (T, 3) m: cells twice the median
+    triangle's longest side (so a triangle meets a few), coarser if there would be more than
+    GRID_CELLS_PER_TRIANGLE a triangle (a closed mesh's empty inside)."""
+    origin, top = low.min(axis=0), high.max(axis=0)
+    size = max(2.0 * float(np.median((high - low).max(axis=1))), 1e-6 * float((top - origin).max()), 1e-9)
+    while np.prod(np.floor((top - origin) / size) + 1) > GRID_CELLS_PER_TRIANGLE * len(low):
+        size *= 2.0
+    cells = (np.floor((top - origin) / size) + 1).astype(np.int64)
+    lo, hi = _cell(low, origin, size, cells), _cell(high, origin, size, cells)
+    span = hi - lo + 1
+    large = np.flatnonzero((span > GRID_SPAN).any(axis=1))
+    small = np.flatnonzero((span <= GRID_SPAN).all(axis=1))
+    count = np.prod(span[small], axis=1)
+    triangle = np.repeat(small, count)
+    k = np.arange(len(triangle)) - np.repeat(np.cumsum(count) - count, count)  # each one's own cells
+    sy, sz = span[triangle, 1], span[triangle, 2]
+    x, y, z = lo[triangle, 0] + k // (sy * sz), lo[triangle, 1] + (k // sz) % sy, lo[triangle, 2] + k % sz
+    cell = (x * cells[1] + y) * cells[2] + z
+    order = np.argsort(cell, kind="stable")  # by cell, each cell's triangles ascending
+    first = np.searchsorted(cell[order], np.arange(int(np.prod(cells)) + 1)).astype(np.int64)
+    return TriangleGrid(origin, size, cells, first, triangle[order].astype(np.int64), large.astype(np.int64))
+
+
+@dataclass(frozen=True)
 class TriangleGroup:
     """The triangles of one solid: corner ``a`` (T, 3), edges ``e1``, ``e2`` (T, 3), unit
     ``normal`` (T, 3), ``dual1``/``dual2`` (T, 3) with q . dual = barycentric coordinate,
@@ -74,6 +123,7 @@ class TriangleGroup:
     high: np.ndarray
     centroid: np.ndarray
     trees: tuple[CentroidTree, ...]
+    grid: TriangleGrid | None = None  # for large groups (with ``trees``): the swept test's cull
 
 
 @dataclass(frozen=True)
@@ -159,7 +209,9 @@ def _triangle_group(solid: int, vertices: np.ndarray, triangles: np.ndarray) -> 
     dual2 = np.cross(normal, e1)
     dual2 /= np.einsum("ij,ij->i", e2, dual2)[:, None]
     centroid = corners.mean(axis=1)
-    trees = centroid_trees(centroid, corners) if len(triangles) > DENSE_TRIANGLES else ()
+    large = len(triangles) > DENSE_TRIANGLES
+    trees = centroid_trees(centroid, corners) if large else ()
+    low, high = corners.min(axis=1), corners.max(axis=1)
     return TriangleGroup(
         solid=solid,
         a=a,
@@ -168,10 +220,11 @@ def _triangle_group(solid: int, vertices: np.ndarray, triangles: np.ndarray) -> 
         normal=normal,
         dual1=dual1,
         dual2=dual2,
-        low=corners.min(axis=1),
-        high=corners.max(axis=1),
+        low=low,
+        high=high,
         centroid=centroid,
         trees=trees,
+        grid=triangle_grid(low, high) if large else None,
     )
 
 

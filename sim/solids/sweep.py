@@ -149,16 +149,16 @@ def _triangles(solids: Solids, start, path, radius, hits: _Candidates, active) -
         if len(near) == 0:
             continue
         geometry = (group.a, group.normal, group.dual1, group.dual2)
-        if not group.trees:
-            boxes = (group.low, group.high)
+        boxes = (group.low, group.high)
+        if group.grid is None:
             sweep_boxes(near, start, path, radius, margin, *geometry, *boxes, best, chosen, normal, contact)
         else:
-            begin = start[near]
-            end = begin + path[near]
-            middle = 0.5 * (begin + end)
-            half = 0.5 * vec.norm(end - begin).max()
-            drops, triangles = tree_candidates(group, middle, near, half + margin)
-            sweep_pairs(drops, triangles, start, path, radius, *geometry, best, chosen, normal, contact)
+            grid = group.grid
+            cells = (grid.origin, grid.size, grid.cells, grid.first, grid.members, grid.large)
+            seen = np.full(len(group.a), -1, dtype=np.int64)
+            sweep_grid(
+                near, start, path, radius, margin, *geometry, *boxes, *cells, seen, best, chosen, normal, contact
+            )
         hit = near[np.isfinite(best[near])]
         if len(hit):
             hits.offer(hit, best[hit], normal[hit], group.solid, contact[hit])
@@ -499,6 +499,72 @@ def sweep_boxes(
                 and lo2 <= high[t, 2]
             ):
                 _sweep(i, t, start, path, radius, a, normal, dual1, dual2, best, chosen, hit_normal, hit_contact)
+
+
+@kernel(void(I1, F2, F2, F1, float64, F2, F2, F2, F2, F2, F2, F1, float64, I1, I1, I1, I1, I1, F1, I1, F2, F2))
+def sweep_grid(
+    rows, start, path, radius, margin, a, normal, dual1, dual2, low, high,
+    origin, size, cells, first, members, large, seen, best, chosen, hit_normal, hit_contact,
+):  # fmt: skip
+    """:func:`sweep_boxes` for a large group through its grid
+    (:class:`sim.solids.compiled.TriangleGrid`): each drop of ``rows`` tests the triangles of
+    the cells its swept box meets (each once: ``seen`` (T,) holds -1 on entry, then the last
+    drop to test each) and the grid's ``large`` ones, by the same box test and then exactly. A
+    box meeting a triangle's box meets a cell the triangle was binned in (the cells of a shared
+    point; the binning is monotonic, and the box is grown by a millionth of a cell beyond
+    :func:`sweep_boxes`' for rounding), so the hits are those of testing every box."""
+    slack = 1e-6 * size
+    low_cell = np.empty(3, dtype=np.int64)
+    high_cell = np.empty(3, dtype=np.int64)
+    box = np.empty(6)
+    for i in rows:
+        for d in range(3):
+            end = start[i, d] + path[i, d]
+            box[d] = min(start[i, d], end) - margin
+            box[3 + d] = max(start[i, d], end) + margin
+            low_cell[d] = min(max(int(np.floor((box[d] - slack - origin[d]) / size)), 0), cells[d] - 1)
+            high_cell[d] = min(max(int(np.floor((box[3 + d] + slack - origin[d]) / size)), 0), cells[d] - 1)
+        for x in range(low_cell[0], high_cell[0] + 1):
+            for y in range(low_cell[1], high_cell[1] + 1):
+                for z in range(low_cell[2], high_cell[2] + 1):
+                    c = (x * cells[1] + y) * cells[2] + z
+                    for m in range(first[c], first[c + 1]):
+                        t = members[m]
+                        if seen[t] == i:
+                            continue
+                        seen[t] = i
+                        if _boxes_meet(box, low, high, t):
+                            _sweep(
+                                i,
+                                t,
+                                start,
+                                path,
+                                radius,
+                                a,
+                                normal,
+                                dual1,
+                                dual2,
+                                best,
+                                chosen,
+                                hit_normal,
+                                hit_contact,
+                            )
+        for t in large:
+            if _boxes_meet(box, low, high, t):
+                _sweep(i, t, start, path, radius, a, normal, dual1, dual2, best, chosen, hit_normal, hit_contact)
+
+
+@helper
+def _boxes_meet(box, low, high, t) -> bool:
+    """The box (lo0, lo1, lo2, hi0, hi1, hi2) meets triangle ``t``'s box (:func:`sweep_boxes`' test)."""
+    return (
+        box[3] >= low[t, 0]
+        and box[0] <= high[t, 0]
+        and box[4] >= low[t, 1]
+        and box[1] <= high[t, 1]
+        and box[5] >= low[t, 2]
+        and box[2] <= high[t, 2]
+    )
 
 
 @kernel(void(I1, I1, F2, F2, F1, F2, F2, F2, F2, F1, I1, F2, F2))
