@@ -253,11 +253,6 @@ MUTATIONS = {
         "        share = self.share if first.ndim == 1 else self.share[:, None]",
         "        share = 0.0 * (self.share if first.ndim == 1 else self.share[:, None])",
     ),
-    "a curved lip's or area's values taken at the step's start": (
-        "sim/emit.py",
-        "        return first + np.multiply.outer(self.share, last - first)",
-        "        return first + np.multiply.outer(0.0 * self.share, last - first)",
-    ),
     "curved nozzles launched together all take the first's values": (
         "sim/emit.py",
         "        return first[self.owner] + share * (last - first)[self.owner]",

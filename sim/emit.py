@@ -86,11 +86,6 @@ class Launch:
         begin, end = self.begin[self.owner], self.end[self.owner]
         return (self.times - begin) / (end - begin)
 
-    def value(self, track: Track) -> np.ndarray:
-        """One emitter's curve at the drops' moments: (n,) for a scalar curve, else (n, D)."""
-        first, last = np.asarray(track.at(self.begin[0])), np.asarray(track.at(self.end[0]))
-        return first + np.multiply.outer(self.share, last - first)
-
     def along(self, emitters, name: str, plain) -> np.ndarray:
         """Each drop's value of field ``name`` of its emitter (``emitters[owner]``): its curve
         at the drop's moment, or ``plain(emitter)``; (n,) or (n, D)."""
@@ -108,10 +103,9 @@ def _at(emitter, name: str, plain, t: float):
 def _now(emitter, name: str, launch: Launch | None):
     """An emitter's value ``name``: its plain value, or its curve at the ``launch`` moments
     ((n,) or (n, 3))."""
-    track = emitter.tracks.get(name)
-    if track is None or launch is None:
+    if launch is None or name not in emitter.tracks:
         return getattr(emitter, name)
-    return launch.value(track)
+    return launch.along((emitter,), name, lambda e: getattr(e, name))
 
 
 def orthonormal_basis(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
