@@ -346,9 +346,26 @@ def _execute_dask(members: Sequence[Member], jobs: int, scheduler: str, finish, 
                 raise
             finally:
                 stop.set()
+                if cluster is not None:
+                    _hush_cluster(client)
     finally:
         if cluster is not None:
             cluster.close()
+
+
+def _hush(level: int = logging.CRITICAL) -> None:
+    """Quiet Dask's own logging in this process (a worker's or a nanny's, through ``client.run``)."""
+    logging.getLogger("distributed").setLevel(level)
+
+
+def _hush_cluster(client) -> None:
+    """Quiet the workers and nannies of a cluster of one's own before it is torn down: their
+    processes share the command's stderr, and a worker whose heartbeat meets the closed
+    scheduler logs a traceback there (a stopped sweep, seen in CI). A cluster
+    at an address is not one's own: its logs are its owner's, and it is left alone."""
+    for nanny in (False, True):
+        with contextlib.suppress(Exception):  # a cluster already gone has nothing to say
+            client.run(_hush, nanny=nanny)
 
 
 def dask_setup(worker) -> None:

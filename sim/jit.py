@@ -45,9 +45,10 @@ class Kernel:
     the signature's (C or Fortran arrays to any-layout ones, ints to floats) rather than
     compiled for; a type that cannot be converted is a TypeError, not a silent compile."""
 
-    def __init__(self, function: Callable, signature: Any) -> None:
+    def __init__(self, function: Callable, signature: Any, ahead: bool = True) -> None:
         self.name = function.__name__
         self.signature = signature
+        self.ahead = ahead
         self.dispatcher = numba.njit(cache=True, nogil=True)(function)
         self._compiled = threading.Event()
         functools.update_wrapper(self, function)
@@ -69,12 +70,14 @@ class Kernel:
         return self.dispatcher(*args)
 
 
-def kernel(signature) -> Callable[[Callable], Kernel]:
+def kernel(signature, ahead: bool = True) -> Callable[[Callable], Kernel]:
     """``numba.njit`` (cached, releasing the GIL) for exactly one ``signature``; registered in
-    :data:`KERNELS`."""
+    :data:`KERNELS`. ``ahead=False`` leaves a kernel that only some scenes use (moving solids,
+    large meshes) out of :func:`compile_all`: it compiles on its first call, so a fresh
+    install's first run of any other scene does not wait for it."""
 
     def wrap(function: Callable) -> Kernel:
-        compiled = Kernel(function, signature)
+        compiled = Kernel(function, signature, ahead)
         KERNELS[compiled.name] = compiled
         return compiled
 
@@ -90,11 +93,11 @@ def helper(function: Function) -> Function:
 
 
 def compile_all(reverse: bool = False) -> list[str]:
-    """Compile or load every kernel of :data:`MODULES`, in their order (``reverse``: from the
-    last; a second process compiling from the other end meets this one half way, each
-    loading what the other has put in the disk cache). Returns the names compiled here
-    (not loaded from the cache)."""
+    """Compile or load every kernel of :data:`MODULES` that is compiled ahead (all but those
+    declared ``ahead=False``), in their order (``reverse``: from the last; a second process
+    compiling from the other end meets this one half way, each loading what the other has put
+    in the disk cache). Returns the names compiled here (not loaded from the cache)."""
     for module in MODULES:
         importlib.import_module(module)
-    kernels = list(KERNELS.values())
+    kernels = [k for k in KERNELS.values() if k.ahead]
     return [k.name for k in (reversed(kernels) if reverse else kernels) if k.compile()]

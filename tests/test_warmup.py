@@ -30,20 +30,25 @@ COMPILE_ALL = (
     "compiled = jit.compile_all(reverse='reverse' in sys.argv)\n"
     "misses = sum(len(k.dispatcher.stats.cache_misses) for k in jit.KERNELS.values())\n"
     "signatures = [len(k.dispatcher.signatures) for k in jit.KERNELS.values()]\n"
-    "print(json.dumps({'names': list(jit.KERNELS), 'compiled': compiled, 'misses': misses, 'signatures': signatures}))"
+    "ahead = [k.name for k in jit.KERNELS.values() if k.ahead]\n"
+    "print(json.dumps({'names': list(jit.KERNELS), 'ahead': ahead, 'compiled': compiled, 'misses': misses,\n"
+    "                  'signatures': signatures}))"
 )
 
 
 def test_compile_all_fills_the_cache_so_that_a_later_process_compiles_nothing(tmp_path):
     """On an empty cache ``compile_all`` compiles every kernel of every module that defines
-    one, each for exactly one signature; a later process loads all of them from the disk
-    cache (numba counts no cache miss), and so does one that starts from the other end."""
+    one, each for exactly one signature, except the two only moving solids and large meshes
+    use (compiled on their first call, so that other scenes' first run does not wait for
+    them); a later process loads all of them from the disk cache (numba counts no cache
+    miss), and so does one that starts from the other end."""
     cache = tmp_path / "cache"
     first = python(COMPILE_ALL, cache)
     assert first.returncode == 0, first.stderr
     cold = json.loads(first.stdout)
-    assert len(cold["names"]) >= 15 and sorted(cold["compiled"]) == sorted(cold["names"])
-    assert set(cold["signatures"]) == {1}
+    assert sorted(set(cold["names"]) - set(cold["ahead"])) == ["balls_near", "sweep_grid"]
+    assert len(cold["ahead"]) >= 15 and sorted(cold["compiled"]) == sorted(cold["ahead"])
+    assert set(cold["signatures"]) == {1, 0}  # the two left for their first call: none yet
     for code in (COMPILE_ALL, COMPILE_ALL.replace("sys.argv", "['reverse']")):
         again = python(code, cache)
         assert again.returncode == 0, again.stderr

@@ -350,7 +350,7 @@ def movers_near(frames, start: np.ndarray, path: np.ndarray, radius: np.ndarray,
 GRID_CELLS = 64
 
 
-@kernel(int64(F2, F1, I1, F2, F2, F1, I1, I1))
+@kernel(int64(F2, F1, I1, F2, F2, F1, I1, I1), ahead=False)
 def balls_near(centre, ball, index, start, path, radius, row, mover) -> int:
     """The (row, ball) pairs, rows from ``index``, whose move from ``start`` by ``path`` (N, 3)
     may bring a drop of ``radius`` within reach of ball b (``centre`` (B, 3), radius ``ball``
@@ -501,7 +501,9 @@ def sweep_boxes(
                 _sweep(i, t, start, path, radius, a, normal, dual1, dual2, best, chosen, hit_normal, hit_contact)
 
 
-@kernel(void(I1, F2, F2, F1, float64, F2, F2, F2, F2, F2, F2, F1, float64, I1, I1, I1, I1, I1, F1, I1, F2, F2))
+@kernel(
+    void(I1, F2, F2, F1, float64, F2, F2, F2, F2, F2, F2, F1, float64, I1, I1, I1, I1, I1, F1, I1, F2, F2), ahead=False
+)
 def sweep_grid(
     rows, start, path, radius, margin, a, normal, dual1, dual2, low, high,
     origin, size, cells, first, members, large, seen, best, chosen, hit_normal, hit_contact,
