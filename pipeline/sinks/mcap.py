@@ -593,6 +593,14 @@ def _summary(kind: str, frame: StepFrame, count: int, **extra) -> dict:
     return {"step": frame.index, "time": frame.time, "kind": kind, "count": int(count)} | extra
 
 
+def _counted(values: np.ndarray) -> list[tuple[int, int]]:
+    """(value, count) of the small non-negative integers ``values``, ascending by value (what
+    ``np.unique(..., return_counts=True)`` gives, from a bincount: a step's few events)."""
+    counts = np.bincount(values.astype(np.intp, copy=False))
+    present = np.flatnonzero(counts)
+    return list(zip(present.tolist(), counts[present].tolist(), strict=True))
+
+
 def _centroid(positions: np.ndarray) -> list[float]:
     return [float(c) for c in positions.mean(axis=0)]
 
@@ -602,11 +610,8 @@ def event_records(frame: StepFrame, solid_names: tuple[str, ...]) -> list[dict]:
     events, records = frame.events, []
     impacts = events.impacts
     if len(impacts):
-        by = {solid_names[s]: int(c) for s, c in zip(*np.unique(impacts.solid, return_counts=True))}
-        by |= {
-            f"outcome_{sim.ImpactOutcome(o).name.lower()}": int(c)
-            for o, c in zip(*np.unique(impacts.outcome, return_counts=True))
-        }
+        by = {solid_names[s]: int(c) for s, c in _counted(impacts.solid)}
+        by |= {f"outcome_{sim.ImpactOutcome(o).name.lower()}": int(c) for o, c in _counted(impacts.outcome)}
         records.append(
             _summary(
                 "impact",

@@ -16,7 +16,9 @@ Entities:
                                inside cells' centres at z = level + wave height, coloured from
                                water blue to white by the foam per cell (triangles static)
     world/foam, world/bubbles  Points3D per water frame (scenes with pools)
-    world/events/{impacts,splits,coalescences}   Points3D of the event sites, every step
+    world/events/{impacts,splits,coalescences}   Points3D of the event sites, a row every step
+                               (sent as columns with each water frame; their radius and
+                               colour static)
     metrics/<group>/<stat>     scalar series (send_columns) of every declared statistic, by its
                                group (particles, events, mist, removed, overflow, mass, energy, ...)
     plots/curves/<path>        every curve of the scene (its dotted scene path, such as
@@ -111,6 +113,11 @@ def recording_name(context: RunContext) -> str:
 def surface_path(name: str) -> str:
     """The entity of the pool ``name``'s moving surface."""
     return f"world/pools/{name}/surface"
+
+
+def event_path(name: str) -> str:
+    """The entity of the sites of the events ``name`` (impacts, splits, coalescences)."""
+    return f"world/events/{name}"
 
 
 def solid_path(name: str) -> str:
@@ -234,6 +241,11 @@ class RerunSink:
                 self.rec.log(f"metrics/{group}/{name}", style, static=True)
         for path, track in self.curves:
             self.rec.log(curve_path(path), curve_style(path, track), static=True)
+        for name, color in EVENT_COLORS.items():  # the markers' look, once: their sites go by columns
+            self.rec.log(event_path(name), rr.Points3D.from_fields(radii=[MARKER_RADIUS], colors=[color]), static=True)
+        self.sites: dict[str, list[np.ndarray]] = {name: [] for name in EVENT_COLORS}
+        self.site_steps: list[int] = []
+        self.site_times: list[float] = []
         self.series: dict[str, list[float]] = {name: [] for name in self.group}
         self.series_steps: list[int] = []
         self.series_times: list[float] = []
@@ -279,9 +291,10 @@ class RerunSink:
             self.series[name].append(float(frame.stats[name]))
         for level, text in frame.notes:
             self.log_lines.append((frame.index, frame.time, level, text))
+        self._keep_sites(frame)
         if frame.drawing is not None:
             self._log_particles(frame)
-        self._log_events(frame)
+            self._send_sites()  # a live view shows the markers with the water they came from
         if len(self.series_steps) >= COLUMN_BATCH:
             self._send_columns()
 
@@ -326,23 +339,37 @@ class RerunSink:
             for index, path in self.moving:
                 rec.log(path, transform(self.context.model.solids.pose(index, frame.time)))
 
-    def _log_events(self, frame: StepFrame) -> None:
-        rec, events = self.rec, frame.events
-        rec.set_time("step", sequence=frame.index)
-        rec.set_time("sim_time", duration=np.timedelta64(time_ns(frame.time), "ns"))
+    def _keep_sites(self, frame: StepFrame) -> None:
+        """Keep the step's event sites (impacts, splits, coalescences) for :meth:`_send_sites`."""
+        events = frame.events
         coalesced = events.pairs.outcome == sim.PairOutcome.COALESCE
-        sites = {
-            "impacts": events.impacts.position,
-            "splits": events.splits.position,
-            "coalescences": events.pairs.position[coalesced],
-        }
-        for name, positions in sites.items():
-            rec.log(
-                f"world/events/{name}",
-                rr.Points3D(positions.astype(np.float32, order="C"), radii=MARKER_RADIUS, colors=EVENT_COLORS[name]),
-            )
+        self.site_steps.append(frame.index)
+        self.site_times.append(frame.time)
+        for name, positions in (
+            ("impacts", events.impacts.position),
+            ("splits", events.splits.position),
+            ("coalescences", events.pairs.position[coalesced]),
+        ):
+            self.sites[name].append(positions.astype(np.float32, order="C"))
+
+    def _send_sites(self) -> None:
+        """The kept steps' event sites as columns, a row per step (an empty row clears the
+        last step's markers): one call per kind for the steps since the last frame, where a
+        Points3D logged each step cost a tenth of a millisecond per kind."""
+        if not self.site_steps:
+            return
+        steps = np.asarray(self.site_steps, dtype=np.int64)
+        times = time_ns(np.asarray(self.site_times)).astype("timedelta64[ns]")
+        indexes = [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("sim_time", duration=times)]
+        for name, kept in self.sites.items():
+            columns = rr.Points3D.columns(positions=np.concatenate(kept).reshape(-1, 3))
+            self.rec.send_columns(event_path(name), indexes=indexes, columns=columns.partition([len(k) for k in kept]))
+            kept.clear()
+        self.site_steps.clear()
+        self.site_times.clear()
 
     def _send_columns(self) -> None:
+        self._send_sites()
         if not self.series_steps:
             return
         steps = np.asarray(self.series_steps, dtype=np.int64)
