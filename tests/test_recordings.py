@@ -90,10 +90,11 @@ def test_rrd_verifies_and_has_one_arrow_row_per_frame_with_every_drop(result):
     assert water["instances"]["Arrows3D:vectors"] == at_frames(result, "water_count")
     mist = summary["/world/mist"]
     assert mist["instances"]["Points3D:positions"] == at_frames(result, "mist_count")
-    # The event sites: a row every step with that step's impacts (+ the static marker style).
+    # The event sites: a row every step with that step's impacts, and the markers' look.
     sites = summary["/world/events/impacts"]
-    assert sites["rows"] == steps + 1
+    assert sites["rows"] == steps
     assert sites["instances"]["Points3D:positions"] == [int(n) for n in result.stats["series"]["impacts"]]
+    assert sites["instances"]["Points3D:radii"] == sites["instances"]["Points3D:colors"] == [1] * steps
     assert summary["/metrics/events/impacts"]["rows"] == steps + 1  # + the static series style
     assert summary["/metrics/particles/water_count"]["rows"] == steps + 1
     assert "AssetAudio:blob" in summary["/audio/impacts"]["components"]

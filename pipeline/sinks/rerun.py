@@ -17,8 +17,7 @@ Entities:
                                water blue to white by the foam per cell (triangles static)
     world/foam, world/bubbles  Points3D per water frame (scenes with pools)
     world/events/{impacts,splits,coalescences}   Points3D of the event sites, a row every step
-                               (sent as columns with each water frame; their radius and
-                               colour static)
+                               (sent as columns with each water frame)
     metrics/<group>/<stat>     scalar series (send_columns) of every declared statistic, by its
                                group (particles, events, mist, removed, overflow, mass, energy, ...)
     plots/curves/<path>        every curve of the scene (its dotted scene path, such as
@@ -241,8 +240,6 @@ class RerunSink:
                 self.rec.log(f"metrics/{group}/{name}", style, static=True)
         for path, track in self.curves:
             self.rec.log(curve_path(path), curve_style(path, track), static=True)
-        for name, color in EVENT_COLORS.items():  # the markers' look, once: their sites go by columns
-            self.rec.log(event_path(name), rr.Points3D.from_fields(radii=[MARKER_RADIUS], colors=[color]), static=True)
         self.sites: dict[str, list[np.ndarray]] = {name: [] for name in EVENT_COLORS}
         self.site_steps: list[int] = []
         self.site_times: list[float] = []
@@ -354,16 +351,22 @@ class RerunSink:
 
     def _send_sites(self) -> None:
         """The kept steps' event sites as columns, a row per step (an empty row clears the
-        last step's markers): one call per kind for the steps since the last frame, where a
-        Points3D logged each step cost a tenth of a millisecond per kind."""
+        last step's markers) with its marker radius and colour, which apply to all its points:
+        one call per kind for the steps since the last frame, where a Points3D logged each
+        step cost a tenth of a millisecond per kind."""
         if not self.site_steps:
             return
+        rows = len(self.site_steps)
         steps = np.asarray(self.site_steps, dtype=np.int64)
         times = time_ns(np.asarray(self.site_times)).astype("timedelta64[ns]")
         indexes = [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("sim_time", duration=times)]
+        radii = np.full(rows, MARKER_RADIUS, dtype=np.float32)
         for name, kept in self.sites.items():
-            columns = rr.Points3D.columns(positions=np.concatenate(kept).reshape(-1, 3))
-            self.rec.send_columns(event_path(name), indexes=indexes, columns=columns.partition([len(k) for k in kept]))
+            sites = rr.Points3D.columns(positions=np.concatenate(kept).reshape(-1, 3))
+            looks = rr.Points3D.columns(radii=radii, colors=np.tile(EVENT_COLORS[name], (rows, 1)).astype(np.uint8))
+            self.rec.send_columns(
+                event_path(name), indexes=indexes, columns=[*sites.partition([len(k) for k in kept]), *looks]
+            )
             kept.clear()
         self.site_steps.clear()
         self.site_times.clear()
