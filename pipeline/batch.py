@@ -353,9 +353,9 @@ def _execute_dask(members: Sequence[Member], jobs: int, scheduler: str, finish, 
             cluster.close()
 
 
-def _hush(level: int = logging.CRITICAL) -> None:
+def _hush() -> None:
     """Quiet Dask's own logging in this process (a worker's or a nanny's, through ``client.run``)."""
-    logging.getLogger("distributed").setLevel(level)
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)
 
 
 def _hush_cluster(client) -> None:
