@@ -134,8 +134,9 @@ MUTATIONS = {
     ),
     "new drops not swept in their first flight": (
         "sim/contacts.py",
-        "hits = first_hits(model.solids, start, paths.end[:n] - start, radius[:n])",
-        "hits = first_hits(model.solids, start, paths.end[:n] - start, radius[:n], np.arange(n) < paths.launched)",
+        "hits = first_hits(model.solids, start, paths.end[:n] - start, radius[:n], span=(paths.launch[:n], 1.0))",
+        "hits = first_hits(model.solids, start, paths.end[:n] - start, radius[:n],"
+        " np.arange(n) < paths.launched, span=(paths.launch[:n], 1.0))",
     ),
     "one contact round per step": ("sim/contacts.py", "MAX_ROUNDS = 16", "MAX_ROUNDS = 1"),
     "pressed drops bounce": ("sim/pairs.py", "        bounce &= ~pressed\n", "        pass\n"),
@@ -215,6 +216,22 @@ MUTATIONS = {
         "sim/whitewater.py",
         "walk = model.foam.spread * math.sqrt(3.0 * dt) * (2.0 * uniform - 1.0)",
         "walk = model.foam.spread * math.sqrt(dt) * (2.0 * uniform - 1.0)",
+    ),
+    # Speed (issue 26): the compiled integrator and sphere sweep.
+    "integrator's series loses its cubic term": (
+        "sim/motion.py",
+        "            phi2 = 0.5 - z * (1.0 / 6.0 - z / 24.0)",
+        "            phi2 = 0.5 - z * (1.0 / 6.0)",
+    ),
+    "sphere contacts taken at the far side": (
+        "sim/solids/sweep.py",
+        "        root = (-b - np.sqrt(max(disc, 0.0))) / (a if a > 0 else 1.0)",
+        "        root = (-b + np.sqrt(max(disc, 0.0))) / (a if a > 0 else 1.0)",
+    ),
+    "drops already inside a sphere pass through": (
+        "sim/solids/sweep.py",
+        "        if not (inside or (a > 0 and b < 0 and disc >= 0 and root <= 1.0)):",
+        "        if not (a > 0 and b < 0 and disc >= 0 and root <= 1.0):",
     ),
     "sweep skips the crest": ("sim/solids/pool.py", "np.ceil(4.0 * reach / cell) + 1", "1"),
     # Animation (issue 25): curves and moving solids.

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from sim import drag, vec, wind
+from sim.jit import F1, F2, kernel, void
 from sim.model import Model
 from sim.paths import Paths
 from sim.state import Particles
@@ -28,25 +29,48 @@ def integrate(
     With z = rate dt: v' = v e^-z + (a + rate air) phi1, x' = x + v phi1 + (a + rate air) phi2,
     phi1 = (1 - e^-z) / rate, phi2 = (z - 1 + e^-z) / rate^2 (series for small z). With rate 0
     it is the exact parabola x + v dt + a dt^2 / 2. Shapes: position, velocity, air (N, 3);
-    rate (N,); acceleration (3,) or (N, 3); dt s, scalar or (N,). Returns the new position and
+    rate (N,); acceleration (3,); dt s, scalar or (N,). Returns the new position and
     velocity (N, 3).
+
+    e^-z - 1 is numpy's ``expm1`` (its vectorised one where the CPU has it, as everywhere in
+    the model); the rest is one compiled pass (:func:`advance`).
     """
-    z = rate * dt
-    decay_minus_one = np.expm1(-z)
-    small = z < 1e-3  # series below, to avoid cancellation
-    safe = np.where(small, 1.0, z)
-    phi1 = np.where(small, 1.0 - z * (0.5 - z / 6.0), -decay_minus_one / safe)
-    phi1 *= dt
-    phi2 = np.where(small, 0.5 - z * (1.0 / 6.0 - z / 24.0), (z + decay_minus_one) / (safe * safe))
-    phi2 *= dt * dt
-    forcing = air * rate[:, None]
-    forcing += acceleration
-    new_velocity = velocity * (1.0 + decay_minus_one)[:, None]
-    new_velocity += forcing * phi1[:, None]
-    new_position = velocity * phi1[:, None]
-    new_position += position
-    new_position += forcing * phi2[:, None]
+    steps = np.asarray(dt, dtype=float).reshape(-1)
+    if len(rate) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    decay_minus_one = np.expm1(-(rate * (steps if len(steps) > 1 else steps[0])))
+    new_position, new_velocity = np.empty((len(rate), 3)), np.empty((len(rate), 3))
+    advance(position, velocity, air, rate, decay_minus_one, np.asarray(acceleration, dtype=float), steps,
+            new_position, new_velocity)  # fmt: skip
     return new_position, new_velocity
+
+
+@kernel(void(F2, F2, F2, F1, F1, F1, F1, F2, F2))
+def advance(position, velocity, air, rate, decay_minus_one, acceleration, dt, new_position, new_velocity) -> None:
+    """:func:`integrate`'s update, given ``decay_minus_one`` = e^-z - 1 (N,) and ``dt`` (N,) or
+    (1,) s for all; written to ``new_position`` and ``new_velocity`` (N, 3). The operations of
+    the numpy expressions it replaced, in their order (so the same numbers): z = rate dt; phi1 = (1 - z (0.5 - z / 6)) dt below
+    z = 1e-3, else (-decay_minus_one / z) dt; phi2 = (0.5 - z (1 / 6 - z / 24)) dt^2 below,
+    else ((z + decay_minus_one) / z^2) dt^2; forcing = air rate + acceleration;
+    v' = v (1 + decay_minus_one) + forcing phi1; x' = (v phi1 + x) + forcing phi2."""
+    uniform = len(dt) == 1
+    for i in range(len(rate)):
+        step = dt[0] if uniform else dt[i]
+        z = rate[i] * step
+        d = decay_minus_one[i]
+        if z < 1e-3:  # series, to avoid cancellation
+            phi1 = 1.0 - z * (0.5 - z / 6.0)
+            phi2 = 0.5 - z * (1.0 / 6.0 - z / 24.0)
+        else:
+            phi1 = -d / z
+            phi2 = (z + d) / (z * z)
+        phi1 *= step
+        phi2 *= step * step
+        keep = 1.0 + d
+        for k in range(3):
+            forcing = air[i, k] * rate[i] + acceleration[k]
+            new_velocity[i, k] = velocity[i, k] * keep + forcing * phi1
+            new_position[i, k] = velocity[i, k] * phi1 + position[i, k] + forcing * phi2
 
 
 def move_water(model: Model, water: Particles, paths: Paths, time: float, dt: float) -> None:

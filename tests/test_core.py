@@ -446,6 +446,56 @@ def test_plane_hits_are_the_swept_spheres_that_touch_or_cross_the_plane(rng):
     assert np.allclose(contact[crossing] @ normal - offset, radius[hit][crossing], rtol=0, atol=1e-12)
 
 
+def test_sphere_hits_are_the_swept_spheres_that_reach_the_sphere(rng):
+    """A drop of radius r moving from s by p meets a sphere of radius R0 at c when its centre
+    comes within R = R0 + r: at once if |s - c| < R (fraction 0), else at the first t in
+    [0, 1] with |s + t p - c| = R while approaching, found here from the closest approach
+    (t* = -o.p / p.p, d_min = |o + t* p|, t = t* - sqrt(R^2 - d_min^2) / |p|) rather than the
+    pass's quadratic; the contact lies on the grown sphere, R from c, along the unit normal.
+    Moves grazing the sphere or ending on it (within 1e-9 of R or of t = 1) are left out:
+    rounding decides those. The same numbers for either array layout."""
+    count = 20000
+    center, sphere_radius = np.array([0.3, -0.1, 1.2]), 0.3
+    start = center + rng.normal(0.0, 0.3, (count, 3))
+    path = rng.normal(0.0, 1.0, (count, 3)) * rng.choice([1e-3, 0.05, 0.4], (count, 1))
+    radius = rng.uniform(1e-4, 3e-3, count)
+    reach = sphere_radius + radius
+    offset = start - center
+    a = np.einsum("ij,ij->i", path, path)
+    closest = np.clip(-np.einsum("ij,ij->i", offset, path) / a, 0.0, None)
+    miss = np.linalg.norm(offset + closest[:, None] * path, axis=1)
+    entry = closest - np.sqrt(np.maximum(reach**2 - miss**2, 0.0)) / np.sqrt(a)
+    inside = np.linalg.norm(offset, axis=1) < reach
+    expected = inside | ((closest > 0) & (miss <= reach) & (entry <= 1.0))
+    clear = (
+        (np.abs(miss - reach) > 1e-9)
+        & (np.abs(entry - 1.0) > 1e-9)
+        & (np.abs(np.linalg.norm(offset, axis=1) - reach) > 1e-9)
+    )
+    results = []
+    for layout in (np.ascontiguousarray, np.asfortranarray):
+        rows, fraction = np.empty(count, dtype=np.intp), np.empty(count)
+        normal, contact = np.empty((count, 3)), np.empty((count, 3))
+        found = sweep.sphere_hits(
+            layout(start), layout(path), radius, center, sphere_radius, rows, fraction, normal, contact
+        )
+        results.append((rows[:found], fraction[:found], normal[:found], contact[:found]))
+    (rows, fraction, normal, contact), other = results
+    assert all(np.array_equal(x, y) for x, y in zip(results[0], other))
+    hit = np.zeros(count, dtype=bool)
+    hit[rows] = True
+    assert np.array_equal(hit[clear], expected[clear])
+    assert (fraction == 0).sum() == inside.sum() and 0 < (fraction > 0).sum() < count // 2  # both kinds
+    crossing = fraction > 0
+    assert np.allclose(fraction[crossing], entry[rows[crossing]], rtol=1e-7, atol=1e-9)
+    # On the grown sphere, along its unit normal; a crossing drop's contact is on its path.
+    assert np.allclose(np.linalg.norm(normal, axis=1), 1.0, rtol=0, atol=1e-14)
+    assert np.allclose(contact, center + normal * reach[rows][:, None], rtol=0, atol=1e-15)
+    assert np.allclose(np.linalg.norm(contact - center, axis=1), reach[rows], rtol=1e-13, atol=0)
+    on_path = start[rows] + fraction[:, None] * path[rows]
+    assert np.allclose(contact[crossing], on_path[crossing], rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("spread", [1.0, 1e5])
 def test_cell_counts_match_brute_force_in_a_table_and_in_a_hash(rng, spread):
     """Points sharing a cell are counted exactly, whether the occupied box is small enough for

@@ -121,6 +121,39 @@ def test_drag_integrator_is_exact_and_stable_for_very_stiff_drag():
     assert new_position[0, 0] == pytest.approx(50.0 / 1e4 * -np.expm1(-100.0), rel=1e-12)
 
 
+def test_the_integrator_follows_the_closed_form_on_both_sides_of_its_series(rng):
+    # v' = v e^-z + (a + lambda u) (1 - e^-z) / lambda and x' = x + v (1 - e^-z) / lambda +
+    # (a + lambda u) (z - 1 + e^-z) / lambda^2, z = lambda dt, here in extended precision; the
+    # integrator switches to the series below z = 1e-3, whose truncation is z^3 / 24 of phi2
+    # there (4e-11): relative tolerance 1e-10. Each row has its own dt (a drop launched
+    # within the step flies only part of it); rows and layouts give the same numbers.
+    count = 6000
+    dt = rng.uniform(0.0005, 0.004, count)
+    z = np.exp(rng.uniform(np.log(1e-5), np.log(30.0), count))
+    z[:200] = 1e-3 * (1.0 + rng.uniform(-1e-3, 1e-3, 200))  # either side of the switch
+    rate = z / dt
+    position, velocity, air = (rng.normal(0.0, 3.0, (count, 3)) for _ in range(3))
+    acceleration = np.array([0.5, -0.2, -G])
+    new_position, new_velocity = motion.integrate(position, velocity, air, rate, acceleration, dt)
+    L = np.longdouble
+    zl, rl, dl = z.astype(L), rate.astype(L), dt.astype(L)
+    zl = rl * dl
+    decay = np.exp(-zl)
+    forcing = air.astype(L) * rl[:, None] + acceleration.astype(L)
+    phi1 = (-np.expm1(-zl) / rl)[:, None]
+    phi2 = ((zl + np.expm1(-zl)) / (rl * rl))[:, None]
+    expected_velocity = velocity.astype(L) * decay[:, None] + forcing * phi1
+    expected_position = position.astype(L) + velocity.astype(L) * phi1 + forcing * phi2
+    scale = 1.0 + np.abs(velocity).max(axis=1, keepdims=True) + np.abs(forcing).max(axis=1, keepdims=True).astype(float)
+    assert np.all(np.abs(new_velocity - expected_velocity.astype(float)) <= 1e-10 * scale)
+    assert np.all(np.abs(new_position - expected_position.astype(float)) <= 1e-10 * scale * dt[:, None])
+    flipped = motion.integrate(np.asfortranarray(position), np.asfortranarray(velocity), air, rate, acceleration, dt)
+    assert np.array_equal(flipped[0], new_position) and np.array_equal(flipped[1], new_velocity)
+    order = rng.permutation(count)
+    shuffled = motion.integrate(position[order], velocity[order], air[order], rate[order], acceleration, dt[order])
+    assert np.array_equal(shuffled[0], new_position[order]) and np.array_equal(shuffled[1], new_velocity[order])
+
+
 def test_drag_moves_a_drop_towards_the_air_velocity():
     # With air at u and no gravity, v -> u exponentially: v(t) - u = (v0 - u) e^(-lambda t) for
     # frozen lambda; the drop never overshoots the air speed, whatever the step.

@@ -78,33 +78,15 @@ class _Candidates:
 
 
 def _spheres(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, hits: _Candidates) -> None:
-    rows = np.empty(len(start), dtype=np.intp)
+    """Each sphere's hits, in one compiled pass over the moves (:func:`sphere_hits`)."""
+    count = len(radius)
+    rows, fraction = np.empty(count, dtype=np.intp), np.empty(count)
+    normal, contact = np.empty((count, 3)), np.empty((count, 3))
     for center, sphere_radius, solid in zip(solids.sphere_center, solids.sphere_radius, solids.sphere_solid):
-        # A compiled pass finds the few drops that may come near; numpy tests them exactly.
-        rows_near = rows[: near_sphere(start, path, radius, center, float(sphere_radius), rows)]
-        if len(rows_near) == 0:  # most spheres, most rounds: none come near
-            continue
-        reach = sphere_radius + radius[rows_near]
-        relative = start[rows_near] - center
-        distance = np.sqrt(np.einsum("ij,ij->i", relative, relative))
-        path_length = np.sqrt(np.einsum("ij,ij->i", path[rows_near], path[rows_near]))
-        close = np.flatnonzero(distance - path_length < reach)
-        near = rows_near[close]
-        if len(near) == 0:
-            continue
-        rel, d, r_total = relative[close], path[near], reach[close]
-        a = np.einsum("ij,ij->i", d, d)
-        b = np.einsum("ij,ij->i", rel, d)
-        c = np.einsum("ij,ij->i", rel, rel) - r_total**2
-        inside = c < 0
-        disc = b * b - a * c
-        root = (-b - np.sqrt(np.maximum(disc, 0.0))) / np.where(a > 0, a, 1.0)
-        hit = inside | ((a > 0) & (b < 0) & (disc >= 0) & (root <= 1.0))
-        fraction = np.where(inside, 0.0, root)[hit]
-        at = rel[hit] + fraction[:, None] * d[hit]
-        normal = vec.unit(at)
-        contact = center + normal * r_total[hit][:, None]
-        hits.offer(near[hit], fraction, normal, solid, contact)
+        found = sphere_hits(start, path, radius, center, float(sphere_radius), rows, fraction, normal, contact)
+        if found:  # copied out, so that the scratch serves the next sphere and is freed with the call
+            hits.offer(rows[:found].copy(), fraction[:found].copy(), normal[:found].copy(), solid,
+                       contact[:found].copy())  # fmt: skip
 
 
 def _planes(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, hits: _Candidates) -> None:
@@ -182,15 +164,16 @@ def first_hits(
     found = _Candidates()
     if n == 0 or solids.count == 0:
         return found.earliest()
+    every = active is None  # then no offer needs filtering
     if active is None:
         active = np.ones(n, dtype=bool)
     if solids.movers:
         tau0, tau1 = (np.broadcast_to(np.asarray(s, dtype=float), (n,)) for s in span)
         _moving(solids, start, path, radius, active, tau0, tau1, found)
     if len(solids.sphere_solid) or len(solids.plane_solid):
-        index = np.flatnonzero(active)
+        index = np.arange(n) if every else np.flatnonzero(active)
         # Testing everyone and dropping the inactive is cheaper than gathering most rows.
-        everyone = len(index) > n // 2
+        everyone = every or len(index) > n // 2
         sub = _Candidates()
         arrays = (start, path, radius) if everyone else (start[index], path[index], radius[index])
         if len(solids.sphere_solid):
@@ -198,7 +181,9 @@ def first_hits(
         if len(solids.plane_solid):
             _planes(solids, *arrays, sub)
         for rows, fraction, normal, solid, contact in sub.parts:
-            if everyone:
+            if every:
+                found.offer(rows, fraction, normal, solid, contact)
+            elif everyone:
                 keep = active[rows]
                 found.offer(rows[keep], fraction[keep], normal[keep], solid[keep], contact[keep])
             else:
@@ -207,8 +192,11 @@ def first_hits(
         _triangles(solids, start, path, radius, found, active)
     for standing in solids.standing:
         rows, fraction, normal, contact = pool_hits(standing, start, path, radius)
-        keep = active[rows]
-        found.offer(rows[keep], fraction[keep], normal[keep], standing.basin.solid, contact[keep])
+        if every:
+            found.offer(rows, fraction, normal, standing.basin.solid, contact)
+        else:
+            keep = active[rows]
+            found.offer(rows[keep], fraction[keep], normal[keep], standing.basin.solid, contact[keep])
     return found.earliest()
 
 
@@ -594,6 +582,57 @@ def near_sphere(start, path, radius, center, sphere_radius, out) -> int:
             out[found] = i
             found += 1
     return found
+
+
+@kernel(int64(F2, F2, F1, F1, float64, I1, F1, F2, F2))
+def sphere_hits(start, path, radius, center, sphere_radius, rows, fraction, normal, contact) -> int:
+    """The moves from ``start`` by ``path`` (N, 3) of spheres of ``radius`` (N,) that meet the
+    sphere at ``center`` (3,) of ``sphere_radius``: a drop touches it when its centre comes
+    within R = sphere_radius + r. With the offset o = start - center and the move d: those
+    already inside (c = o . o - R^2 < 0, fraction 0) or reaching it (a = d . d > 0, b = o . d <
+    0, the discriminant b^2 - a c >= 0 and the root (-b - sqrt(b^2 - a c)) / a <= 1); those
+    whose |o| - |d| >= R cannot and are skipped first. Writes each one's row to ``rows``, its
+    step ``fraction``, the unit ``normal`` at contact (o + fraction d over its length, at
+    least 1e-300) and the ``contact`` center + normal R; returns how many.
+
+    The numpy expressions this pass replaced, in the same order, so that it finds the same
+    hits to the last bit: their dot products are numpy's ``einsum`` over rows gathered into
+    row-major arrays, which sums a row of three as (x0 y0 + x2 y2) + x1 y1 (:func:`_dot`)."""
+    found = 0
+    for i in range(len(radius)):
+        r0, r1, r2 = start[i, 0] - center[0], start[i, 1] - center[1], start[i, 2] - center[2]
+        d0, d1, d2 = path[i, 0], path[i, 1], path[i, 2]
+        reach = sphere_radius + radius[i]
+        cc = _dot(r0, r1, r2, r0, r1, r2)
+        a = _dot(d0, d1, d2, d0, d1, d2)
+        if not (np.sqrt(cc) - np.sqrt(a) < reach):
+            continue
+        b = _dot(r0, r1, r2, d0, d1, d2)
+        c = cc - reach * reach
+        inside = c < 0
+        disc = b * b - a * c
+        root = (-b - np.sqrt(max(disc, 0.0))) / (a if a > 0 else 1.0)
+        if not (inside or (a > 0 and b < 0 and disc >= 0 and root <= 1.0)):
+            continue
+        f = 0.0 if inside else root
+        q0, q1, q2 = r0 + f * d0, r1 + f * d1, r2 + f * d2
+        length = max(np.sqrt(_dot(q0, q1, q2, q0, q1, q2)), 1e-300)
+        n0, n1, n2 = q0 / length, q1 / length, q2 / length
+        rows[found] = i
+        fraction[found] = f
+        normal[found, 0], normal[found, 1], normal[found, 2] = n0, n1, n2
+        contact[found, 0] = center[0] + n0 * reach
+        contact[found, 1] = center[1] + n1 * reach
+        contact[found, 2] = center[2] + n2 * reach
+        found += 1
+    return found
+
+
+@helper
+def _dot(x0, x1, x2, y0, y1, y2) -> float:
+    """x . y summed as numpy's ``einsum("ij,ij->i")`` sums a row of a row-major (N, 3) array
+    (its two-lane inner loop): (x0 y0 + x2 y2) + x1 y1."""
+    return (x0 * y0 + x2 * y2) + x1 * y1
 
 
 @kernel(int64(F2, F2, F1, float64, F1, I1, F1, F2))
