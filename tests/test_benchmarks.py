@@ -55,3 +55,13 @@ def test_a_warm_numba_cache_compiles_nothing_where_an_empty_one_compiles_each_ke
 
     assert compiled(cold) >= 4 and compiled(warm) == 0
     assert any((tmp_path / "cache").rglob("*.nbi"))
+
+
+def test_every_named_mutation_finds_its_text_once():
+    # The study applies each mutation to the one place its original text stands; code that
+    # moved on leaves a mutation that stops the whole study, so each must still match once.
+    import named_mutations
+
+    for name, (path, original, mutated) in named_mutations.MUTATIONS.items():
+        assert (ROOT / path).read_text().count(original) == 1, name
+        assert mutated != original, name
