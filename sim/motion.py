@@ -49,10 +49,11 @@ def integrate(
 def advance(position, velocity, air, rate, decay_minus_one, acceleration, dt, new_position, new_velocity) -> None:
     """:func:`integrate`'s update, given ``decay_minus_one`` = e^-z - 1 (N,) and ``dt`` (N,) or
     (1,) s for all; written to ``new_position`` and ``new_velocity`` (N, 3). The operations of
-    the numpy expressions it replaced, in their order (so the same numbers): z = rate dt; phi1 = (1 - z (0.5 - z / 6)) dt below
-    z = 1e-3, else (-decay_minus_one / z) dt; phi2 = (0.5 - z (1 / 6 - z / 24)) dt^2 below,
-    else ((z + decay_minus_one) / z^2) dt^2; forcing = air rate + acceleration;
-    v' = v (1 + decay_minus_one) + forcing phi1; x' = (v phi1 + x) + forcing phi2."""
+    the numpy expressions it replaced, in their order (so the same numbers): z = rate dt;
+    phi1 = (1 - z (0.5 - z / 6)) dt below z = 1e-3, else (-decay_minus_one / z) dt;
+    phi2 = (0.5 - z (1 / 6 - z / 24)) dt^2 below, else ((z + decay_minus_one) / z^2) dt^2;
+    forcing = air rate + acceleration; v' = v (1 + decay_minus_one) + forcing phi1;
+    x' = (v phi1 + x) + forcing phi2."""
     uniform = len(dt) == 1
     for i in range(len(rate)):
         step = dt[0] if uniform else dt[i]
