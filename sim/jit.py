@@ -31,7 +31,17 @@ __all__ = ["B1", "F1", "F2", "I1", "I2", "KERNELS", "Kernel", "UniTuple", "boole
 
 #: The modules that define kernels, in the order a run first needs them (what
 #: :func:`compile_all` imports, so that its registry is complete).
-MODULES = ("sim.vec", "sim.wind", "sim.motion", "sim.waves", "sim.solids", "sim.search", "sim.mist", "sim.streams")
+MODULES = (
+    "sim.vec",
+    "sim.wind",
+    "sim.motion",
+    "sim.waves",
+    "sim.solids",
+    "sim.search",
+    "sim.pairs",
+    "sim.mist",
+    "sim.streams",
+)
 
 _compiling = threading.Lock()
 

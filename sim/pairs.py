@@ -14,11 +14,13 @@ import numpy as np
 
 from sim import events, vec
 from sim.events import PairEvents, PairOutcome
+from sim.jit import F1, F2, I1, I2, int64, kernel
 from sim.paths import Paths
 from sim.solids import near_surface
 from sim.spec import CollisionSpec, Criterion, PhysicsSpec
 from sim.state import ParticleState, State
 from sim.streams import Keyed, pair_keys, purpose
+from sim.vec import einsum_dot
 
 BOUNCES = events.count("bounces", "touching pairs of drops that bounced apart")
 COALESCENCES = events.count("coalescences", "touching pairs of drops that coalesced into one blob")
@@ -69,23 +71,49 @@ def first_touch(
     gap g(t) = A + t Q (A = origin_i - origin_j, Q the difference of the two rates) closes to
     the sum of radii R at the first root of |A + t Q|^2 = R^2 in [max(begin_i, begin_j), 1]; a
     pair already touching at the start of that interval touches there if it approaches
-    (g . Q < 0).
+    (g . Q < 0). One compiled pass over the pairs (:func:`touch_pairs`).
     """
-    i, j = pairs[:, 0], pairs[:, 1]
-    a0 = np.maximum(np.take(begin, i), np.take(begin, j))
-    gap = origin[i] - origin[j]
-    closing = (end[i] - end[j]) - gap
-    gap += a0[:, None] * closing  # the gap at the start of the interval
-    reach = np.take(radius, i) + np.take(radius, j)
-    a = vec.dot(closing, closing)
-    b = vec.dot(gap, closing)
-    c = vec.dot(gap, gap) - reach * reach
-    approaching = b < -APPROACH_TOLERANCE * np.sqrt(a) * reach
-    root = (-b - np.sqrt(np.maximum(b * b - a * c, 0.0))) / np.where(a > 0, a, 1.0)
-    touching = approaching & ((c <= 0) | ((b * b >= a * c) & (root <= 1.0 - a0)))
-    offset = np.where(c <= 0, 0.0, root)[touching]
-    at = gap[touching] + offset[:, None] * closing[touching]
-    return Touches(i[touching], j[touching], a0[touching] + offset, vec.unit(at))
+    count = len(pairs)
+    i, j, time, normal = np.empty(count, np.intp), np.empty(count, np.intp), np.empty(count), np.empty((count, 3))
+    found = touch_pairs(pairs, origin, end, begin, radius, i, j, time, normal)
+    return Touches(i[:found].copy(), j[:found].copy(), time[:found].copy(), normal[:found].copy())
+
+
+@kernel(int64(I2, F2, F2, F1, F1, I1, I1, F1, F2))
+def touch_pairs(pairs, origin, end, begin, radius, out_i, out_j, out_time, out_normal) -> int:
+    """:func:`first_touch`'s test of each pair (i, j) of ``pairs``, in order; writes the
+    touching ones' rows, step fraction and unit normal (from j to i) to the outputs and
+    returns how many. With a0 = max(begin_i, begin_j), the gap A = origin_i - origin_j, the
+    closing Q = (end_i - end_j) - A and the gap at a0, G = A + a0 Q, R = r_i + r_j: a = Q . Q,
+    b = G . Q, c = G . G - R^2; it approaches if b < -1e-9 sqrt(a) R, and touches if it
+    approaches and either c <= 0 (at a0) or b^2 >= a c and the first root (-b - sqrt(b^2 -
+    a c)) / a lies within 1 - a0 of a0. The numpy expressions it replaced, in their order
+    (dot products as :func:`sim.vec.einsum_dot` sums them), so the same numbers."""
+    found = 0
+    for k in range(len(pairs)):
+        i, j = pairs[k, 0], pairs[k, 1]
+        a0 = max(begin[i], begin[j])
+        g0, g1, g2 = origin[i, 0] - origin[j, 0], origin[i, 1] - origin[j, 1], origin[i, 2] - origin[j, 2]
+        q0 = (end[i, 0] - end[j, 0]) - g0
+        q1 = (end[i, 1] - end[j, 1]) - g1
+        q2 = (end[i, 2] - end[j, 2]) - g2
+        g0, g1, g2 = g0 + a0 * q0, g1 + a0 * q1, g2 + a0 * q2
+        reach = radius[i] + radius[j]
+        a = einsum_dot(q0, q1, q2, q0, q1, q2)
+        b = einsum_dot(g0, g1, g2, q0, q1, q2)
+        c = einsum_dot(g0, g1, g2, g0, g1, g2) - reach * reach
+        if not b < -APPROACH_TOLERANCE * np.sqrt(a) * reach:
+            continue
+        root = (-b - np.sqrt(max(b * b - a * c, 0.0))) / (a if a > 0 else 1.0)
+        if not (c <= 0 or (b * b >= a * c and root <= 1.0 - a0)):
+            continue
+        offset = 0.0 if c <= 0 else root
+        h0, h1, h2 = g0 + offset * q0, g1 + offset * q1, g2 + offset * q2
+        length = max(np.sqrt(einsum_dot(h0, h1, h2, h0, h1, h2)), 1e-300)
+        out_i[found], out_j[found], out_time[found] = i, j, a0 + offset
+        out_normal[found, 0], out_normal[found, 1], out_normal[found, 2] = h0 / length, h1 / length, h2 / length
+        found += 1
+    return found
 
 
 def weber_number(speed: np.ndarray, length: np.ndarray, physics: PhysicsSpec) -> np.ndarray:

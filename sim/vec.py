@@ -19,7 +19,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from sim.jit import F1, F2, kernel, void
+from sim.jit import F1, F2, helper, kernel, void
 
 #: Rows per block for chains of elementwise work: a block's temporaries stay in the CPU cache.
 BLOCK_ROWS = 8192
@@ -55,6 +55,15 @@ def _along(a, direction, out) -> None:
     d0, d1, d2 = direction[0], direction[1], direction[2]
     for i in range(a.shape[0]):
         out[i] = a[i, 0] * d0 + a[i, 1] * d1 + a[i, 2] * d2
+
+
+@helper
+def einsum_dot(x0, x1, x2, y0, y1, y2) -> float:
+    """x . y as :func:`dot` sums a row of row-major (N, 3) arrays (rows gathered by an index
+    array always are): numpy's ``einsum`` inner loop takes two lanes, (x0 y0 + x2 y2) + x1 y1.
+    Compiled passes that replace such numpy expressions sum in this order, and so give their
+    numbers to the last bit."""
+    return (x0 * y0 + x2 * y2) + x1 * y1
 
 
 def norm(a: np.ndarray) -> np.ndarray:

@@ -446,6 +446,33 @@ def test_plane_hits_are_the_swept_spheres_that_touch_or_cross_the_plane(rng):
     assert np.allclose(contact[crossing] @ normal - offset, radius[hit][crossing], rtol=0, atol=1e-12)
 
 
+def test_each_drop_keeps_its_earliest_offered_contact(rng):
+    """Offers of several solids: each row keeps its earliest fraction, the first offered among
+    equal ones, and a NaN only where nothing else was offered; rows come out ascending, with
+    the chosen offer's solid, normal and contact."""
+    offers = []
+    found = sweep._Candidates()
+    for solid in (4, 2, 7):
+        rows = np.sort(rng.choice(60, 40, replace=False))
+        fraction = rng.choice([0.0, 0.25, 0.5, 1.0, np.nan], len(rows))
+        normal, contact = rng.normal(size=(len(rows), 3)), rng.normal(size=(len(rows), 3))
+        offers.append((rows, fraction, normal, solid, contact))
+        found.offer(rows, fraction, normal, solid, contact)
+    hits = found.earliest()
+    expected_rows = np.unique(np.concatenate([o[0] for o in offers]))
+    assert np.array_equal(hits.rows, expected_rows)
+    for k, row in enumerate(hits.rows):
+        mine = [(o[1][o[0] == row][0], n, o) for n, o in enumerate(offers) if row in o[0]]
+        numbers = [m for m in mine if not np.isnan(m[0])]
+        best = min(numbers, key=lambda m: (m[0], m[1])) if numbers else mine[0]
+        rows, _, normal, solid, contact = best[2]
+        at = np.flatnonzero(rows == row)[0]
+        assert hits.solid[k] == solid and np.array_equal(hits.normal[k], normal[at])
+        assert np.array_equal(hits.contact[k], contact[at])
+        assert hits.fraction[k] == best[0] or (np.isnan(best[0]) and np.isnan(hits.fraction[k]))
+    assert hits.solid.dtype == np.int32
+
+
 def test_sphere_hits_are_the_swept_spheres_that_reach_the_sphere(rng):
     """A drop of radius r moving from s by p meets a sphere of radius R0 at c when its centre
     comes within R = R0 + r: at once if |s - c| < R (fraction 0), else at the first t in

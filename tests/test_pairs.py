@@ -167,6 +167,53 @@ def test_the_first_touch_is_when_and_where_the_spheres_meet():
     assert np.allclose(touches.normal[1], [-1, 0, 0])
 
 
+def test_the_first_touch_matches_a_fine_sampling_of_many_random_paths(rng):
+    # Each pair's gap along its two straight paths, sampled at 2001 times of the span
+    # [max(begin_i, begin_j), 1] both drops move in: a pair touches if its gap comes within the
+    # sum of radii R at a sample while closing (gap . relative rate < 0), first at the earliest such sample; the exact
+    # time lies within one sample interval of it (<= 1/2000 of the step). Pairs whose closest
+    # gap lies within 1e-6 R of R (grazing) are left out: rounding decides those.
+    count = 1500
+    origin = rng.normal(0.0, 0.01, (2 * count, 3))
+    origin[count:] = origin[:count] + rng.normal(0.0, 0.004, (count, 3))  # each pair a few mm apart
+    end = origin + rng.normal(0.0, 1.0, (2 * count, 3)) * rng.choice([1e-4, 0.01, 0.04], (2 * count, 1))
+    begin = np.where(rng.uniform(size=2 * count) < 0.3, rng.uniform(0.0, 0.9, 2 * count), 0.0)
+    radius = rng.uniform(5e-4, 3e-3, 2 * count)
+    candidates = np.column_stack([np.arange(count), np.arange(count, 2 * count)])
+    touches = pairs.first_touch(candidates, origin, end, begin, radius)
+    i, j = candidates[:, 0], candidates[:, 1]
+    a0 = np.maximum(begin[i], begin[j])
+    t = a0[:, None] + (1.0 - a0)[:, None] * np.linspace(0.0, 1.0, 2001)  # (P, S)
+    at = lambda rows: origin[rows][:, None] + t[..., None] * (end[rows] - origin[rows])[:, None]  # noqa: E731
+    apart = at(i) - at(j)
+    gap = np.linalg.norm(apart, axis=2)
+    reach = (radius[i] + radius[j])[:, None]
+    relative = (end[i] - origin[i]) - (end[j] - origin[j])
+    closing = np.einsum("psk,pk->ps", apart, relative) < 0  # d|gap|^2/dt < 0
+    inside = (gap <= reach) & closing
+    expected = inside.any(axis=1)
+    clear = np.abs(gap.min(axis=1) - reach[:, 0]) > 1e-6 * reach[:, 0]
+    found = np.zeros(count, dtype=bool)
+    found[touches.i] = True
+    assert 100 < expected.sum() < count - 100  # both kinds, plenty of each
+    assert np.array_equal(found[clear], expected[clear])
+    first = t[np.arange(count), np.argmax(inside, axis=1)]
+    sure = clear[touches.i]
+    step = (1.0 - a0[touches.i]) / 2000
+    assert np.all(np.abs(touches.time - first[touches.i])[sure] <= step[sure] * (1 + 1e-9))
+    assert np.all((touches.time >= a0[touches.i]) & (touches.time <= 1.0))  # within the step
+    # Two drops on paths valid from t = 0.5 that would touch only at t = 1.23 do not touch this step.
+    late = pairs.first_touch(
+        np.array([[0, 1]]), np.array([[0.0, 0, 0], [0.01, 0, 0]]), np.array([[0.0, 0, 0], [0.0035, 0, 0]]),
+        np.array([0.5, 0.5]), np.full(2, 1e-3),
+    )  # fmt: skip
+    assert len(late) == 0
+    # The normal is the unit line of centres from j to i at the touch.
+    where = lambda rows: origin[rows] + touches.time[:, None] * (end[rows] - origin[rows])  # noqa: E731
+    line = where(touches.i) - where(touches.j)
+    assert np.allclose(touches.normal, line / np.linalg.norm(line, axis=1)[:, None], rtol=0, atol=1e-9)
+
+
 def test_localisation_catches_drops_that_cross_within_one_step():
     # Closing at 20 m/s with dt = 4 ms: 8 cm per step against a 1 cm gap. A search bounded
     # only by the start positions would miss this contact.

@@ -20,6 +20,7 @@ from sim.jit import B1, F1, F2, I1, float64, helper, int64, kernel, void
 from sim.search import build_tree
 from sim.solids.compiled import Solids, TriangleGroup
 from sim.solids.pool import pool_hits
+from sim.vec import einsum_dot
 
 #: Distance (m) a particle is left off a surface after contact.
 CONTACT_GAP = 1e-6
@@ -41,16 +42,16 @@ class Hits:
 
 class _Candidates:
     """Collects candidate contacts from every solid; keeps each particle's earliest. Each
-    offer's rows are ascending and distinct (one solid, or one group, hits a drop once)."""
+    offer is of one solid (or group), its rows ascending and distinct (it hits a drop once)."""
 
     def __init__(self) -> None:
         self.parts: list[tuple] = []
 
-    def offer(self, index: np.ndarray, fraction: np.ndarray, normal: np.ndarray, solid, contact: np.ndarray) -> None:
+    def offer(
+        self, index: np.ndarray, fraction: np.ndarray, normal: np.ndarray, solid: int, contact: np.ndarray
+    ) -> None:
         if len(index):
-            self.parts.append(
-                (index, fraction, normal, np.broadcast_to(np.asarray(solid, dtype=np.int32), index.shape), contact)
-            )
+            self.parts.append((index, fraction, normal, int(solid), contact))
 
     def earliest(self) -> Hits:
         if not self.parts:
@@ -60,21 +61,33 @@ class _Candidates:
             )
         if len(self.parts) == 1:  # one solid's hits: rows already ascending and distinct
             index, fraction, normal, solid, contact = self.parts[0]
-            return Hits(index, fraction, normal, np.ascontiguousarray(solid), contact)
+            return Hits(index, fraction, normal, np.full(len(index), solid, dtype=np.int32), contact)
         # Each row's earliest offer, the first offered among equal fractions (a NaN fraction
-        # only where nothing else was offered): one pass over the offers, no sort.
-        index, fraction, normal, solid, contact = (np.concatenate(column) for column in zip(*self.parts))
-        rows = int(index.max()) + 1
-        best, chosen = np.full(rows, np.nan), np.full(rows, -1, dtype=np.intp)
-        ends = np.cumsum([len(part[0]) for part in self.parts])
-        for start, end in zip(np.r_[0, ends[:-1]], ends):
-            at, offered = index[start:end], fraction[start:end]
-            held = best[at]
-            better = (chosen[at] < 0) | (offered < held) | (np.isnan(held) & ~np.isnan(offered))
-            best[at[better]] = offered[better]
-            chosen[at[better]] = start + np.flatnonzero(better)
-        keep = chosen[chosen >= 0]
-        return Hits(index[keep], fraction[keep], normal[keep], solid[keep], contact[keep])
+        # only where nothing else was offered): one compiled pass over each offer, no sort.
+        rows = max(int(part[0].max()) for part in self.parts) + 1
+        best, taken, solid = np.full(rows, np.nan), np.zeros(rows, dtype=bool), np.empty(rows, dtype=np.int64)
+        normal, contact = np.empty((rows, 3)), np.empty((rows, 3))
+        for part in self.parts:
+            keep_earliest(*part, best, taken, solid, normal, contact)
+        hit = np.flatnonzero(taken)
+        return Hits(hit, best[hit], normal[hit], solid[hit].astype(np.int32), contact[hit])
+
+
+@kernel(void(I1, F1, F2, int64, F2, F1, B1, I1, F2, F2))
+def keep_earliest(index, fraction, normal, solid, contact, best, taken, best_solid, best_normal, best_contact) -> None:
+    """Offers the contacts of rows ``index`` (K,) with one ``solid`` at step ``fraction`` (K,):
+    row i takes an offer if it has none yet (``taken[i]`` false), if the offer is earlier
+    than ``best[i]``, or if ``best[i]`` is NaN and the offer is not; then the offer's
+    fraction, solid, ``normal`` and ``contact`` (K, 3) are its ``best``."""
+    for k in range(len(index)):
+        i = index[k]
+        f, held = fraction[k], best[i]
+        if not taken[i] or f < held or (np.isnan(held) and not np.isnan(f)):
+            taken[i] = True
+            best[i], best_solid[i] = f, solid
+            for d in range(3):
+                best_normal[i, d] = normal[k, d]
+                best_contact[i, d] = contact[k, d]
 
 
 def _spheres(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, hits: _Candidates) -> None:
@@ -185,7 +198,7 @@ def first_hits(
                 found.offer(rows, fraction, normal, solid, contact)
             elif everyone:
                 keep = active[rows]
-                found.offer(rows[keep], fraction[keep], normal[keep], solid[keep], contact[keep])
+                found.offer(rows[keep], fraction[keep], normal[keep], solid, contact[keep])
             else:
                 found.offer(index[rows], fraction, normal, solid, contact)
     if solids.triangle_groups:
@@ -597,17 +610,17 @@ def sphere_hits(start, path, radius, center, sphere_radius, rows, fraction, norm
 
     The numpy expressions this pass replaced, in the same order, so that it finds the same
     hits to the last bit: their dot products are numpy's ``einsum`` over rows gathered into
-    row-major arrays, which sums a row of three as (x0 y0 + x2 y2) + x1 y1 (:func:`_dot`)."""
+    row-major arrays, which sums a row of three as (x0 y0 + x2 y2) + x1 y1 (:func:`sim.vec.einsum_dot`)."""
     found = 0
     for i in range(len(radius)):
         r0, r1, r2 = start[i, 0] - center[0], start[i, 1] - center[1], start[i, 2] - center[2]
         d0, d1, d2 = path[i, 0], path[i, 1], path[i, 2]
         reach = sphere_radius + radius[i]
-        cc = _dot(r0, r1, r2, r0, r1, r2)
-        a = _dot(d0, d1, d2, d0, d1, d2)
+        cc = einsum_dot(r0, r1, r2, r0, r1, r2)
+        a = einsum_dot(d0, d1, d2, d0, d1, d2)
         if not (np.sqrt(cc) - np.sqrt(a) < reach):
             continue
-        b = _dot(r0, r1, r2, d0, d1, d2)
+        b = einsum_dot(r0, r1, r2, d0, d1, d2)
         c = cc - reach * reach
         inside = c < 0
         disc = b * b - a * c
@@ -616,7 +629,7 @@ def sphere_hits(start, path, radius, center, sphere_radius, rows, fraction, norm
             continue
         f = 0.0 if inside else root
         q0, q1, q2 = r0 + f * d0, r1 + f * d1, r2 + f * d2
-        length = max(np.sqrt(_dot(q0, q1, q2, q0, q1, q2)), 1e-300)
+        length = max(np.sqrt(einsum_dot(q0, q1, q2, q0, q1, q2)), 1e-300)
         n0, n1, n2 = q0 / length, q1 / length, q2 / length
         rows[found] = i
         fraction[found] = f
@@ -626,13 +639,6 @@ def sphere_hits(start, path, radius, center, sphere_radius, rows, fraction, norm
         contact[found, 2] = center[2] + n2 * reach
         found += 1
     return found
-
-
-@helper
-def _dot(x0, x1, x2, y0, y1, y2) -> float:
-    """x . y summed as numpy's ``einsum("ij,ij->i")`` sums a row of a row-major (N, 3) array
-    (its two-lane inner loop): (x0 y0 + x2 y2) + x1 y1."""
-    return (x0 * y0 + x2 * y2) + x1 * y1
 
 
 @kernel(int64(F2, F2, F1, float64, F1, I1, F1, F2))
