@@ -22,7 +22,8 @@ class SearchPolicy:
             their search is cheap, and keeping a list costs more than it saves.
         parallel_points: below this many points a search is one task (a thread costs ~50 us).
         slabs: slabs a large search on several threads is cut into (at least; one more than
-            the threads).
+            the threads): enough that the threads share them evenly as they take the next
+            one free (two threads left with three slabs wait on the one that takes two).
         shared_reach_quantile: points whose reach lies above this quantile of all reaches
             search their own neighbourhoods; the rest share one query radius.
         skin: skin of a new list, as a multiple of the reach shared by nearly all drops, and
@@ -44,7 +45,7 @@ class SearchPolicy:
     lists: bool = True
     list_points: int = 20_000
     parallel_points: int = 40_000
-    slabs: int = 3
+    slabs: int = 6
     shared_reach_quantile: float = 0.999
     skin: float = 1.0
     skin_range: tuple[float, float] = (0.125, 2.0)
