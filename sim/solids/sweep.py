@@ -98,8 +98,8 @@ def _spheres(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.nda
     for center, sphere_radius, solid in zip(solids.sphere_center, solids.sphere_radius, solids.sphere_solid):
         found = sphere_hits(start, path, radius, center, float(sphere_radius), rows, fraction, normal, contact)
         if found:  # copied out, so that the scratch serves the next sphere and is freed with the call
-            hits.offer(rows[:found].copy(), fraction[:found].copy(), normal[:found].copy(), solid,
-                       contact[:found].copy())  # fmt: skip
+            rows_hit, fraction_hit, contact_hit = rows[:found].copy(), fraction[:found].copy(), contact[:found].copy()
+            hits.offer(rows_hit, fraction_hit, normal[:found].copy(), solid, contact_hit)
 
 
 def _planes(solids: Solids, start: np.ndarray, path: np.ndarray, radius: np.ndarray, hits: _Candidates) -> None:
@@ -184,7 +184,7 @@ def first_hits(
         tau0, tau1 = (np.broadcast_to(np.asarray(s, dtype=float), (n,)) for s in span)
         _moving(solids, start, path, radius, active, tau0, tau1, found)
     if len(solids.sphere_solid) or len(solids.plane_solid):
-        index = np.arange(n) if every else np.flatnonzero(active)
+        index = np.zeros(0, dtype=np.intp) if every else np.flatnonzero(active)
         # Testing everyone and dropping the inactive is cheaper than gathering most rows.
         everyone = every or len(index) > n // 2
         sub = _Candidates()
