@@ -35,13 +35,13 @@ def integrate(
     e^-z - 1 is numpy's ``expm1`` (its vectorised one where the CPU has it, as everywhere in
     the model); the rest is one compiled pass (:func:`advance`).
     """
-    steps = np.asarray(dt, dtype=float).reshape(-1)
     if len(rate) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3))
+    steps = np.asarray(dt, dtype=float).reshape(-1)  # (1,): one dt for all
     decay_minus_one = np.expm1(-(rate * (steps if len(steps) > 1 else steps[0])))
     new_position, new_velocity = np.empty((len(rate), 3)), np.empty((len(rate), 3))
-    advance(position, velocity, air, rate, decay_minus_one, np.asarray(acceleration, dtype=float), steps,
-            new_position, new_velocity)  # fmt: skip
+    acceleration = np.asarray(acceleration, dtype=float)
+    advance(position, velocity, air, rate, decay_minus_one, acceleration, steps, new_position, new_velocity)
     return new_position, new_velocity
 
 

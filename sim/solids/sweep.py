@@ -42,14 +42,19 @@ class Hits:
 
 class _Candidates:
     """Collects candidate contacts from every solid; keeps each particle's earliest. Each
-    offer is of one solid (or group), its rows ascending and distinct (it hits a drop once)."""
+    offer is of one solid (or group), its rows ascending and distinct (it hits a drop once);
+    with an ``active`` (N,) bool mask, an offer keeps only the active rows."""
 
-    def __init__(self) -> None:
+    def __init__(self, active: np.ndarray | None = None) -> None:
         self.parts: list[tuple] = []
+        self.active = active
 
     def offer(
         self, index: np.ndarray, fraction: np.ndarray, normal: np.ndarray, solid: int, contact: np.ndarray
     ) -> None:
+        if self.active is not None:
+            keep = self.active[index]
+            index, fraction, normal, contact = index[keep], fraction[keep], normal[keep], contact[keep]
         if len(index):
             self.parts.append((index, fraction, normal, int(solid), contact))
 
@@ -174,42 +179,25 @@ def first_hits(
     fractions at which the moves begin and end (numbers or (N,) arrays; the whole step by
     default), where the moving solids are met (:mod:`sim.solids.motion`)."""
     n = len(start)
-    found = _Candidates()
+    found = _Candidates(active)
     if n == 0 or solids.count == 0:
         return found.earliest()
-    every = active is None  # then no offer needs filtering
     if active is None:
         active = np.ones(n, dtype=bool)
     if solids.movers:
         tau0, tau1 = (np.broadcast_to(np.asarray(s, dtype=float), (n,)) for s in span)
         _moving(solids, start, path, radius, active, tau0, tau1, found)
-    if len(solids.sphere_solid) or len(solids.plane_solid):
-        index = np.zeros(0, dtype=np.intp) if every else np.flatnonzero(active)
-        # Testing everyone and dropping the inactive is cheaper than gathering most rows.
-        everyone = every or len(index) > n // 2
-        sub = _Candidates()
-        arrays = (start, path, radius) if everyone else (start[index], path[index], radius[index])
-        if len(solids.sphere_solid):
-            _spheres(solids, *arrays, sub)
-        if len(solids.plane_solid):
-            _planes(solids, *arrays, sub)
-        for rows, fraction, normal, solid, contact in sub.parts:
-            if every:
-                found.offer(rows, fraction, normal, solid, contact)
-            elif everyone:
-                keep = active[rows]
-                found.offer(rows[keep], fraction[keep], normal[keep], solid, contact[keep])
-            else:
-                found.offer(index[rows], fraction, normal, solid, contact)
+    # Spheres, planes and pools test every row in one compiled pass each (the offers drop
+    # inactive rows); offers keep this order, which settles ties.
+    if len(solids.sphere_solid):
+        _spheres(solids, start, path, radius, found)
+    if len(solids.plane_solid):
+        _planes(solids, start, path, radius, found)
     if solids.triangle_groups:
         _triangles(solids, start, path, radius, found, active)
     for standing in solids.standing:
         rows, fraction, normal, contact = pool_hits(standing, start, path, radius)
-        if every:
-            found.offer(rows, fraction, normal, standing.basin.solid, contact)
-        else:
-            keep = active[rows]
-            found.offer(rows[keep], fraction[keep], normal[keep], standing.basin.solid, contact[keep])
+        found.offer(rows, fraction, normal, standing.basin.solid, contact)
     return found.earliest()
 
 
