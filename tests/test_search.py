@@ -466,15 +466,16 @@ def test_pair_order_does_not_depend_on_how_the_search_is_cut(rng):
     assert (whole[:, 0] < whole[:, 1]).all()
 
 
-@pytest.mark.parametrize("crowd", [0.02, 0.08])
-def test_ball_searches_find_every_point_within_each_radius(rng, crowd):
+@pytest.mark.parametrize(("crowd", "centres"), [(0.02, 500), (0.08, 500), (0.02, 40), (0.08, 40)])
+def test_ball_searches_find_every_point_within_each_radius(rng, crowd, centres):
     """``within`` returns every (centre, point) pair closer than the centre's radius and none
     farther than a relative 1e-9 beyond, for centres in sparse water (nearest-neighbour
-    queries, some asked again for more) and in crowded water (lists)."""
+    queries, some asked again for more) and in crowded water (lists), and for fewer centres
+    than the probe (which then answers them all)."""
     points = rng.uniform(0, 1, (20000, 3))
     tree = build_tree(points)
-    centre = rng.uniform(0, 1, (500, 3))
-    radius = rng.uniform(0.5, 1.5, 500) * crowd
+    centre = rng.uniform(0, 1, (centres, 3))
+    radius = rng.uniform(0.5, 1.5, centres) * crowd
     radius[:20] *= 4  # a few reach far: more than 8 neighbours
     k, j = within(tree, centre, radius)
     distance = vec.norm(centre[k] - points[j])

@@ -156,10 +156,11 @@ def within(
         return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
     widest = float(radius.max()) * (1.0 + 1e-9)
     k_near, probes = policy.ball_neighbours, policy.ball_probe
-    probe = tree.query(centre[:probes], k=k_near, distance_upper_bound=widest)[0]
-    if len(centre) > probes and np.isfinite(probe[:, -1]).mean() > 0.25:  # crowded: lists pay
-        return flatten(np.arange(len(centre)), tree.query_ball_point(centre, radius, return_sorted=False))
-    distance, point = tree.query(centre, k=k_near, distance_upper_bound=widest)
+    distance, point = tree.query(centre[:probes], k=k_near, distance_upper_bound=widest)
+    if len(centre) > probes:  # the probe answered a part: crowded, lists pay; else ask the rest
+        if np.isfinite(distance[:, -1]).mean() > 0.25:
+            return flatten(np.arange(len(centre)), tree.query_ball_point(centre, radius, return_sorted=False))
+        distance, point = tree.query(centre, k=k_near, distance_upper_bound=widest)
     full = np.flatnonzero(np.isfinite(distance[:, -1]))
     inside = distance <= (radius * (1.0 + 1e-9))[:, None]
     inside[full] = False
