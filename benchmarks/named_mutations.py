@@ -302,6 +302,11 @@ MUTATIONS = {
         "poly = PPoly(np.stack([np.diff(values, axis=0) / np.diff(times)[:, None], values[:-1]]), times)",
     ),
     "repeating curves held": ("sim/curves.py", "repeat = curve.ends is Ends.REPEAT", "repeat = False"),
+    "mist beside the contacts reads the live water": (
+        "sim/stepping.py",
+        "        position, velocity = position.copy(), velocity.copy()\n",
+        "        pass\n",
+    ),
 }
 
 

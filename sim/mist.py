@@ -39,11 +39,26 @@ def advance_turbulence(spec: MistSpec, turbulence: np.ndarray, dt: float, noise:
     turbulence += (turbulence_speed(spec) * np.sqrt(-np.expm1(-2.0 * dt / spec.turbulence_time))) * noise
 
 
+#: Puffs from which the mist moves on a second thread beside the water's contacts, if the run
+#: has one: with fewer, its short numpy calls would only trade the GIL with the contacts'
+#: (:func:`sim.stepping.step`). It changes no result.
+BESIDE_PUFFS = 8_000
+
 #: What the mist's motion draws, keyed by puff and step (see :func:`sim.streams.purpose`).
 TURBULENCE = 0
 
 
-def move(model: Model, puffs: Mist, water: Particles, time: float, dt: float, step: int, *, rng: Keyed) -> None:
+def move(
+    model: Model,
+    puffs: Mist,
+    water_position: np.ndarray,
+    water_velocity: np.ndarray,
+    time: float,
+    dt: float,
+    step: int,
+    *,
+    rng: Keyed,
+) -> None:
     """Move the live mist over step ``step``, in place; puffs reaching a solid stay at its surface.
 
     The air a puff feels: every wind at full strength, plus ``entrainment`` times the mean
@@ -57,10 +72,8 @@ def move(model: Model, puffs: Mist, water: Particles, time: float, dt: float, st
         return
     position, velocity = puffs.live("position"), puffs.live("velocity")
     air = wind.air_velocity(model.winds, position, time, shielded=False)
-    if spec.entrainment > 0 and water.count:
-        air = air + spec.entrainment * cell_mean(
-            position, water.live("position"), water.live("velocity"), spec.entrainment_radius
-        )
+    if spec.entrainment > 0 and len(water_position):
+        air = air + spec.entrainment * cell_mean(position, water_position, water_velocity, spec.entrainment_radius)
     if spec.turbulence > 0:
         turbulence = puffs.live("turbulence")
         advance_turbulence(spec, turbulence, dt, rng.normal(step, puffs.live("id"), purpose(TURBULENCE), 3))

@@ -78,6 +78,41 @@ def start(tasks: Sequence[Callable[[], Any]], threads: int = 1) -> Running:
     return Running(tasks, threads)
 
 
+class Beside:
+    """One task run beside the caller's own work: on a helper thread if ``threads`` > 1 (the
+    caller collects it with :meth:`result`), else at once on this thread, so that one thread
+    runs exactly what it ran before, in the same order. The task must share no data that the
+    caller changes meanwhile."""
+
+    def __init__(self, task: Callable[[], Any], threads: int) -> None:
+        self._result: Any = None
+        self._error: BaseException | None = None
+        self._thread: threading.Thread | None = None
+        if threads > 1:
+            self._thread = threading.Thread(target=self._run, args=(task,), name="falls-beside")
+            self._thread.start()
+        else:
+            self._result = task()
+
+    def _run(self, task: Callable[[], Any]) -> None:
+        try:
+            self._result = task()
+        except BaseException as error:  # re-raised on the calling thread
+            self._error = error
+
+    def wait(self) -> None:
+        """Wait for the task to end (its error, if any, is kept for :meth:`result`)."""
+        if self._thread is not None:
+            self._thread.join()
+
+    def result(self) -> Any:
+        """Wait for the task; its result, or its error re-raised."""
+        self.wait()
+        if self._error is not None:
+            raise self._error
+        return self._result
+
+
 def run_all(tasks: Sequence[Callable[[], Any]], threads: int = 1) -> list:
     """Run independent ``tasks`` on up to ``threads`` threads (this one and helpers); their
     results in task order (see :meth:`Running.results`)."""

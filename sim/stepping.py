@@ -4,11 +4,12 @@ paper's mechanisms in order (the module is not named ``step``, so that ``sim.ste
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 
-from sim import contacts, emit, mist, motion, removal, shedding, splash, splashdown, waves, whitewater  # noqa: F401 (declare their statistics)
+from sim import contacts, emit, mist, motion, parallel, removal, shedding, splash, splashdown, waves, whitewater  # noqa: F401 (declare their statistics)
 from sim.events import BubbleEvents, StepEvents
 from sim.model import Model
 from sim.paths import Paths
@@ -47,8 +48,9 @@ def step(
 
     1. emitters launch new drops at moments inside the step;
     2. gravity, size-dependent drag and the density-shielded winds move the water, and the
-       winds, the water, turbulence and buoyancy move the mist (which stays off solids),
-       while the pair search localises where drops can meet;
+       winds, the water, turbulence and buoyancy move the mist (which stays off solids;
+       beside the contacts, on a second thread if the run has one), while the pair search
+       localises where drops can meet;
     3. the water's contacts, in time order: fast pairs bounce and slow pairs coalesce; drops
        meeting solids reflect about a perturbed normal with a restitution set by the incidence
        angle, slide, split in two or are absorbed;
@@ -87,9 +89,13 @@ def step(
         dt,
     )
     motion.move_water(model, water, paths, state.time, dt)
-    mist.move(model, state.mist, water, state.time, dt, state.step_index, rng=streams.turbulence)
+    moving_mist = _move_mist(model, state, dt, streams.turbulence, search.threads)
     # 3. Contacts in time order: pairs bounce or coalesce, solids reflect, split or absorb.
-    met = contacts.resolve(model, state, paths, search, dt, rng=streams.contacts)
+    try:
+        met = contacts.resolve(model, state, paths, search, dt, rng=streams.contacts)
+    finally:  # nothing goes on moving the mist once the step is left
+        moving_mist.wait()
+    moving_mist.result()
     # 4. Mist from fast, striking, braking and splitting water.
     shed, shed_counts = shedding.shed_mist(model, state, paths, met, dt, rng=streams.shedding)
     # 5. The splashdown: entries, splashes, waves, bubbles and foam.
@@ -112,3 +118,18 @@ def step(
         bubbles=down.bubbles if down else BubbleEvents.empty(),
     )
     return StepResult(state, events, search.kept())
+
+
+def _move_mist(model: Model, state: State, dt: float, rng, threads: int) -> parallel.Beside:
+    """Start the mist's motion (it reads the water as the motion left it): beside the water's
+    contacts on a second thread if there are threads to spare and mist enough
+    (:data:`sim.mist.BESIDE_PUFFS`) that its compiled passes, which release the GIL, outweigh
+    its short numpy calls; else now, on this thread. The result is the same either way."""
+    beside = threads if state.mist.count >= mist.BESIDE_PUFFS else 1
+    position, velocity = state.water.live("position"), state.water.live("velocity")
+    if beside > 1:  # the contacts change the water meanwhile
+        position, velocity = position.copy(), velocity.copy()
+    move = functools.partial(
+        mist.move, model, state.mist, position, velocity, state.time, dt, state.step_index, rng=rng
+    )
+    return parallel.Beside(move, beside)

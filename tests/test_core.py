@@ -358,14 +358,31 @@ def test_blocks_cover_every_row_once_and_task_errors_reach_the_caller():
         parallel.run_all([lambda: None, fail, lambda: None], 2)
 
 
-def test_any_thread_count_gives_the_same_steps():
+def test_any_thread_count_gives_the_same_steps(monkeypatch):
+    """One thread or several, the same steps: the pair search cut into slabs on helper
+    threads, and the mist moved beside the water's contacts (from its first puff here) on
+    copies of the water as the motion left it."""
     spec = scene(**BUSY)
     assert parallel.run_all([threading.get_ident, threading.get_ident], 1) == [threading.get_ident()] * 2
     small = sim.SearchPolicy(parallel_points=100)  # the predicted search on slabs
+    monkeypatch.setattr(mist, "BESIDE_PUFFS", 1)
+    ran_on: set[str] = set()
+    move = mist.move
+
+    def seen(model, puffs, water_position, water_velocity, *args, **kwargs):
+        beside = threading.current_thread().name == "falls-beside"
+        # Beside the contacts, which change the water meanwhile, the mist reads its own copy.
+        assert not beside or (water_position.base is None and water_velocity.base is None)
+        ran_on.add(threading.current_thread().name)
+        return move(model, puffs, water_position, water_velocity, *args, **kwargs)
+
+    monkeypatch.setattr(mist, "move", seen)
     _, one, _ = run(spec, 60, threads=1, policy=small)
-    assert one.water.count > 100
+    assert one.water.count > 100 and one.mist.count > 100 and ran_on == {threading.current_thread().name}
     for threads in (2, 3):
+        ran_on.clear()
         _, other, _ = run(spec, 60, threads=threads, policy=small)
+        assert "falls-beside" in ran_on  # (a step without mist moves none, on this thread)
         for name in sim.Particles.FIELDS:
             assert np.array_equal(one.water.live(name), other.water.live(name)), (threads, name)
         for name in sim.Mist.FIELDS:
