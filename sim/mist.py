@@ -63,7 +63,8 @@ def move(
 
     The air a puff feels: every wind at full strength, plus ``entrainment`` times the mean
     velocity of the water in its grid cell ``entrainment_radius`` wide (fast water drags air
-    along), plus its turbulent air velocity (its random kicks drawn for each puff). Body
+    along; the water at ``water_position`` with ``water_velocity``, (N, 3) each, as the motion
+    left it), plus its turbulent air velocity (its random kicks drawn for each puff). Body
     force: gravity plus ``buoyancy`` up.
     """
     spec = model.mist

@@ -356,6 +356,16 @@ def test_blocks_cover_every_row_once_and_task_errors_reach_the_caller():
     assert parallel.run_all([lambda k=k: k * k for k in range(7)], 3) == [k * k for k in range(7)]
     with pytest.raises(MemoryError, match="helper thread"):
         parallel.run_all([lambda: None, fail, lambda: None], 2)
+    # One task beside the caller: on a helper thread with two threads, at once with one.
+    beside = parallel.Beside(threading.current_thread, 2)
+    assert beside.result() is not threading.current_thread()
+    assert parallel.Beside(threading.current_thread, 1).result() is threading.current_thread()
+    beside = parallel.Beside(fail, 2)
+    beside.wait()  # the error waits for the result
+    with pytest.raises(MemoryError, match="helper thread"):
+        beside.result()
+    with pytest.raises(MemoryError, match="helper thread"):
+        parallel.Beside(fail, 1)
 
 
 def test_any_thread_count_gives_the_same_steps(monkeypatch):
