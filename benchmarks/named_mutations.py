@@ -135,8 +135,8 @@ MUTATIONS = {
     "new drops not swept in their first flight": (
         "sim/contacts.py",
         "hits = first_hits(model.solids, start, paths.end[:n] - start, radius[:n], span=(paths.launch[:n], 1.0))",
-        "hits = first_hits(model.solids, start, paths.end[:n] - start, radius[:n],"
-        " np.arange(n) < paths.launched, span=(paths.launch[:n], 1.0))",
+        "m = paths.launched\n    hits = first_hits(model.solids, start[:m], paths.end[:m] - start[:m], radius[:m],"
+        " span=(paths.launch[:m], 1.0))",
     ),
     "one contact round per step": ("sim/contacts.py", "MAX_ROUNDS = 16", "MAX_ROUNDS = 1"),
     "pressed drops bounce": ("sim/pairs.py", "        bounce &= ~pressed\n", "        pass\n"),

@@ -42,19 +42,14 @@ class Hits:
 
 class _Candidates:
     """Collects candidate contacts from every solid; keeps each particle's earliest. Each
-    offer is of one solid (or group), its rows ascending and distinct (it hits a drop once);
-    with an ``active`` (N,) bool mask, an offer keeps only the active rows."""
+    offer is of one solid (or group), its rows ascending and distinct (it hits a drop once)."""
 
-    def __init__(self, active: np.ndarray | None = None) -> None:
+    def __init__(self) -> None:
         self.parts: list[tuple] = []
-        self.active = active
 
     def offer(
         self, index: np.ndarray, fraction: np.ndarray, normal: np.ndarray, solid: int, contact: np.ndarray
     ) -> None:
-        if self.active is not None:
-            keep = self.active[index]
-            index, fraction, normal, contact = index[keep], fraction[keep], normal[keep], contact[keep]
         if len(index):
             self.parts.append((index, fraction, normal, int(solid), contact))
 
@@ -170,25 +165,23 @@ def first_hits(
     start: np.ndarray,
     path: np.ndarray,
     radius: np.ndarray,
-    active: np.ndarray | None = None,
     *,
     span: tuple = (0.0, 1.0),
 ) -> Hits:
     """Earliest contact of each particle moving from ``start`` by ``path`` (N, 3) m with
-    ``radius`` (N,) m; only rows where ``active`` (N,) bool are tested. ``span``: the step
-    fractions at which the moves begin and end (numbers or (N,) arrays; the whole step by
-    default), where the moving solids are met (:mod:`sim.solids.motion`)."""
+    ``radius`` (N,) m. ``span``: the step fractions at which the moves begin and end (numbers
+    or (N,) arrays; the whole step by default), where the moving solids are met
+    (:mod:`sim.solids.motion`)."""
     n = len(start)
-    found = _Candidates(active)
+    found = _Candidates()
     if n == 0 or solids.count == 0:
         return found.earliest()
-    if active is None:
-        active = np.ones(n, dtype=bool)
+    active = np.ones(n, dtype=bool)  # the movers' and triangle groups' broad phases take a mask
     if solids.movers:
         tau0, tau1 = (np.broadcast_to(np.asarray(s, dtype=float), (n,)) for s in span)
         _moving(solids, start, path, radius, active, tau0, tau1, found)
-    # Spheres, planes and pools test every row in one compiled pass each (the offers drop
-    # inactive rows); offers keep this order, which settles ties.
+    # Spheres, planes and pools test every row in one compiled pass each; offers keep this
+    # order, which settles ties.
     if len(solids.sphere_solid):
         _spheres(solids, start, path, radius, found)
     if len(solids.plane_solid):
