@@ -16,12 +16,14 @@ import bisect
 import functools
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy.interpolate import PchipInterpolator, PPoly
 
 from sim.spec.curve import Curve, Ends, Interpolation
+
+if TYPE_CHECKING:  # scipy.interpolate is imported where a curve is compiled: most runs have none
+    from scipy.interpolate import PPoly
 
 
 @dataclass(frozen=True)
@@ -151,6 +153,8 @@ class Track:
         smooth curve; exact for a linear one; a step curve's jumps are not slopes)."""
         if self.poly is None:
             return 0.0
+        from scipy.interpolate import PPoly
+
         derivative = Pieces.of(PPoly(self.poly.c, self.poly.x).derivative())
         x = self.poly.x
         t = (x[:-1, None] + (x[1:] - x[:-1])[:, None] * np.linspace(0.0, 1.0, samples)[None, :]).ravel()
@@ -172,6 +176,8 @@ def _remembered(cache: dict, t: float, compute) -> Any:
 
 def compile_track(curve: Curve) -> Track:
     """The :class:`Track` of a curve spec."""
+    from scipy.interpolate import PchipInterpolator, PPoly
+
     times = np.array(curve.times, dtype=float)
     values = np.array(curve.values, dtype=float)
     scalar = values.ndim == 1

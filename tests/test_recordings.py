@@ -21,6 +21,7 @@ from typer.testing import CliRunner
 
 import sim
 from pipeline import frames, readers, runner, scenes
+from pipeline.sinks import audio
 from pipeline.sinks.audio import PEAK, synthesize
 from pipeline.sinks.base import STATE_COLORS
 
@@ -608,6 +609,54 @@ def test_bursts_are_band_shaped_by_drop_size():
         return (spectrum * freqs).sum() / spectrum.sum()
 
     assert centroid(0.5e-3) > 2 * centroid(3e-3)  # small drops ring higher (Minnaert)
+
+
+def _response(sections, frequency, sample_rate):
+    """|H(e^{i w})| of a cascade of second-order sections at ``frequency`` Hz."""
+    z = np.exp(-2j * np.pi * np.asarray(frequency) / sample_rate)  # z^-1
+    h = np.ones_like(z)
+    for b0, b1, b2, _, a1, a2 in sections:
+        h *= (b0 + b1 * z + b2 * z * z) / (1.0 + a1 * z + a2 * z * z)
+    return np.abs(h)
+
+
+@pytest.mark.parametrize("center", [250.0, 2000.0, 11_313.7])
+def test_the_burst_band_pass_is_butterworth_and_filters_as_scipy_does(rng, center):
+    """The band's edges are its -3 dB points, exactly (Butterworth, pre-warped for the
+    bilinear transform), the response is 1 at the band's (warped) centre and falls as
+    1 / f^2 an octave outside; the design and the filter agree with scipy.signal's."""
+    from scipy import signal
+
+    rate = 48_000
+    low, high = center / 2**0.25, min(center * 2**0.25, 0.95 * rate / 2)
+    sections = audio.butterworth_band(low, high, rate)
+    assert _response(sections, [low, high], rate) == pytest.approx(2**-0.5, rel=1e-9)
+    peak = rate / np.pi * np.arctan(np.sqrt(np.tan(np.pi * low / rate) * np.tan(np.pi * high / rate)))
+    assert _response(sections, peak, rate) == pytest.approx(1.0, rel=1e-9)
+    if 8 * high < rate / 8:  # well below Nyquist: the analogue skirts, a 4th-order band-pass's 1/f^2
+        far, farther = _response(sections, [4 * high, 8 * high], rate)
+        assert farther / far == pytest.approx(0.25, rel=0.1)
+    reference = signal.butter(2, [low, high], btype="bandpass", fs=rate, output="sos")
+    assert np.allclose(sections, reference, rtol=1e-12, atol=1e-15)
+    noise = rng.standard_normal((3, 700))
+    assert np.allclose(audio.filter_sections(sections, noise), signal.sosfilt(reference, noise), rtol=0, atol=1e-12)
+
+
+def test_bursts_add_as_their_templates_stamped_at_each_impact(rng, monkeypatch):
+    """The blockwise FFT convolution equals adding each template, scaled per channel, at its
+    impact's sample, across block boundaries and up to the end of the sound."""
+    monkeypatch.setattr(audio, "BLOCK", 1000)
+    samples, length = 4321, 150
+    templates = rng.standard_normal((5, length))
+    where = np.r_[rng.integers(0, samples, 300), [0, 999, 1000, 1999, samples - 1]]
+    which = rng.integers(0, 5, len(where))
+    gains = rng.uniform(-1, 1, (len(where), 2))
+    out = np.zeros((samples, 2))
+    audio.add_bursts(out, where, which, gains, templates)
+    expected = np.zeros((samples + length, 2))
+    for at, t, g in zip(where, which, gains):
+        expected[at : at + length] += templates[t][:, None] * g[None, :]
+    assert np.allclose(out, expected[:samples], rtol=0, atol=1e-12)
 
 
 def test_many_simultaneous_impacts_never_clip_and_synthesis_is_deterministic():

@@ -4,7 +4,12 @@ Impacts on solids: each is a short burst of band-passed noise at its simulation 
 is centred on the Minnaert pitch of the drop (:func:`minnaert_frequency`), the amplitude grows
 with the impact energy, and the burst is panned left-right by the impact's x position in the
 scene. Bursts are summed per band by FFT convolution of an impulse train with a few noise
-templates, so a million impacts cost a few convolutions.
+templates, so a million impacts cost a few convolutions. The band-pass is the classic
+Butterworth design, built here in a few lines (the analogue prototype, moved to the band and
+through the bilinear transform; Oppenheim & Schafer, *Discrete-Time Signal Processing*, 7.1)
+and run as two second-order sections, rather than imported from ``scipy.signal``, whose
+import alone (about 0.8 s, it loads ``scipy.stats``) would cost a short run more than its
+whole sound.
 
 Bubbles under pools: a drop entering a pool makes no noise burst; its sound is the bubbles it
 traps (``events.bubbles``). Each bubble of radius a rings from its birth at its Minnaert (1933,
@@ -158,10 +163,49 @@ def bubble_sound(
     return out
 
 
+def butterworth_band(low: float, high: float, sample_rate: float) -> np.ndarray:
+    """(2, 6) second-order sections [b0, b1, b2, 1, a1, a2] of the digital band-pass of
+    ``low``..``high`` Hz made from a second-order Butterworth prototype (a fourth-order
+    filter, as ``scipy.signal.butter(2, [low, high], "bandpass", output="sos")`` makes it).
+
+    The prototype's poles -exp(+-i pi / 4) move to the band by s -> (s^2 + w0^2) / (B s)
+    (w0^2 = w_low w_high, B = w_high - w_low, at the edges pre-warped for the bilinear
+    transform z = (4 + s) / (4 - s) at a normalised rate of 2): four poles, two zeros at
+    s = 0 (z = 1) and two at infinity (z = -1), gain B^2 prod(4 - 0) / prod(4 - p). The
+    sections pair the zeros at -1 with one pole pair and those at 1 with the other."""
+    warped = 4.0 * np.tan(np.pi * np.array([low, high]) / sample_rate)
+    centre2, width = warped[0] * warped[1], warped[1] - warped[0]
+    prototype = -np.exp(1j * np.pi * np.array([-1.0, 1.0]) / 4.0) * (width / 2.0)
+    root = np.sqrt(prototype**2 - centre2)
+    analogue = np.concatenate([prototype + root, prototype - root])
+    poles = (4.0 + analogue) / (4.0 - analogue)
+    gain = float(np.real(width**2 * 16.0 / np.prod(4.0 - analogue)))
+    upper = poles[np.imag(poles) > 0]  # one of each conjugate pair, by the pair's angle
+    upper = upper[np.argsort(np.angle(upper))[::-1]]
+    a = [[1.0, -2.0 * p.real, abs(p) ** 2] for p in upper]
+    return np.array([[gain, 2.0 * gain, gain, *a[0]], [1.0, -2.0, 1.0, *a[1]]])
+
+
+def filter_sections(sections: np.ndarray, signal: np.ndarray) -> np.ndarray:
+    """``signal`` (..., L) through the cascade of second-order ``sections`` (K, 6), along its
+    last axis, in direct form II transposed; every leading index is filtered at once, so the
+    loop runs over the L samples, not over the signals."""
+    out = np.array(signal, dtype=float)
+    flat = out.reshape(-1, out.shape[-1])
+    for b0, b1, b2, _, a1, a2 in sections:
+        first = np.zeros(len(flat))
+        second = np.zeros(len(flat))
+        for n in range(flat.shape[1]):
+            x = flat[:, n]
+            y = b0 * x + first
+            first = b1 * x - a1 * y + second
+            second = b2 * x - a2 * y
+            flat[:, n] = y
+    return out
+
+
 def burst_templates(sample_rate: int, duration: float, *, rng: np.random.Generator) -> np.ndarray:
     """(bands, VARIANTS, L) unit-peak noise bursts: band-passed noise, 1 ms attack, decay."""
-    from scipy import signal  # half a second to import: paid when the sound is made, not at start-up
-
     length = max(8, round(duration * sample_rate))
     t = np.arange(length) / sample_rate
     attack = np.minimum(1.0, t / 0.001)
@@ -170,11 +214,42 @@ def burst_templates(sample_rate: int, duration: float, *, rng: np.random.Generat
     nyquist = sample_rate / 2
     for b, center in enumerate(BAND_CENTERS):
         low, high = center / 2**0.25, min(center * 2**0.25, 0.95 * nyquist)
-        sos = signal.butter(2, [low, high], btype="bandpass", fs=sample_rate, output="sos")
-        for v in range(VARIANTS):
-            burst = signal.sosfilt(sos, rng.standard_normal(length)) * envelope
-            templates[b, v] = burst / max(np.abs(burst).max(), 1e-12)
+        noise = rng.standard_normal((VARIANTS, length))
+        burst = filter_sections(butterworth_band(low, high, sample_rate), noise) * envelope
+        templates[b] = burst / np.maximum(np.abs(burst).max(axis=1), 1e-12)[:, None]
     return templates
+
+
+#: Samples of the impulse trains convolved at once (overlap-add): transforms that stay in cache.
+BLOCK = 1 << 16
+
+
+def add_bursts(out: np.ndarray, where: np.ndarray, template: np.ndarray, gains: np.ndarray, templates) -> None:
+    """Adds to ``out`` (S, 2) the bursts ``templates[template[k]]`` ((T, L) templates) starting
+    at samples ``where[k]``, scaled by ``gains[k]`` (K, 2) per channel: FFT convolution of each
+    template's impulse train, overlap-added over blocks of :data:`BLOCK` samples. Convolution
+    is linear, so each block and channel is one inverse transform of the sum, over the
+    templates used there, of the train's spectrum times the template's."""
+    from scipy import fft
+
+    samples, length = len(out), templates.shape[-1]
+    size = fft.next_fast_len(BLOCK + length - 1, real=True)
+    spectra = fft.rfft(templates, size, axis=-1)
+    order = np.argsort(where, kind="stable")
+    where, template, gains = where[order], template[order], gains[order]
+    for start in range(0, samples, BLOCK):
+        first, last = np.searchsorted(where, [start, start + BLOCK])
+        if first == last:
+            continue
+        spectrum = np.zeros((2, size // 2 + 1), dtype=complex)
+        at, used = where[first:last] - start, template[first:last]
+        for t in np.unique(used):
+            chosen = used == t
+            for channel in range(2):
+                train = np.bincount(at[chosen], weights=gains[first:last][chosen, channel], minlength=BLOCK)
+                spectrum[channel] += fft.rfft(train, size) * spectra[t]
+        end = min(start + BLOCK + length - 1, samples)
+        out[start:end] += fft.irfft(spectrum, size, axis=1)[:, : end - start].T
 
 
 def synthesize(
@@ -195,8 +270,6 @@ def synthesize(
     """(round(duration * sample_rate), 2) float32 stereo of impacts at ``times`` s with
     ``energies`` J, drop ``radii`` m and ``pans`` in [0, 1] (0 left, 1 right), mixed with the
     ``bubbles`` (birth times s, radii m, pans) ringing in water of ``density`` kg/m^3."""
-    from scipy import signal
-
     samples = round(duration * sample_rate)
     out = np.zeros((samples, 2))
     templates = burst_templates(sample_rate, burst_duration, rng=rng)
@@ -210,14 +283,7 @@ def synthesize(
         variant = rng.integers(0, VARIANTS, len(times))
         pan = np.clip(pans, 0.0, 1.0) * (np.pi / 2)
         gains = np.stack([np.cos(pan), np.sin(pan)], axis=1) * amplitude[:, None]
-        for b in np.unique(band):
-            for v in range(VARIANTS):
-                chosen = (band == b) & (variant == v)
-                if not chosen.any():
-                    continue
-                for channel in range(2):
-                    train = np.bincount(where[chosen], weights=gains[chosen, channel], minlength=samples)
-                    out[:, channel] += signal.oaconvolve(train, templates[b, v])[:samples]
+        add_bursts(out, where, band * VARIANTS + variant, gains, templates.reshape(-1, templates.shape[-1]))
     peak = np.abs(out).max(initial=0.0)
     if peak > PEAK:
         out *= PEAK / peak
