@@ -27,6 +27,7 @@ from sim.search import (
     unique_pairs,
     within,
 )
+from sim.search.trees import FEW_ROWS
 
 #: Slab tasks and lists for the small sets of these tests, as for large ones.
 SMALL = SearchPolicy(parallel_points=100, list_points=100)
@@ -61,6 +62,20 @@ def test_candidate_pairs_match_brute_force(rng, threads, far_share):
     assert len(found) == len({tuple(p) for p in found})  # no duplicates
     assert (found[:, 0] < found[:, 1]).all()
     assert {tuple(p) for p in found} == brute_pairs(points, reach)
+
+
+@pytest.mark.parametrize("count", [2, 3, 40, 256])
+def test_a_few_points_find_the_pairs_of_many_with_one_query(rng, count):
+    """Up to ``few_points`` points (a contact round's drops on new paths) query once at the
+    two longest reaches' sum: the same pairs, in the same order, as the shared-reach search
+    with balls for the far-reaching points, and as brute force; two points reaching far, and
+    touching only by their two reaches (0.65 m apart, 0.4 + 0.3 m)."""
+    points = rng.uniform(0, 0.3, (count, 3))
+    reach = rng.uniform(0.005, 0.05, count)
+    points[:2], reach[:2] = [[0.0, 0.0, 0.0], [0.65, 0.0, 0.0]], [0.4, 0.3]
+    few = candidate_pairs(points, reach)
+    assert np.array_equal(few, candidate_pairs(points, reach, policy=SearchPolicy(few_points=0)))
+    assert {tuple(p) for p in few} == brute_pairs(points, reach) and len(few) >= count - 1
 
 
 @pytest.mark.parametrize("threads", [1, 3])
@@ -485,9 +500,11 @@ def test_ball_searches_find_every_point_within_each_radius(rng, crowd, centres):
     assert expected <= set(zip(k.tolist(), j.tolist())) and len(expected) > 100
 
 
-def test_unique_pairs_are_the_distinct_unordered_pairs_sorted_by_i_then_j(rng):
-    """Each pair once, as (min, max), in lexicographic order, however the input held it."""
-    a, b = rng.integers(0, 300, 4000), rng.integers(0, 300, 4000)
+@pytest.mark.parametrize("count", [1, 300, FEW_ROWS + 1, 3 * FEW_ROWS])
+def test_unique_pairs_are_the_distinct_unordered_pairs_sorted_by_i_then_j(rng, count):
+    """Each pair once, as (min, max), in lexicographic order, however the input held it: by
+    the compiled pass for a round's few pairs and by numpy's sort for more."""
+    a, b = rng.integers(0, 300, count), rng.integers(0, 300, count)
     pairs = np.column_stack([a, b])[a != b]
     expected = sorted({(min(i, j), max(i, j)) for i, j in pairs.tolist()})
     assert unique_pairs(pairs).tolist() == [list(p) for p in expected]

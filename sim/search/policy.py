@@ -25,7 +25,8 @@ class SearchPolicy:
             the threads): enough that the threads share them evenly as they take the next
             one free (two threads left with three slabs wait on the one that takes two).
         shared_reach_quantile: points whose reach lies above this quantile of all reaches
-            search their own neighbourhoods; the rest share one query radius.
+            search their own neighbourhoods; the rest share one query radius. ``few_points``
+            or fewer all share the widest pair's reach (the two longest reaches' sum).
         skin: skin of a new list, as a multiple of the reach shared by nearly all drops, and
             ``skin_range`` the range it adapts within.
         stray_share: a list serves while at most this share of the drops stray from it.
@@ -47,6 +48,7 @@ class SearchPolicy:
     parallel_points: int = 40_000
     slabs: int = 6
     shared_reach_quantile: float = 0.999
+    few_points: int = 256
     skin: float = 1.0
     skin_range: tuple[float, float] = (0.125, 2.0)
     stray_share: float = 0.05

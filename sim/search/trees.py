@@ -18,7 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from sim import parallel, vec
-from sim.jit import B1, F1, F2, I2, boolean, helper, int64, kernel
+from sim.jit import B1, F1, F2, I1, I2, boolean, helper, int64, kernel
 from sim.search.policy import DEFAULT, SearchPolicy
 
 #: ``owned`` of :func:`keep_pairs` when every point is.
@@ -85,7 +85,9 @@ def pair_tasks(
     One ``query_pairs`` takes every pair within twice the shared reach (the
     ``policy.shared_reach_quantile`` of the reaches), and the points reaching farther query
     their own balls; exact distances then drop the pairs out of reach (a scalar reach needs
-    none: ``query_pairs`` found exactly those). Large sets on several threads are cut across
+    none: ``query_pairs`` found exactly those). At most ``policy.few_points`` points (a
+    contact round's drops on new paths) share the two longest reaches' sum instead: the
+    balls' fixed costs outweigh the few extra candidates. Large sets on several threads are cut across
     their longest axis into slabs of equal count, each widened by twice the longest reach so
     that every pair lies wholly inside the slab holding its lower point, which alone reports
     it; each task builds and searches one slab's tree.
@@ -101,8 +103,11 @@ def pair_tasks(
     else:
         reach = np.asarray(reach, dtype=float)
         longest = float(reach.max())
-        shared = min(sample_quantile(reach, policy.shared_reach_quantile), longest)
-        far = reach > shared
+        if count <= policy.few_points:  # one query at the widest pair's reach: no balls of their own
+            shared, far = 0.5 * float(np.sum(np.partition(reach, count - 2)[-2:])) * (1.0 + 1e-9), None
+        else:
+            shared = min(sample_quantile(reach, policy.shared_reach_quantile), longest)
+            far = reach > shared
 
     def search(rows: np.ndarray | None, owned: np.ndarray = EVERY) -> SearchPart:
         """Pairs within reach among ``rows`` (all points if None), as indices into ``points``,
@@ -194,11 +199,40 @@ def unique_pairs(pairs: np.ndarray) -> np.ndarray:
     return distinct_rows(np.minimum(pairs[:, 0], pairs[:, 1]), np.maximum(pairs[:, 0], pairs[:, 1]))
 
 
+#: Up to this many rows :func:`distinct_rows` sorts in one compiled pass; beyond it numpy's
+#: SIMD sort wins. Either gives the same rows: the sort is of distinct integer keys.
+FEW_ROWS = 4096
+
+
+@kernel(int64(I1, I1, I2))
+def distinct_sorted(first, second, out) -> int:
+    """The distinct (first, second) rows of the non-negative ``first``, ``second`` (N,),
+    sorted, written to ``out`` (N, 2); returns how many (one key per row, as in
+    :func:`distinct_rows`)."""
+    count = len(first)
+    if count == 0:
+        return 0
+    span = second.max() + 1
+    key = np.empty(count, dtype=np.int64)
+    for k in range(count):
+        key[k] = first[k] * span + second[k]
+    key.sort()
+    found = 0
+    for k in range(count):
+        if k == 0 or key[k] != key[k - 1]:
+            out[found, 0], out[found, 1] = key[k] // span, key[k] % span
+            found += 1
+    return found
+
+
 def distinct_rows(first: np.ndarray, second: np.ndarray) -> np.ndarray:
     """(P, 2) the distinct (first, second) of the non-negative integers ``first``,
     ``second`` (N,), sorted by first, then second."""
     if len(first) == 0:
         return np.zeros((0, 2), dtype=np.intp)
+    if len(first) <= FEW_ROWS:  # a round's few candidates: one pass, not a dozen numpy calls
+        out = np.empty((len(first), 2), dtype=np.intp)
+        return out[: distinct_sorted(first.astype(np.int64, copy=False), second.astype(np.int64, copy=False), out)]
     # One integer key per row: equal keys are equal rows, so an unstable (SIMD) sort serves.
     span = int(second.max()) + 1
     key = np.sort(first.astype(np.int64) * span + second)
