@@ -27,6 +27,7 @@ from sim.search import (
     unique_pairs,
     within,
 )
+from sim.search.drift import column_median
 from sim.search.trees import FEW_ROWS
 
 #: Slab tasks and lists for the small sets of these tests, as for large ones.
@@ -62,6 +63,13 @@ def test_candidate_pairs_match_brute_force(rng, threads, far_share):
     assert len(found) == len({tuple(p) for p in found})  # no duplicates
     assert (found[:, 0] < found[:, 1]).all()
     assert {tuple(p) for p in found} == brute_pairs(points, reach)
+
+
+@pytest.mark.parametrize("count", [1, 2, 7, 180, 225])
+def test_a_drifts_median_is_numpys_to_the_bit(rng, count):
+    """The middle value, or the mean of the two middle ones, per column, ties included."""
+    for shift in (rng.normal(0, 1e-3, (count, 3)), np.round(rng.normal(0, 1, (count, 3)), 1)):
+        assert np.array_equal(column_median(shift), np.median(shift, axis=0))
 
 
 @pytest.mark.parametrize("count", [2, 3, 40, 256])

@@ -18,6 +18,15 @@ from sim.jit import F1, F2, float64, helper, kernel, void
 from sim.search.policy import DEFAULT, SearchPolicy
 
 
+def column_median(values: np.ndarray) -> np.ndarray:
+    """(3,) ``numpy.median(values, axis=0)`` of finite ``values`` (S, 3), bit for bit (the
+    middle value, or the mean of the two middle ones), by one sort: numpy's partition and
+    reductions cost several times that on the few hundred sampled drops."""
+    ordered = np.sort(values, axis=0)
+    half = len(values) // 2
+    return ordered[half] if len(values) % 2 else (ordered[half - 1] + ordered[half]) / 2.0
+
+
 @dataclass(frozen=True)
 class Drift:
     """A displacement c(z) common to the water at each height z: piecewise linear between
@@ -42,7 +51,7 @@ class Drift:
             return cls.constant(np.zeros(3))
         slabs = min(policy.drift_slabs, count // policy.drift_samples)
         if slabs < 2:
-            return cls.constant(np.median(shift, axis=0))
+            return cls.constant(column_median(shift))
         per = count // slabs
         # Slabs of the sample sorted by height (ties in any order: the drift shapes the
         # search's work, never its pairs); medians from each slab sorted.
@@ -51,14 +60,14 @@ class Drift:
         height = z[order].reshape(slabs, per)[:, middle].mean(axis=1)
         value = np.sort(shift[order].reshape(slabs, per, 3), axis=1)[:, middle].mean(axis=1)
         if not height[-1] > height[0]:  # water at one height (a flat sheet): one shift
-            return cls.constant(np.median(shift, axis=0))
+            return cls.constant(column_median(shift))
         # Knots evenly spaced over the slabs' heights, so that a drop finds its own at once.
         even = np.linspace(height[0], height[-1], slabs)
         value = np.column_stack([np.interp(even, height, value[:, k]) for k in range(3)])
         height = even
         slope = float(np.max(vec.norm(np.diff(value, axis=0)) / np.diff(height))) * (1.0 + 1e-9)
         if not slope <= policy.drift_slope:
-            return cls.constant(np.median(shift, axis=0))
+            return cls.constant(column_median(shift))
         return cls(np.ascontiguousarray(height), np.ascontiguousarray(value), slope)
 
     def at(self, z: np.ndarray) -> np.ndarray:
