@@ -65,6 +65,25 @@ def test_candidate_pairs_match_brute_force(rng, threads, far_share):
     assert {tuple(p) for p in found} == brute_pairs(points, reach)
 
 
+@pytest.mark.parametrize("spread", [1, 40])
+def test_a_list_without_skin_indexes_its_ids_only_when_asked(rng, spread):
+    """A list with no skin serves the step that built it, whose drops are its rows: it
+    builds no id index unless another step's drops are looked up, and then finds the rows
+    a list with a skin (indexed at once) finds."""
+    points = rng.uniform(0, 0.3, (300, 3))
+    reach, ids = np.full(300, 0.004), rng.permutation(300) * spread
+    lists = {}
+    for skin in (0.0, 1.0):
+        tasks, half = PairList.tasks(points, reach, 1, skin)
+        lists[skin] = PairList.of([task() for task in tasks], points, ids, half, skin)
+    bare, skinned = lists[0.0], lists[1.0]
+    assert "index" not in bare.__dict__ and skinned.built_index is not None
+    assert np.array_equal(bare.rows(bare.ids), np.arange(300)) and "index" not in bare.__dict__
+    asked = np.r_[ids[::-3], [10**7, -5]]  # some listed, in another order, and two not listed
+    assert np.array_equal(bare.rows(asked), skinned.rows(asked))
+    assert (bare.rows(asked)[-2:] == -1).all() and np.array_equal(ids[bare.rows(asked)[:-2]], asked[:-2])
+
+
 @pytest.mark.parametrize("count", [1, 2, 7, 180, 225])
 def test_a_drifts_median_is_numpys_to_the_bit(rng, count):
     """The middle value, or the mean of the two middle ones, per column, ties included."""

@@ -56,10 +56,12 @@ class PairList:
         pairs: (P, 2) rows of ``points`` within 2 ``half`` of each other.
         parts: the trees over ``points`` (one per slab).
         ids: (M,) the particle ids of the rows.
-        low, table: the row of each particle id from ``low`` on (-1 for ids not listed), if
-            the ids span at most ``policy.id_table_span`` times the rows; else ``rank``, the
-            rows sorted by id, serves a binary search.
         skin: the skin, as a multiple of the shared reach.
+        id_table_span: ``policy.id_table_span`` (see :attr:`index`).
+        built_index: the :attr:`index`, built with the list where it is to serve later steps
+            (a list with a skin, built beside the motion or in the background); a list
+            without one serves only the step that built it, which needs no index (its drops
+            are its rows), and builds it only if asked.
     """
 
     points: np.ndarray
@@ -67,10 +69,24 @@ class PairList:
     pairs: np.ndarray
     parts: tuple[SearchPart, ...]
     ids: np.ndarray
-    low: int
-    table: np.ndarray | None
-    rank: np.ndarray | None
     skin: float
+    id_table_span: int = DEFAULT.id_table_span
+    built_index: tuple[int, np.ndarray | None, np.ndarray | None] | None = None
+
+    @functools.cached_property
+    def index(self) -> tuple[int, np.ndarray | None, np.ndarray | None]:
+        """(low, table, rank): the row of each particle id from ``low`` on in ``table`` (-1 for
+        ids not listed), if the ids span at most ``id_table_span`` times the rows; else
+        ``rank``, the rows sorted by id, serves a binary search."""
+        return self.built_index if self.built_index is not None else _id_index(self.ids, self.id_table_span)
+
+    @property
+    def table(self) -> np.ndarray | None:
+        return self.index[1]
+
+    @property
+    def rank(self) -> np.ndarray | None:
+        return self.index[2]
 
     @staticmethod
     def tasks(points: np.ndarray, reach: np.ndarray, threads: int, skin: float, policy: SearchPolicy = DEFAULT):
@@ -84,14 +100,15 @@ class PairList:
     def of(
         cls, found: list, points: np.ndarray, ids: np.ndarray, half: float, skin: float, policy: SearchPolicy = DEFAULT
     ) -> PairList:
-        (low, table, rank), parts = _id_index(ids, policy), tuple(found)
+        parts, span = tuple(found), policy.id_table_span
+        index = _id_index(ids, span) if skin > 0 else None
         if len(parts) == 1:  # a search of one task: its pairs as they are (no copy to page in)
             pairs = parts[0].pairs
         else:
             pairs = np.concatenate([part.pairs for part in parts]) if parts else np.zeros((0, 2), dtype=np.intp)
         # The list keeps the parts' trees; their pairs are in ``pairs``, not held twice.
         parts = tuple(replace(part, pairs=pairs[:0]) for part in parts)
-        return cls(points, half, pairs, parts, ids, low, table, rank, skin)
+        return cls(points, half, pairs, parts, ids, skin, span, index)
 
     def rows(self, ids: np.ndarray, parents: np.ndarray | None = None) -> np.ndarray:
         """(N,) the list row of each particle of ``ids`` (N,), -1 for particles not listed. A
@@ -101,12 +118,12 @@ class PairList:
         a listed drop it came from (whose id no particle holds any more)."""
         if ids is self.ids:
             return np.arange(len(ids))
-        if self.table is not None:
+        low, table, rank = self.index
+        if table is not None:
             rows = np.empty(len(ids), dtype=np.intp)
-            lookup(ids, NO_PARENTS if parents is None else parents, self.low, self.table, rows)
+            lookup(ids, NO_PARENTS if parents is None else parents, low, table, rows)
             return rows
-        assert self.rank is not None
-        rank = self.rank
+        assert rank is not None
         ordered = self.ids[rank]
 
         def listed(keys: np.ndarray) -> np.ndarray:
@@ -164,12 +181,13 @@ class PairList:
         return ListView(self, points, reach, drift, row_of, np.flatnonzero(stray), later, coming, policy)
 
 
-def _id_index(ids: np.ndarray, policy: SearchPolicy) -> tuple[int, np.ndarray | None, np.ndarray | None]:
-    """(low, table, rank) of :class:`PairList` for the particle ``ids`` (M,) of its rows."""
+def _id_index(ids: np.ndarray, table_span: int) -> tuple[int, np.ndarray | None, np.ndarray | None]:
+    """(low, table, rank) of :attr:`PairList.index` for the particle ``ids`` (M,) of its rows,
+    a table if they span at most ``table_span`` times the rows."""
     if len(ids) == 0:
         return 0, np.zeros(0, dtype=np.intp), None
     low, span = int(ids.min()), int(ids.max() - ids.min()) + 1
-    if span > policy.id_table_span * len(ids):
+    if span > table_span * len(ids):
         return low, None, np.argsort(ids, kind="stable")
     table = np.full(span, -1, dtype=np.intp)
     table[ids - low] = np.arange(len(ids))
