@@ -28,7 +28,6 @@ from sim.search import (
     within,
 )
 from sim.search.drift import column_median
-from sim.search.trees import FEW_ROWS
 
 #: Slab tasks and lists for the small sets of these tests, as for large ones.
 SMALL = SearchPolicy(parallel_points=100, list_points=100)
@@ -527,10 +526,9 @@ def test_ball_searches_find_every_point_within_each_radius(rng, crowd, centres):
     assert expected <= set(zip(k.tolist(), j.tolist())) and len(expected) > 100
 
 
-@pytest.mark.parametrize("count", [1, 300, FEW_ROWS + 1, 3 * FEW_ROWS])
+@pytest.mark.parametrize("count", [1, 300, 12_000])
 def test_unique_pairs_are_the_distinct_unordered_pairs_sorted_by_i_then_j(rng, count):
-    """Each pair once, as (min, max), in lexicographic order, however the input held it: by
-    the compiled pass for a round's few pairs and by numpy's sort for more."""
+    """Each pair once, as (min, max), in lexicographic order, however the input held it."""
     a, b = rng.integers(0, 300, count), rng.integers(0, 300, count)
     pairs = np.column_stack([a, b])[a != b]
     expected = sorted({(min(i, j), max(i, j)) for i, j in pairs.tolist()})

@@ -18,7 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from sim import parallel, vec
-from sim.jit import B1, F1, F2, I1, I2, boolean, helper, int64, kernel
+from sim.jit import B1, F1, F2, I2, boolean, helper, int64, kernel
 from sim.search.policy import DEFAULT, SearchPolicy
 
 #: ``owned`` of :func:`keep_pairs` when every point is.
@@ -199,45 +199,27 @@ def unique_pairs(pairs: np.ndarray) -> np.ndarray:
     return distinct_rows(np.minimum(pairs[:, 0], pairs[:, 1]), np.maximum(pairs[:, 0], pairs[:, 1]))
 
 
-#: Up to this many rows :func:`distinct_rows` sorts in one compiled pass; beyond it numpy's
-#: SIMD sort wins. Either gives the same rows: the sort is of distinct integer keys.
-FEW_ROWS = 4096
-
-
-@kernel(int64(I1, I1, I2))
-def distinct_sorted(first, second, out) -> int:
-    """The distinct (first, second) rows of the non-negative ``first``, ``second`` (N,),
-    sorted, written to ``out`` (N, 2); returns how many (one key per row, as in
-    :func:`distinct_rows`)."""
-    count = len(first)
-    if count == 0:
-        return 0
-    span = second.max() + 1
-    key = np.empty(count, dtype=np.int64)
-    for k in range(count):
-        key[k] = first[k] * span + second[k]
-    key.sort()
-    found = 0
-    for k in range(count):
-        if k == 0 or key[k] != key[k - 1]:
-            out[found, 0], out[found, 1] = key[k] // span, key[k] % span
-            found += 1
-    return found
-
-
 def distinct_rows(first: np.ndarray, second: np.ndarray) -> np.ndarray:
     """(P, 2) the distinct (first, second) of the non-negative integers ``first``,
     ``second`` (N,), sorted by first, then second."""
     if len(first) == 0:
         return np.zeros((0, 2), dtype=np.intp)
-    if len(first) <= FEW_ROWS:  # a round's few candidates: one pass, not a dozen numpy calls
-        out = np.empty((len(first), 2), dtype=np.intp)
-        return out[: distinct_sorted(first.astype(np.int64, copy=False), second.astype(np.int64, copy=False), out)]
     # One integer key per row: equal keys are equal rows, so an unstable (SIMD) sort serves.
+    # In place and into preallocated outputs: a contact round asks this of a few dozen rows,
+    # where each numpy call's own cost is what counts.
     span = int(second.max()) + 1
-    key = np.sort(first.astype(np.int64) * span + second)
-    key = key[np.r_[True, key[1:] != key[:-1]]]
-    return np.column_stack([key // span, key % span]).astype(np.intp, copy=False)
+    key = first.astype(np.int64)
+    key *= span
+    key += second
+    key.sort()
+    new = np.empty(len(key), dtype=bool)
+    new[0] = True
+    np.not_equal(key[1:], key[:-1], out=new[1:])
+    key = key[new]
+    out = np.empty((len(key), 2), dtype=np.intp)
+    np.floor_divide(key, span, out=out[:, 0])
+    np.remainder(key, span, out=out[:, 1])
+    return out
 
 
 def candidate_pairs(
