@@ -511,8 +511,8 @@ def test_pair_order_does_not_depend_on_how_the_search_is_cut(rng):
 def test_ball_searches_find_every_point_within_each_radius(rng, crowd, centres):
     """``within`` returns every (centre, point) pair closer than the centre's radius and none
     farther than a relative 1e-9 beyond, for centres in sparse water (nearest-neighbour
-    queries, some asked again for more) and in crowded water (lists), and for fewer centres
-    than the probe (which then answers them all)."""
+    queries, some asked again for more) and in crowded water (lists), and for no more
+    centres than the probe (which ask for lists at once)."""
     points = rng.uniform(0, 1, (20000, 3))
     tree = build_tree(points)
     centre = rng.uniform(0, 1, (centres, 3))

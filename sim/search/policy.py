@@ -35,8 +35,9 @@ class SearchPolicy:
         probe_interval: steps searched afresh (no skin) after which a skin is tried again.
         lead: steps ahead of the water that a successor list is built for, in the background,
             by a search on several threads (0: no successors).
-        ball_neighbours: neighbours a ball search asks of the nearest-neighbour query first;
-            ``ball_probe``: centres that first try it (crowded: all ask for lists).
+        ball_neighbours: neighbours a ball search of many centres asks of the
+            nearest-neighbour query first; ``ball_probe``: centres that first try it (crowded:
+            all ask for lists), and the most a search asks for lists at once without it.
         drift_samples, drift_slabs, drift_slope: samples per height slab of a drift, the most
             slabs, and the steepest slope |dc/dz| kept.
         id_table_span: largest span of particle ids, per listed drop, that a list indexes with

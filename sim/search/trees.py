@@ -152,20 +152,24 @@ def within(
 ) -> tuple[np.ndarray, np.ndarray]:
     """(query, point) index pairs: the points of ``tree`` within ``radius`` (K,) m of each
     ``centre`` (K, 3) m, and possibly a few at most a relative 1e-9 beyond (the callers test
-    their candidates exactly). Where water is sparse around the centres, a nearest-neighbour
-    query for ``policy.ball_neighbours`` points within the longest radius answers almost
-    every centre, and those with that many found are asked again for all their points (the
-    query's arrays cost less than a Python list per centre); where a probe of
-    ``policy.ball_probe`` centres finds it crowded, every centre asks for its list at once."""
+    their candidates exactly). At most ``policy.ball_probe`` centres (a contact round's few)
+    ask for their lists at once: one query, where a probe would take one or two. For more,
+    where water is sparse around the centres, a nearest-neighbour query for
+    ``policy.ball_neighbours`` points within the longest radius answers almost every centre,
+    and those with that many found are asked again for all their points (the query's arrays
+    cost less than a Python list per centre); where a probe of ``policy.ball_probe`` centres
+    finds it crowded, every centre asks for its list at once."""
     if len(centre) == 0:
         return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
-    widest = float(radius.max()) * (1.0 + 1e-9)
     k_near, probes = policy.ball_neighbours, policy.ball_probe
+    if len(centre) <= probes:
+        balls = tree.query_ball_point(centre, radius * (1.0 + 1e-9), return_sorted=False)
+        return flatten(np.arange(len(centre)), balls)
+    widest = float(radius.max()) * (1.0 + 1e-9)
     distance, point = tree.query(centre[:probes], k=k_near, distance_upper_bound=widest)
-    if len(centre) > probes:  # the probe answered a part: crowded, lists pay; else ask the rest
-        if np.isfinite(distance[:, -1]).mean() > 0.25:
-            return flatten(np.arange(len(centre)), tree.query_ball_point(centre, radius, return_sorted=False))
-        distance, point = tree.query(centre, k=k_near, distance_upper_bound=widest)
+    if np.isfinite(distance[:, -1]).mean() > 0.25:  # the probe finds it crowded: lists pay
+        return flatten(np.arange(len(centre)), tree.query_ball_point(centre, radius, return_sorted=False))
+    distance, point = tree.query(centre, k=k_near, distance_upper_bound=widest)
     full = np.flatnonzero(np.isfinite(distance[:, -1]))
     inside = distance <= (radius * (1.0 + 1e-9))[:, None]
     inside[full] = False
