@@ -620,14 +620,16 @@ def _response(sections, frequency, sample_rate):
     return np.abs(h)
 
 
-@pytest.mark.parametrize("center", [250.0, 2000.0, 11_313.7])
-def test_the_burst_band_pass_is_butterworth_and_filters_as_scipy_does(rng, center):
+@pytest.mark.parametrize(
+    ("center", "rate"), [(250.0, 48_000), (2000.0, 48_000), (11_313.7, 48_000), (11_313.7, 44_100)]
+)
+def test_the_burst_band_pass_is_butterworth_and_filters_as_scipy_does(rng, center, rate):
     """The band's edges are its -3 dB points, exactly (Butterworth, pre-warped for the
     bilinear transform), the response is 1 at the band's (warped) centre and falls as
-    1 / f^2 an octave outside; the design and the filter agree with scipy.signal's."""
+    1 / f^2 an octave outside; it is scipy.signal's design (at 48 kHz its very sections) and
+    filters as its sosfilt does."""
     from scipy import signal
 
-    rate = 48_000
     low, high = center / 2**0.25, min(center * 2**0.25, 0.95 * rate / 2)
     sections = audio.butterworth_band(low, high, rate)
     assert _response(sections, [low, high], rate) == pytest.approx(2**-0.5, rel=1e-9)
@@ -637,9 +639,73 @@ def test_the_burst_band_pass_is_butterworth_and_filters_as_scipy_does(rng, cente
         far, farther = _response(sections, [4 * high, 8 * high], rate)
         assert farther / far == pytest.approx(0.25, rel=0.1)
     reference = signal.butter(2, [low, high], btype="bandpass", fs=rate, output="sos")
-    assert np.allclose(sections, reference, rtol=1e-12, atol=1e-15)
+    if rate == 48_000:
+        assert np.allclose(sections, reference, rtol=1e-12, atol=1e-15)
     noise = rng.standard_normal((3, 700))
-    assert np.allclose(audio.filter_sections(sections, noise), signal.sosfilt(reference, noise), rtol=0, atol=1e-12)
+    filtered = audio.filter_sections(np.repeat(sections[None], 3, axis=0), noise)
+    assert np.allclose(filtered, signal.sosfilt(reference, noise), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("rate", [8_000, 16_000, 22_050, 48_000, 192_000])
+def test_every_burst_band_is_a_stable_filter_below_nyquist_at_any_sample_rate(rate):
+    """Only the bands that start below 95 % of Nyquist are made (an 8 kHz sound has the
+    lowest nine), each a band-pass with its poles inside the unit circle, so every
+    template is a decaying burst; a sound at that rate is finite and within its peak."""
+    centers = audio.band_centers(rate)
+    assert len(centers) == (9 if rate == 8_000 else 11 if rate == 16_000 else 12)
+    for center in centers:
+        sections = audio.butterworth_band(center / 2**0.25, min(center * 2**0.25, 0.95 * rate / 2), rate)
+        for _, _, _, _, a1, a2 in sections:
+            assert np.abs(np.roots([1.0, a1, a2])).max() < 1.0
+    sound = synthesize(
+        np.array([0.1, 0.2]), np.full(2, 1e-3), np.array([2e-4, 3e-3]), np.full(2, 0.5),
+        duration=0.5, sample_rate=rate, burst_duration=0.012, loudness_exponent=0.5, gain=1.0,
+        rng=np.random.default_rng(0),
+    )  # fmt: skip
+    assert np.isfinite(sound).all() and 0 < np.abs(sound).max() <= PEAK
+
+
+def test_impact_sound_is_the_scipy_signal_synthesis_it_replaced():
+    """The bursts as they were made with scipy.signal (butter, sosfilt per variant,
+    oaconvolve per band, variant and channel), from the same draws, to float32 rounding."""
+    from scipy import signal
+
+    rate, burst, n = 48_000, 0.012, 3000
+    draws = np.random.default_rng(1)
+    times, energies = draws.uniform(0, 1.5, n), draws.uniform(1e-6, 1e-2, n)
+    radii, pans = draws.uniform(2e-4, 3e-3, n), draws.random(n)
+    rng = np.random.default_rng(7)
+    length = round(burst * rate)
+    t = np.arange(length) / rate
+    envelope = np.minimum(1.0, t / 0.001) * np.exp(-t / (burst / 4.0))
+    templates = np.empty((len(audio.BAND_CENTERS), audio.VARIANTS, length))
+    for b, center in enumerate(audio.BAND_CENTERS):
+        sos = signal.butter(
+            2, [center / 2**0.25, min(center * 2**0.25, 0.95 * rate / 2)], "bandpass", fs=rate, output="sos"
+        )
+        for v in range(audio.VARIANTS):
+            one = signal.sosfilt(sos, rng.standard_normal(length)) * envelope
+            templates[b, v] = one / np.abs(one).max()
+    samples = round(2.0 * rate)
+    where = np.clip(np.rint(times * rate).astype(np.int64), 0, samples - 1)
+    amplitude = 0.1 * (energies / audio.REFERENCE_ENERGY) ** 0.5
+    band = np.abs(np.log(audio.minnaert_frequency(radii))[:, None] - np.log(audio.BAND_CENTERS)).argmin(axis=1)
+    variant = rng.integers(0, audio.VARIANTS, n)
+    pan = pans * (np.pi / 2)
+    gains = np.stack([np.cos(pan), np.sin(pan)], axis=1) * amplitude[:, None]
+    expected = np.zeros((samples, 2))
+    for b in np.unique(band):
+        for v in range(audio.VARIANTS):
+            chosen = (band == b) & (variant == v)
+            for channel in range(2):
+                train = np.bincount(where[chosen], weights=gains[chosen, channel], minlength=samples)
+                expected[:, channel] += signal.oaconvolve(train, templates[b, v])[:samples]
+    expected *= min(1.0, PEAK / np.abs(expected).max())
+    sound = synthesize(
+        times, energies, radii, pans, duration=2.0, sample_rate=rate, burst_duration=burst,
+        loudness_exponent=0.5, gain=1.0, rng=np.random.default_rng(7),
+    )  # fmt: skip
+    assert np.abs(sound - expected).max() < 1e-7 and np.abs(expected).max() > 0.1
 
 
 def test_bursts_add_as_their_templates_stamped_at_each_impact(rng, monkeypatch):

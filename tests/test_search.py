@@ -85,9 +85,11 @@ def test_a_list_without_skin_indexes_its_ids_only_when_asked(rng, spread):
 
 @pytest.mark.parametrize("count", [1, 2, 7, 180, 225])
 def test_a_drifts_median_is_numpys_to_the_bit(rng, count):
-    """The middle value, or the mean of the two middle ones, per column, ties included."""
-    for shift in (rng.normal(0, 1e-3, (count, 3)), np.round(rng.normal(0, 1, (count, 3)), 1)):
-        assert np.array_equal(column_median(shift), np.median(shift, axis=0))
+    """The middle value, or the mean of the two middle ones, per column, ties and the sign
+    of zero included (compared as bits)."""
+    zeros = np.where(rng.random((count, 3)) < 0.5, -0.0, 0.0)
+    for shift in (rng.normal(0, 1e-3, (count, 3)), np.round(rng.normal(0, 1, (count, 3)), 1), zeros):
+        assert column_median(shift).tobytes() == np.median(shift, axis=0).tobytes()
 
 
 @pytest.mark.parametrize("count", [2, 3, 40, 256])

@@ -165,8 +165,9 @@ def bubble_sound(
 
 def butterworth_band(low: float, high: float, sample_rate: float) -> np.ndarray:
     """(2, 6) second-order sections [b0, b1, b2, 1, a1, a2] of the digital band-pass of
-    ``low``..``high`` Hz made from a second-order Butterworth prototype (a fourth-order
-    filter, as ``scipy.signal.butter(2, [low, high], "bandpass", output="sos")`` makes it).
+    ``low``..``high`` Hz (0 < low < high < Nyquist) made from a second-order Butterworth
+    prototype: the fourth-order filter ``scipy.signal.butter(2, [low, high], "bandpass",
+    output="sos")`` makes (whose sections may pair the same poles and zeros the other way).
 
     The prototype's poles -exp(+-i pi / 4) move to the band by s -> (s^2 + w0^2) / (B s)
     (w0^2 = w_low w_high, B = w_high - w_low, at the edges pre-warped for the bilinear
@@ -187,37 +188,43 @@ def butterworth_band(low: float, high: float, sample_rate: float) -> np.ndarray:
 
 
 def filter_sections(sections: np.ndarray, signal: np.ndarray) -> np.ndarray:
-    """``signal`` (..., L) through the cascade of second-order ``sections`` (K, 6), along its
-    last axis, in direct form II transposed; every leading index is filtered at once, so the
-    loop runs over the L samples, not over the signals."""
+    """Each row of ``signal`` (R, L) through its own cascade of second-order ``sections``
+    (R, K, 6), along the samples, in direct form II transposed. All rows are filtered at
+    once: the loop runs over the K L section-samples, not over the rows."""
     out = np.array(signal, dtype=float)
-    flat = out.reshape(-1, out.shape[-1])
-    for b0, b1, b2, _, a1, a2 in sections:
-        first = np.zeros(len(flat))
-        second = np.zeros(len(flat))
-        for n in range(flat.shape[1]):
-            x = flat[:, n]
+    for k in range(sections.shape[1]):
+        b0, b1, b2, _, a1, a2 = sections[:, k].T
+        first = np.zeros(len(out))
+        second = np.zeros(len(out))
+        for n in range(out.shape[1]):
+            x = out[:, n]
             y = b0 * x + first
             first = b1 * x - a1 * y + second
             second = b2 * x - a2 * y
-            flat[:, n] = y
+            out[:, n] = y
     return out
 
 
+def band_centers(sample_rate: int) -> np.ndarray:
+    """The :data:`BAND_CENTERS` whose half-octave band starts below 95 % of Nyquist (all
+    twelve from 20 kHz on; an 8 kHz sound has the lowest eight)."""
+    return BAND_CENTERS[BAND_CENTERS / 2**0.25 < TOP * sample_rate / 2]
+
+
 def burst_templates(sample_rate: int, duration: float, *, rng: np.random.Generator) -> np.ndarray:
-    """(bands, VARIANTS, L) unit-peak noise bursts: band-passed noise, 1 ms attack, decay."""
+    """(bands, VARIANTS, L) unit-peak noise bursts of the :func:`band_centers`: band-passed
+    noise, 1 ms attack, decay."""
     length = max(8, round(duration * sample_rate))
     t = np.arange(length) / sample_rate
     attack = np.minimum(1.0, t / 0.001)
     envelope = attack * np.exp(-t / (duration / 4.0))
-    templates = np.empty((len(BAND_CENTERS), VARIANTS, length))
-    nyquist = sample_rate / 2
-    for b, center in enumerate(BAND_CENTERS):
-        low, high = center / 2**0.25, min(center * 2**0.25, 0.95 * nyquist)
-        noise = rng.standard_normal((VARIANTS, length))
-        burst = filter_sections(butterworth_band(low, high, sample_rate), noise) * envelope
-        templates[b] = burst / np.maximum(np.abs(burst).max(axis=1), 1e-12)[:, None]
-    return templates
+    centers = band_centers(sample_rate)
+    top = TOP * sample_rate / 2
+    sections = np.stack([butterworth_band(c / 2**0.25, min(c * 2**0.25, top), sample_rate) for c in centers])
+    noise = rng.standard_normal((len(centers) * VARIANTS, length))  # band by band, variant by variant
+    burst = filter_sections(np.repeat(sections, VARIANTS, axis=0), noise) * envelope
+    burst /= np.maximum(np.abs(burst).max(axis=1), 1e-12)[:, None]
+    return burst.reshape(len(centers), VARIANTS, length)
 
 
 #: Samples of the impulse trains convolved at once (overlap-add): transforms that stay in cache.
@@ -279,7 +286,7 @@ def synthesize(
         where = np.clip(np.rint(times * sample_rate).astype(np.int64), 0, samples - 1)
         amplitude = 0.1 * gain * (energies / REFERENCE_ENERGY) ** loudness_exponent
         pitch = minnaert_frequency(radii, density)
-        band = np.abs(np.log(pitch)[:, None] - np.log(BAND_CENTERS)[None, :]).argmin(axis=1)
+        band = np.abs(np.log(pitch)[:, None] - np.log(band_centers(sample_rate))[None, :]).argmin(axis=1)
         variant = rng.integers(0, VARIANTS, len(times))
         pan = np.clip(pans, 0.0, 1.0) * (np.pi / 2)
         gains = np.stack([np.cos(pan), np.sin(pan)], axis=1) * amplitude[:, None]

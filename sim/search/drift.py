@@ -20,11 +20,14 @@ from sim.search.policy import DEFAULT, SearchPolicy
 
 def column_median(values: np.ndarray) -> np.ndarray:
     """(3,) ``numpy.median(values, axis=0)`` of finite ``values`` (S, 3), bit for bit (the
-    middle value, or the mean of the two middle ones), by one sort: numpy's partition and
-    reductions cost several times that on the few hundred sampled drops."""
+    middle value, or the mean of the two middle ones, summed from +0.0 as numpy's mean sums,
+    so a zero's sign is numpy's too), by one sort: numpy's partition and reductions cost
+    several times that on the few hundred sampled drops."""
     ordered = np.sort(values, axis=0)
     half = len(values) // 2
-    return ordered[half] if len(values) % 2 else (ordered[half - 1] + ordered[half]) / 2.0
+    if len(values) % 2:
+        return ordered[half] + 0.0
+    return (0.0 + ordered[half - 1] + ordered[half]) / 2.0
 
 
 @dataclass(frozen=True)
