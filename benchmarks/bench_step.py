@@ -76,8 +76,8 @@ def state_bytes(state: sim.State, neighbors: sim.Neighbors) -> int:
     listed = None if neighbors.service is None else neighbors.service.listed
     if listed is not None:
         held += listed.points.nbytes + listed.pairs.nbytes + listed.ids.nbytes
-        index = listed.__dict__.get("index", listed.built_index)  # a list without skin builds it only if asked
-        held += sum(a.nbytes for a in (index or (0, None, None))[1:] if a is not None)
+        index = listed.__dict__.get("index", (0, None, None))  # a list without skin builds it only if asked
+        held += sum(a.nbytes for a in index[1:] if a is not None)
         for tree in (part.tree for part in listed.parts if part.tree is not None):
             # A tree over all the list's points holds them, not a copy (see sim.search.search_points).
             held += tree.indices.nbytes + (0 if np.shares_memory(tree.data, listed.points) else tree.data.nbytes)

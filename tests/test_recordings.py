@@ -653,8 +653,9 @@ def test_every_burst_band_is_a_stable_filter_below_nyquist_at_any_sample_rate(ra
     template is a decaying burst; a sound at that rate is finite and within its peak."""
     centers = audio.band_centers(rate)
     assert len(centers) == (9 if rate == 8_000 else 11 if rate == 16_000 else 12)
-    for center in centers:
-        sections = audio.butterworth_band(center / 2**0.25, min(center * 2**0.25, 0.95 * rate / 2), rate)
+    for low, high in zip(*audio.band_edges(centers, rate)):
+        assert 0 < low < high < rate / 2
+        sections = audio.butterworth_band(low, high, rate)
         for _, _, _, _, a1, a2 in sections:
             assert np.abs(np.roots([1.0, a1, a2])).max() < 1.0
     sound = synthesize(

@@ -76,7 +76,7 @@ def test_a_list_without_skin_indexes_its_ids_only_when_asked(rng, spread):
         tasks, half = PairList.tasks(points, reach, 1, skin)
         lists[skin] = PairList.of([task() for task in tasks], points, ids, half, skin)
     bare, skinned = lists[0.0], lists[1.0]
-    assert "index" not in bare.__dict__ and skinned.built_index is not None
+    assert "index" not in bare.__dict__ and "index" in skinned.__dict__
     assert np.array_equal(bare.rows(bare.ids), np.arange(300)) and "index" not in bare.__dict__
     asked = np.r_[ids[::-3], [10**7, -5]]  # some listed, in another order, and two not listed
     assert np.array_equal(bare.rows(asked), skinned.rows(asked))

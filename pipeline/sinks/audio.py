@@ -207,8 +207,14 @@ def filter_sections(sections: np.ndarray, signal: np.ndarray) -> np.ndarray:
 
 def band_centers(sample_rate: int) -> np.ndarray:
     """The :data:`BAND_CENTERS` whose half-octave band starts below 95 % of Nyquist (all
-    twelve from 20 kHz on; an 8 kHz sound has the lowest eight)."""
-    return BAND_CENTERS[BAND_CENTERS / 2**0.25 < TOP * sample_rate / 2]
+    twelve from 20 kHz on; an 8 kHz sound has the lowest nine)."""
+    return BAND_CENTERS[band_edges(BAND_CENTERS, sample_rate)[0] < TOP * sample_rate / 2]
+
+
+def band_edges(centers: np.ndarray, sample_rate: int) -> tuple[np.ndarray, np.ndarray]:
+    """Hz: the low and high edges of the half-octave bands around ``centers``, the high ones
+    at most 95 % of Nyquist."""
+    return centers / 2**0.25, np.minimum(centers * 2**0.25, TOP * sample_rate / 2)
 
 
 def burst_templates(sample_rate: int, duration: float, *, rng: np.random.Generator) -> np.ndarray:
@@ -219,8 +225,7 @@ def burst_templates(sample_rate: int, duration: float, *, rng: np.random.Generat
     attack = np.minimum(1.0, t / 0.001)
     envelope = attack * np.exp(-t / (duration / 4.0))
     centers = band_centers(sample_rate)
-    top = TOP * sample_rate / 2
-    sections = np.stack([butterworth_band(c / 2**0.25, min(c * 2**0.25, top), sample_rate) for c in centers])
+    sections = np.stack([butterworth_band(*edges, sample_rate) for edges in zip(*band_edges(centers, sample_rate))])
     noise = rng.standard_normal((len(centers) * VARIANTS, length))  # band by band, variant by variant
     burst = filter_sections(np.repeat(sections, VARIANTS, axis=0), noise) * envelope
     burst /= np.maximum(np.abs(burst).max(axis=1), 1e-12)[:, None]

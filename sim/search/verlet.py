@@ -58,10 +58,6 @@ class PairList:
         ids: (M,) the particle ids of the rows.
         skin: the skin, as a multiple of the shared reach.
         id_table_span: ``policy.id_table_span`` (see :attr:`index`).
-        built_index: the :attr:`index`, built with the list where it is to serve later steps
-            (a list with a skin, built beside the motion or in the background); a list
-            without one serves only the step that built it, which needs no index (its drops
-            are its rows), and builds it only if asked.
     """
 
     points: np.ndarray
@@ -71,14 +67,16 @@ class PairList:
     ids: np.ndarray
     skin: float
     id_table_span: int = DEFAULT.id_table_span
-    built_index: tuple[int, np.ndarray | None, np.ndarray | None] | None = None
 
     @functools.cached_property
     def index(self) -> tuple[int, np.ndarray | None, np.ndarray | None]:
         """(low, table, rank): the row of each particle id from ``low`` on in ``table`` (-1 for
         ids not listed), if the ids span at most ``id_table_span`` times the rows; else
-        ``rank``, the rows sorted by id, serves a binary search."""
-        return self.built_index if self.built_index is not None else _id_index(self.ids, self.id_table_span)
+        ``rank``, the rows sorted by id, serves a binary search. A list with a skin builds it
+        with itself (beside the motion or in the background: it is to serve later steps); a
+        list without one serves only the step that built it, whose drops are its rows, and
+        builds it only if asked."""
+        return _id_index(self.ids, self.id_table_span)
 
     @property
     def table(self) -> np.ndarray | None:
@@ -100,15 +98,17 @@ class PairList:
     def of(
         cls, found: list, points: np.ndarray, ids: np.ndarray, half: float, skin: float, policy: SearchPolicy = DEFAULT
     ) -> PairList:
-        parts, span = tuple(found), policy.id_table_span
-        index = _id_index(ids, span) if skin > 0 else None
+        parts = tuple(found)
         if len(parts) == 1:  # a search of one task: its pairs as they are (no copy to page in)
             pairs = parts[0].pairs
         else:
             pairs = np.concatenate([part.pairs for part in parts]) if parts else np.zeros((0, 2), dtype=np.intp)
         # The list keeps the parts' trees; their pairs are in ``pairs``, not held twice.
         parts = tuple(replace(part, pairs=pairs[:0]) for part in parts)
-        return cls(points, half, pairs, parts, ids, skin, span, index)
+        listed = cls(points, half, pairs, parts, ids, skin, policy.id_table_span)
+        if skin > 0:
+            listed.index  # noqa: B018 (built now, on the thread that builds the list)
+        return listed
 
     def rows(self, ids: np.ndarray, parents: np.ndarray | None = None) -> np.ndarray:
         """(N,) the list row of each particle of ``ids`` (N,), -1 for particles not listed. A
