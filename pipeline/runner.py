@@ -115,6 +115,15 @@ RESERVE_BYTES = 256 * 1024
 #: A run that leaves less free space than this on its file system is taken to have filled it:
 #: its writers may have lost data (the Rerun SDK only logs write errors), so it is failed.
 FULL_DISK_BYTES = 1 << 20
+#: A run stops stepping once less than this is free (:class:`DiskFilled`): room for what its
+#: writers still hold (an MCAP chunk, the Rerun SDK's batches) to reach the disk as they close.
+STOP_BYTES = 2 * FULL_DISK_BYTES
+
+
+class DiskFilled(Exception):
+    """The run folder's file system has less than :data:`STOP_BYTES` free while the run
+    writes: the run stops at once (the Rerun and Foxglove SDKs only log their write errors, so
+    a run that went on would simulate to its end for files it can no longer write)."""
 
 
 def _free_bytes(folder: Path) -> int:
@@ -394,10 +403,17 @@ def _simulate(
             frame = StepFrame.of(index, result, framer.draw(index, state) if drawn else None, seen, model)
             for sink in opened:
                 sink.write(frame)
+            if (free := _free_bytes(out_dir)) < STOP_BYTES:  # a statvfs: microseconds a step
+                raise DiskFilled(
+                    f"the disk filled up ({free} bytes left) at step {steps_done} of {spec.step_count}: "
+                    "the run stopped and its files are kept as *.partial"
+                )
             if bar is not None:
                 bar[0].advance(bar[1])
     except (KeyboardInterrupt, interrupts.Interrupted):
         status = "interrupted"
+    except DiskFilled as exc:  # not a fault of falls: its one line, no traceback
+        status, error = "failed", str(exc)
     except Exception as exc:  # recorded in the manifest; the caller reports it
         status, error = "failed", f"{type(exc).__name__}: {exc}"
         trace = traceback.format_exc()

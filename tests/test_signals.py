@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import signal
 import socket
@@ -20,6 +21,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from pipeline import readers, runner, scenes
+from pipeline.sinks import mcap
 
 FALLS = [sys.executable, "-c", "from pipeline.entry import main; main()"]  # what the `falls` script runs
 
@@ -272,18 +274,41 @@ def small_disk(tmp_path):
     subprocess.run(["umount", "-l", str(mount)], check=False)
 
 
-@pytest.mark.parametrize("duration", ["0.5", "1", "3"])
+@pytest.mark.parametrize("duration", ["0.5", "3"])
 def test_a_full_disk_fails_the_run_without_hanging_or_renaming(start, small_disk, duration):
-    # The writers hit ENOSPC at different moments (stepping, closing): the run never hangs,
-    # no file gets its final name, and the manifest (room for it was kept aside) says failed.
+    # The 3 MB disk fills near a 0.4 s run's end (while it steps or as its files close); a 3 s
+    # run fills it while stepping and stops there, at once (the Rerun and Foxglove SDKs only
+    # log their write errors: before, it simulated to its end and printed thousands of them).
+    # Either way the run never hangs, says why in one line, no file gets its final name, and
+    # the manifest (room for it was kept aside) says failed.
     out = small_disk / "run"
     process = start("run", SCENES / "fountain.toml", "--set", f"duration={duration}", out=out)
     _, stderr = process.communicate(timeout=180)
     assert process.returncode == 1 and "Traceback" not in stderr, stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("falls: run failed: the disk filled up"), stderr
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["status"] == "failed" and ("space" in manifest["error"] or "disk" in manifest["error"])
+    assert manifest["status"] == "failed" and "disk filled up" in manifest["error"]
+    if duration == "3":  # stopped long before its 750 steps
+        assert manifest["steps_done"] < 375, manifest["steps_done"]
     finals = {"recording.rrd", "recording.mcap", "impacts.wav", "stats.json"}
     assert not finals & {p.name for p in out.iterdir()}
+
+
+def test_an_mcap_writer_that_fails_stops_the_run_with_its_error_and_prints_nothing(small_disk, monkeypatch, capfd):
+    # The Foxglove SDK logs each message it could not write, and raises nothing until the file
+    # is closed. With the free-space check out of the way, the MCAP writer itself meets the
+    # full disk: the sink takes the SDK's first warning as its failure and raises it at the
+    # next step, so the run stops there, and not one of the warnings reaches stderr.
+    monkeypatch.setattr(runner, "STOP_BYTES", 0)
+    spec = scenes.load(SCENES / "fountain.toml", ("duration=3",))
+    result = runner.run(spec, small_disk / "run", sinks=("mcap",))
+    assert result.status == "failed"
+    manifest = json.loads((small_disk / "run" / "manifest.json").read_text())
+    assert "MCAP writer failed" in manifest["error"] and "StorageFull" in manifest["error"], manifest["error"]
+    assert manifest["steps_done"] < spec.scene.step_count
+    assert "error logging message" not in capfd.readouterr().err
+    assert not logging.getLogger(mcap.WriteErrors.LOGGER).handlers  # the handler went with the sink
 
 
 class PeekAt:

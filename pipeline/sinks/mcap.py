@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
 import queue
 import sys
 import threading
@@ -116,6 +117,47 @@ AUDIO_BLOCK_SECONDS = 0.1
 #: Messages the live server queues per client before it drops the oldest: a slow client costs
 #: at most this many frames of memory.
 LIVE_BACKLOG = 64
+
+
+class WriteErrors(logging.Handler):
+    """Where the Foxglove SDK reports its MCAP writers' failures: it does not raise them, it
+    logs one warning per message it could not write (to the ``foxglove.log_sink_set`` logger;
+    with no handler, Python's last resort prints each to stderr, thousands of lines once a disk
+    is full). While an :class:`McapSink` is open this handler takes those warnings: the first
+    is the failure its next write raises, none is printed. The SDK does not say which writer
+    failed, so every MCAP sink open in the process takes it (runs in one process write one at
+    a time)."""
+
+    LOGGER = "foxglove.log_sink_set"
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.sinks: list[McapSink] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        message = record.getMessage()
+        if "McapError" in message:
+            for sink in self.sinks:
+                if sink.failure is None:
+                    sink.failure = OSError(message)
+
+    def watch(self, sink: McapSink) -> None:
+        logger = logging.getLogger(self.LOGGER)
+        if not self.sinks:
+            logger.addHandler(self)
+            logger.propagate = False
+        self.sinks.append(sink)
+
+    def forget(self, sink: McapSink) -> None:
+        if sink in self.sinks:
+            self.sinks.remove(sink)
+            if not self.sinks:
+                logger = logging.getLogger(self.LOGGER)
+                logger.removeHandler(self)
+                logger.propagate = True
+
+
+WRITE_ERRORS = WriteErrors()
 
 
 def stats_schema() -> dict:
@@ -435,9 +477,11 @@ class McapSink:
             compression_threads=0,
             disable_seeking=True,
         )
+        self.failure: BaseException | None = None
         self.writer = foxglove.open_mcap(
             context.partial_path(self.file_name), allow_overwrite=True, context=self.fox, writer_options=options
         )
+        WRITE_ERRORS.watch(self)
         fox = self.fox
         self.channels: dict[str, _Channel] = {
             topic: PointCloudChannel(topic, context=fox) for topic in ("/water", "/mist", "/events/impacts")
@@ -478,6 +522,7 @@ class McapSink:
             except BaseException:  # not opened, so never closed by the runner: end what began here
                 if self.server is not None:
                     self.server.stop()
+                WRITE_ERRORS.forget(self)
                 self.writer.close()
                 raise
         self.channels["/solids"].log(self._solids(), log_time=0)
@@ -486,7 +531,6 @@ class McapSink:
         self.last_stamp = 0
         self.steps = 0
         self.pending: queue.Queue = queue.Queue(maxsize=8)
-        self.failure: BaseException | None = None
         self.worker = threading.Thread(target=self._drain, name="mcap-writer", daemon=True)
         self.worker.start()
 
@@ -582,6 +626,7 @@ class McapSink:
                 channel.close()
             self.writer.close()
         finally:
+            WRITE_ERRORS.forget(self)
             if self.server is not None:  # its port is free again when stop returns
                 self.server.stop()
                 self.server = None
