@@ -424,14 +424,19 @@ def _simulate(
     rank = {name: k for k, name in enumerate(CLOSE_ORDER)}
     sound: Sound | None = None  # the finished sound, handed from its maker to the sinks that embed it
     for sink in sorted(opened, key=lambda s: rank.get(s.name, len(rank))):
-        try:
-            if sound is not None and embeds_audio(sink):
+        problems = []
+        if sound is not None and embeds_audio(sink):
+            try:
                 sink.embed_audio(sound)
+            except Exception as exc:  # the sink is closed all the same: its files never stay open
+                problems.append(exc)
+        try:
             sink.close(status)
             sound = getattr(sink, "sound", None) or sound
         except Exception as exc:
-            if status == "completed":
-                status, error = "failed", f"closing {sink.name}: {type(exc).__name__}: {exc}"
+            problems.append(exc)
+        if problems and status == "completed":
+            status, error = "failed", f"closing {sink.name}: {type(problems[0]).__name__}: {problems[0]}"
     if status == "completed" and guard.signum is not None:  # it came before every file was written
         status = "interrupted"
     free = _free_bytes(out_dir)

@@ -583,6 +583,25 @@ def test_the_runner_hands_the_finished_sound_to_every_sink_that_embeds_it(tmp_pa
     assert deaf.heard == [] and "/audio/impacts" not in readers.rrd_summary(tmp_path / "deaf" / "recording.rrd")
 
 
+class Refusing(Listener):
+    """A listener that cannot take the sound."""
+
+    name = "refusing"
+
+    def embed_audio(self, sound):
+        raise ValueError("no room for the sound")
+
+
+def test_a_sink_that_cannot_embed_the_sound_is_still_closed_and_fails_the_run(tmp_path):
+    # Once, the MCAP sink's embedding raised (a run stopped before its first step: a sound of no
+    # samples), and the runner skipped that sink's close: its file stayed open.
+    spec = scenes.load(SCENES / "obstacle.toml", ("duration=0.02",))
+    refusing = Refusing()
+    result = runner.run(spec, tmp_path, sinks=("audio",), extra_sinks=[refusing])
+    assert refusing.closed
+    assert result.status == "failed" and result.error == "closing refusing: ValueError: no room for the sound"
+
+
 def test_a_silent_scene_gives_a_silent_valid_file(tmp_path):
     spec = scenes.load(SCENES / "veil.toml", ("duration=0.1",))  # the water has not landed yet
     result = runner.run(spec, tmp_path, sinks=("audio",))

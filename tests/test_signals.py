@@ -188,6 +188,9 @@ def test_a_signal_while_the_sinks_open_marks_the_run_interrupted(tmp_path):
     manifest = json.loads((tmp_path / "manifest.json").read_text())
     assert manifest["status"] == "interrupted" and manifest["signal"] == "SIGTERM"
     assert readers.verify_rrd(tmp_path / "recording.rrd.partial")[0]
+    # The MCAP too was closed, with its sound of no samples (which once raised and left it open).
+    assert readers.check_mcap(tmp_path / "recording.mcap.partial")[0]
+    assert not mcap.WRITE_ERRORS.sinks
 
 
 def test_signals_while_the_files_close_leave_them_closed_and_the_run_interrupted(tmp_path):
@@ -308,7 +311,8 @@ def test_an_mcap_writer_that_fails_stops_the_run_with_its_error_and_prints_nothi
     assert "MCAP writer failed" in manifest["error"] and "StorageFull" in manifest["error"], manifest["error"]
     assert manifest["steps_done"] < spec.scene.step_count
     assert "error logging message" not in capfd.readouterr().err
-    assert not logging.getLogger(mcap.WriteErrors.LOGGER).handlers  # the handler went with the sink
+    logger = logging.getLogger(mcap.WriteErrors.LOGGER)
+    assert mcap.WRITE_ERRORS not in logger.handlers and logger.propagate  # the handler went with the sink
 
 
 class PeekAt:

@@ -370,7 +370,8 @@ def audio_blocks(sound: Sound, block_seconds: float = AUDIO_BLOCK_SECONDS):
     """(start ns, foxglove.RawAudio) blocks of ``sound``, in order, covering all of it."""
     from foxglove.messages import RawAudio
 
-    pcm = pcm16(sound.samples.reshape(len(sound.samples), -1))
+    samples = sound.samples
+    pcm = pcm16(samples[:, None] if samples.ndim == 1 else samples)  # (frames, channels), even of no frames
     frames = max(1, round(block_seconds * sound.sample_rate))
     for start in range(0, len(pcm), frames):
         stamp = round(start * 1e9 / sound.sample_rate)
@@ -455,7 +456,6 @@ class McapSink:
 
     def open(self, context: RunContext) -> None:
         import foxglove
-        from foxglove.channels import LogChannel, PointCloudChannel, RawAudioChannel, SceneUpdateChannel
         from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
         self.context = context
@@ -482,6 +482,21 @@ class McapSink:
             context.partial_path(self.file_name), allow_overwrite=True, context=self.fox, writer_options=options
         )
         WRITE_ERRORS.watch(self)
+        try:
+            self._begin(context)
+        except BaseException:  # not opened, so never closed by the runner: end what began here
+            if self.server is not None:
+                self.server.stop()
+            WRITE_ERRORS.forget(self)
+            self.writer.close()
+            raise
+
+    def _begin(self, context: RunContext) -> None:
+        """The channels, the run's metadata and scene, the live server if asked for, the
+        solids, and the writer thread."""
+        import foxglove
+        from foxglove.channels import LogChannel, PointCloudChannel, RawAudioChannel, SceneUpdateChannel
+
         fox = self.fox
         self.channels: dict[str, _Channel] = {
             topic: PointCloudChannel(topic, context=fox) for topic in ("/water", "/mist", "/events/impacts")
@@ -515,16 +530,9 @@ class McapSink:
         )
         live = getattr(context, "foxglove", None)
         if live is not None:  # a FoxgloveServe: the same channels, served while the run goes
-            try:
-                self.server, subscribed = live.start(fox, f"falls {context.run.scene.name} ({context.run_id})")
-                if live.wait > 0:  # a signal meanwhile ends the wait (and the run)
-                    interrupts.wait(subscribed.is_set, live.wait)
-            except BaseException:  # not opened, so never closed by the runner: end what began here
-                if self.server is not None:
-                    self.server.stop()
-                WRITE_ERRORS.forget(self)
-                self.writer.close()
-                raise
+            self.server, subscribed = live.start(fox, f"falls {context.run.scene.name} ({context.run_id})")
+            if live.wait > 0:  # a signal meanwhile ends the wait (and the run)
+                interrupts.wait(subscribed.is_set, live.wait)
         self.channels["/solids"].log(self._solids(), log_time=0)
         if self.moving:
             self.channels["/tf"].log(solid_transforms(context.model, self.moving, 0.0, 0), log_time=0)
