@@ -16,11 +16,19 @@ pytestmark = pytest.mark.slow
 
 BUNDLED = sorted(p.stem for p in SCENES.glob("*.toml"))
 
+#: Scenes tested over their first seconds only, which show everything they are designed to
+#: show: the horseshoe's last second is its pool's spray at full strength (two thirds of the
+#: whole run's time), the cascade's last 0.75 s more of the same splashes. ``falls check
+#: scenes/`` (CI) runs every scene whole against its baseline.
+SHORTENED = {"horseshoe": 2.0, "cascade": 2.25}
+
 
 def simulate(name: str) -> dict:
-    """The scene's whole run, stepped as a run steps it (:class:`sim.Simulation`: its pair
-    lists kept between steps; the events are those of bare steps, only sooner)."""
-    spec = scenes.load(SCENES / f"{name}.toml").scene
+    """The scene's run (its whole duration, or its :data:`SHORTENED` one), stepped as a run
+    steps it (:class:`sim.Simulation`: its pair lists kept between steps; the events are those
+    of bare steps, only sooner)."""
+    overrides = (f"duration={SHORTENED[name]}",) if name in SHORTENED else ()
+    spec = scenes.load(SCENES / f"{name}.toml", overrides).scene
     rng = np.random.default_rng(spec.seed)
     model, state = sim.build(spec, rng=rng)
     totals: dict[str, float] = {}

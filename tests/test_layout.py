@@ -194,15 +194,28 @@ def test_the_layout_of_the_rows_moves_no_event(layout):
     assert_same_steps((state, events), (other, other_events))
 
 
+#: The bundled scenes' layouts: two, as far from the reference (one thread, default policy,
+#: rows sorted every few steps) and from each other as :data:`LAYOUTS` goes, each knob at its
+#: extreme (the busy scene above tries each of them alone).
+BUNDLED_LAYOUTS = {
+    "every step sorted, two threads, slabs, lists of thin skin": {
+        "sort_interval": 1,
+        "threads": 2,
+        "policy": sim.SearchPolicy(parallel_points=100, list_points=100, skin=0.125, lead=2),
+    },
+    "never sorted, no lists": LAYOUTS["never sorted, no lists"],
+}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(path.stem for path in SCENES.glob("*.toml")))
 def test_no_bundled_scene_depends_on_the_layout_of_its_rows(name):
-    """Every bundled scene's first second under every layout: the same steps."""
+    """Every bundled scene's first second under two far-apart layouts: the same steps."""
     spec = scenes.load(SCENES / f"{name}.toml", ("duration=1.0",)).scene
     reference = sim.Simulation.of(spec)
     events = [reference.step().events for _ in range(spec.step_count)]
     assert sum(e["impacts"] + e["bounces"] + e["coalescences"] for e in events) > 0
-    for layout in LAYOUTS.values():
+    for layout in BUNDLED_LAYOUTS.values():
         other = sim.Simulation.of(spec, **layout)
         other_events = [other.step().events for _ in range(spec.step_count)]
         assert_same_steps((reference.state, events), (other.state, other_events))
