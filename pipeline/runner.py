@@ -134,6 +134,15 @@ def _free_bytes(folder: Path) -> int:
     return info.f_bavail * info.f_frsize
 
 
+def free_bytes_at(folder: Path) -> int:
+    """Bytes free on the file system that holds (or will hold) ``folder``: that of its
+    nearest existing ancestor."""
+    folder = Path(os.path.abspath(folder))
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    return _free_bytes(folder)
+
+
 def _progress(enabled: bool, total: int, label: str):
     if not enabled:
         return None

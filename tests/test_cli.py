@@ -19,6 +19,7 @@ from conftest import ROOT, SCENES, one_line_error
 from typer.testing import CliRunner
 
 from pipeline import batch, frames, readers, scenes, sweep
+from pipeline import runner as run_loop
 from pipeline.commands import app
 from pipeline.commands import run as run_commands
 from pipeline.runner import available_cores
@@ -528,6 +529,18 @@ def test_a_run_that_may_write_a_huge_recording_says_so_first(tmp_path, monkeypat
     monkeypatch.setattr(run_commands, "LARGE_RECORDING", manifest["recording_bytes_at_most"] - 1)
     loud = falls("run", SCENES / "fountain.toml", *TINY, "--out", tmp_path / "loud")
     assert loud.exit_code == 0 and "may reach" in loud.output and "recording.fps" in loud.output
+    assert "free where they go" not in loud.output
+    # A bound beyond the free space of the disk the run folder goes to (a folder not made yet:
+    # its nearest existing ancestor's) is said too, with the room there is.
+    monkeypatch.undo()
+    monkeypatch.setattr(run_loop, "free_bytes_at", lambda folder: manifest["recording_bytes_at_most"] - 1)
+    tight = falls("run", SCENES / "fountain.toml", *TINY, "--out", tmp_path / "new" / "tight")
+    assert tight.exit_code == 0 and "may reach" in tight.output and " MB are free where they go" in tight.output
+
+
+def test_the_free_space_of_a_run_folder_not_made_yet_is_its_nearest_ancestors(tmp_path, monkeypatch):
+    monkeypatch.setattr(run_loop, "_free_bytes", lambda folder: folder)  # which folder is asked
+    assert run_loop.free_bytes_at(tmp_path / "a" / "b" / "c") == tmp_path
 
 
 def test_view_errors():

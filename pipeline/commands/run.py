@@ -26,6 +26,11 @@ LARGE_RECORDING = 2e9
 FOXGLOVE_PORT = 8765
 
 
+def _size(count: float) -> str:
+    """``count`` bytes in GB, or in MB below a tenth of one."""
+    return f"{count / 1e9:.1f} GB" if count >= 1e8 else f"{count / 1e6:.1f} MB"
+
+
 @app.command("run")
 def run_command(
     scene: Annotated[Path, typer.Argument(help="Scene file (.toml).")],
@@ -151,10 +156,13 @@ def run_command(
         except viewer.Unreachable as error:
             raise fail(f"--connect {error}") from None
     largest = frames.largest_recording(run_spec.recording, run_spec.scene, tuple(chosen))
-    if largest > LARGE_RECORDING:
+    free = runner.free_bytes_at(out_dir)
+    if largest > min(LARGE_RECORDING, free):  # a bound, not a forecast: a note, and the run goes on
+        room = f" and {_size(free)} are free where they go" if largest > free else ""
         typer.echo(
-            f"falls: note: the recordings may reach {largest / 1e9:.1f} GB (every frame full to max_particles); "
-            "lower recording.fps / recording.mist_fps or record a subset (recording.stride, recording.fraction)",
+            f"falls: note: the recordings may reach {_size(largest)} (every frame full to max_particles)"
+            f"{room}; lower recording.fps / recording.mist_fps or record a subset (recording.stride, "
+            "recording.fraction)",
             err=True,
         )
     try:
