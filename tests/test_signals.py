@@ -288,8 +288,10 @@ def test_a_full_disk_fails_the_run_without_hanging_or_renaming(start, small_disk
     process = start("run", SCENES / "fountain.toml", "--set", f"duration={duration}", out=out)
     _, stderr = process.communicate(timeout=180)
     assert process.returncode == 1 and "Traceback" not in stderr, stderr
-    lines = stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("falls: run failed: the disk filled up"), stderr
+    # Before it starts, the run notes that its recordings may outgrow the disk; then one line.
+    note, line = stderr.strip().splitlines()
+    assert note.startswith("falls: note: the recordings may reach") and "MB are free where they go" in note, stderr
+    assert line.startswith("falls: run failed: the disk filled up"), stderr
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["status"] == "failed" and "disk filled up" in manifest["error"]
     if duration == "3":  # stopped long before its 750 steps
