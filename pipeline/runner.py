@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 import sim
-from pipeline import files, interrupts, scenes
+from pipeline import files, interrupts, scenes, warmup
 from pipeline.defaults import DEFAULT_SINKS
 from pipeline.frames import Framer, largest_recording
 from pipeline.manifest import Manifest, ManifestError, RunStatus
@@ -404,6 +404,7 @@ def _simulate(
         bar = _progress(progress, spec.step_count, spec.name)
         seen: set[str] = set()
         simulation = sim.Simulation(model, state, streams, threads=threads)  # advances the state in place
+        warmup.note_warm()  # every kernel loaded from the cache: the next runs need no warm-up
         for index in range(spec.step_count):
             guard.check()  # the handler only remembers a signal: the run stops here, between steps
             result = simulation.step()

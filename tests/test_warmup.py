@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from conftest import ROOT, SCENES
@@ -61,23 +62,78 @@ def test_a_first_run_with_the_warm_up_gives_the_results_of_one_without(tmp_path)
     empty cache (warm-up on) and one with the warm-up off give the same statistics, and the
     warm-up process leaves no kernel for a later process to compile."""
     runs = {}
-    for name, switch in (("warmed", "1"), ("alone", "0")):
-        command = ["run", str(SCENES / "fountain.toml"), "--set", "duration=0.2", "--sink", "audio"]
-        done = subprocess.run(
-            [sys.executable, "-m", "pipeline.entry", *command, "--out", str(tmp_path / name)],
-            cwd=ROOT,
-            env={**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / f"cache-{name}"), warmup.SWITCH: switch},
-            capture_output=True,
-            text=True,
-            timeout=600,
-        )
-        assert done.returncode == 0, done.stderr
-        runs[name] = json.loads((tmp_path / name / "stats.json").read_text())
+    for name, cache, switch in (("warmed", "warmed", "1"), ("alone", "alone", "0")):
+        runs[name] = _fountain(tmp_path / name, tmp_path / f"cache-{cache}", switch)
     assert runs["warmed"]["totals"] == runs["alone"]["totals"] and runs["warmed"]["totals"]
     assert runs["warmed"]["series"] == runs["alone"]["series"]
     later = python(COMPILE_ALL, tmp_path / "cache-warmed")
     assert later.returncode == 0, later.stderr
     assert json.loads(later.stdout)["compiled"] == []
+    # A run that compiled kernels stamps nothing; one that loaded them all stamps the cache warm,
+    # and from then on a run starts no warm-up (its results unchanged).
+    assert not (tmp_path / "cache-alone" / warmup.STAMP).exists()
+    assert not (tmp_path / "cache-warmed" / warmup.STAMP).exists()
+    runs["stamped"] = _fountain(tmp_path / "stamped", tmp_path / "cache-warmed", "1")
+    assert runs["stamped"]["totals"] == runs["alone"]["totals"]
+    stamp = json.loads((tmp_path / "cache-warmed" / warmup.STAMP).read_text())
+    assert len(stamp["indexes"]) == len(json.loads(later.stdout)["ahead"])
+    assert all(Path(index).is_relative_to(tmp_path / "cache-warmed") for index in stamp["indexes"])
+    started = python("from pipeline import warmup\nprint(warmup.start())", tmp_path / "cache-warmed")
+    assert started.returncode == 0 and started.stdout.strip() == "None", started.stderr
+
+
+def _fountain(out: Path, cache: Path, switch: str) -> dict:
+    """The statistics of a 0.2 s fountain run through ``falls`` on numba's cache ``cache``."""
+    command = ["run", str(SCENES / "fountain.toml"), "--set", "duration=0.2", "--sink", "audio", "--out", str(out)]
+    done = subprocess.run(
+        [sys.executable, "-m", "pipeline.entry", *command],
+        cwd=ROOT,
+        env={**os.environ, "NUMBA_CACHE_DIR": str(cache), warmup.SWITCH: switch},
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr
+    return json.loads((out / "stats.json").read_text())
+
+
+def test_a_stamp_goes_stale_with_any_change_to_what_the_cache_depends_on(tmp_path, monkeypatch):
+    """The stamp holds while nothing it depends on changes, and a run with a matching stamp
+    starts no warm-up process; a changed or deleted index, an edited source, another
+    ``NUMBA_*`` setting or a damaged stamp each make it stale (the warm-up runs again)."""
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache"))
+    sources = tmp_path / "sim"
+    (sources / "solids").mkdir(parents=True)
+    (sources / "solids" / "sweep.py").write_text("x = 1\n")
+    indexes = [tmp_path / "cache" / f"kernel{k}.nbi" for k in range(3)]
+    for index in indexes:
+        index.parent.mkdir(exist_ok=True)
+        index.write_bytes(b"index")
+    stamp = warmup.stamp_path()
+    assert stamp == tmp_path / "cache" / warmup.STAMP
+    assert not warmup.is_warm(stamp, sources)  # no stamp yet
+
+    def stale_after(change) -> bool:
+        assert warmup.write_stamp(stamp, map(str, indexes), sources) and warmup.is_warm(stamp, sources)
+        change()
+        return not warmup.is_warm(stamp, sources)
+
+    assert stale_after(lambda: indexes[1].write_bytes(b"index, recompiled"))
+    assert stale_after(lambda: indexes[2].unlink())
+    indexes.pop()
+    assert stale_after(lambda: (sources / "solids" / "sweep.py").write_text("x = 2.0\n"))
+    assert stale_after(lambda: (sources / "solids" / "new.py").write_text(""))
+    assert stale_after(lambda: monkeypatch.setenv("NUMBA_OPT", "0"))
+    assert stale_after(lambda: stamp.write_text("{not json"))
+    assert not stale_after(lambda: None)
+    assert not list(stamp.parent.glob("*.partial"))
+    # start() asks the stamp of the real sources: a matching one means no process.
+    assert warmup.write_stamp(stamp, map(str, indexes)) and warmup.start() is None
+    indexes[0].write_bytes(b"index, recompiled")
+    process = warmup.start()
+    assert process is not None
+    process.terminate()
+    process.wait(timeout=30)
 
 
 def test_the_warm_up_process_ends_with_the_run(tmp_path):
