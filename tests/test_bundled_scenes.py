@@ -17,10 +17,12 @@ pytestmark = pytest.mark.slow
 BUNDLED = sorted(p.stem for p in SCENES.glob("*.toml"))
 
 #: Scenes tested over their first seconds only, which show everything they are designed to
-#: show: the horseshoe's last second is its pool's spray at full strength (two thirds of the
-#: whole run's time), the cascade's last 0.75 s more of the same splashes. ``falls check
-#: scenes/`` (CI) runs every scene whole against its baseline.
-SHORTENED = {"horseshoe": 2.0, "cascade": 2.25}
+#: show, several times over: the horseshoe's last second is its pool's spray at full strength
+#: (two thirds of the whole run's time), the cascade's last 0.75 s more of the same splashes;
+#: the obstacle has split 2 000 drops by 1.25 s (500 asked), the fountain coalesced 2 100 by
+#: 1.5 s (1 000 asked), and the show's 3.5 s run into its curves' second cycle. ``falls check
+#: scenes/`` (CI) runs every scene whole against its baseline, its capacity counts included.
+SHORTENED = {"horseshoe": 2.0, "cascade": 2.25, "obstacle": 1.25, "fountain": 1.5, "fountain_show": 3.5}
 
 
 def simulate(name: str) -> dict:
