@@ -1,14 +1,13 @@
 """Compiling the numba kernels ahead of a run, in a second process, on a fresh install.
 
 numba compiles a kernel on its first call and keeps the result in its disk cache, so only the
-first run after an install compiles (about 5 s for the quick start's kernels), mostly in
-Python (type inference and lowering): a thread would hold the interpreter's lock that the run
-needs. ``falls run`` therefore starts this module as a process before it imports anything
-heavy; it compiles the kernels from the last (:func:`sim.jit.compile_all` with ``reverse``)
-while the run imports its libraries, builds its scene and opens its recordings, and the run's
-own :func:`~sim.jit.compile_all` then compiles from the first: each loads from the disk cache
-what the other has compiled, and they meet half way. On a warm cache both only load. The
-machine code is the same either way, so nothing a run computes depends on the warm-up.
+first run after an install compiles, mostly in Python (type inference and lowering): a thread
+would hold the interpreter's lock that the run needs. ``falls run`` therefore starts this
+module as a process before it imports anything heavy; it compiles the kernels from the last
+(:func:`sim.jit.compile_all` with ``reverse``) while the run imports its libraries, builds its
+scene and opens its recordings, and the run's own :func:`~sim.jit.compile_all` then compiles
+from the first: each loads from the disk cache what the other has compiled, and they meet half
+way. The machine code is the same either way, so nothing a run computes depends on the warm-up.
 ``FALLS_WARM_UP=0`` turns it off.
 
 On a warm cache the warm-up would only load what the run loads too: a second interpreter, its
