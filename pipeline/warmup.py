@@ -66,14 +66,20 @@ def _stop(process: subprocess.Popen) -> None:
             process.kill()
 
 
+def _sources() -> Path | None:
+    """The kernels' package folder (``sim``), found without importing it."""
+    found = importlib.util.find_spec("sim")
+    if found is None or not found.submodule_search_locations:
+        return None
+    return Path(next(iter(found.submodule_search_locations)))
+
+
 def stamp_path() -> Path | None:
     """Where the stamp goes: beside numba's cache of the kernels (None if ``sim`` is not found)."""
     if folder := os.environ.get("NUMBA_CACHE_DIR"):
         return Path(folder) / STAMP
-    found = importlib.util.find_spec("sim")
-    if found is None or not found.submodule_search_locations:
-        return None
-    return Path(next(iter(found.submodule_search_locations))) / "__pycache__" / STAMP
+    sources = _sources()
+    return None if sources is None else sources / "__pycache__" / STAMP
 
 
 def _stat(path: Path) -> list[int] | None:
@@ -99,29 +105,30 @@ def fingerprint(indexes: Iterable[str], sources: Path) -> dict:
     }
 
 
-def _sources() -> Path:
-    return Path(__file__).resolve().parents[1] / "sim"
-
-
 def is_warm(stamp: Path | None = None, sources: Path | None = None) -> bool:
     """True if the ``stamp`` (default :func:`stamp_path`) matches the cache as it is now."""
-    stamp = stamp or stamp_path()
+    stamp, sources = stamp or stamp_path(), sources or _sources()
+    if stamp is None or sources is None:
+        return False
     try:
-        written = json.loads(stamp.read_text()) if stamp else None
+        written = json.loads(stamp.read_text())
     except (OSError, ValueError):
         return False
     if not isinstance(written, dict) or not isinstance(written.get("indexes"), dict) or not written["indexes"]:
         return False
-    return written == fingerprint(written["indexes"], sources or _sources())
+    return written == fingerprint(written["indexes"], sources)
 
 
 def write_stamp(stamp: Path, indexes: Iterable[str], sources: Path | None = None) -> bool:
     """Write the stamp of the cache whose index files are ``indexes`` (whole or not at all:
     a temporary file renamed); False if it cannot be written (a read-only tree)."""
+    sources = sources or _sources()
+    if sources is None:
+        return False
     partial = stamp.with_name(f"{stamp.name}.{os.getpid()}.partial")
     try:
         stamp.parent.mkdir(parents=True, exist_ok=True)
-        partial.write_text(json.dumps(fingerprint(indexes, sources or _sources())))
+        partial.write_text(json.dumps(fingerprint(indexes, sources)))
         os.replace(partial, stamp)
     except OSError:
         partial.unlink(missing_ok=True)
