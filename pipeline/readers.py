@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+import struct
 import subprocess
 import sys
+import tempfile
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -43,14 +47,53 @@ def convert_mcap(path: Path, out: Path, *, recover: bool = False) -> tuple[bool,
     return verify_rrd(out)
 
 
+#: An ``.rrd`` file: a 12-byte stream header ("RRF2", the version, the options), then messages,
+#: each a 16-byte header (its kind and its payload's length, little-endian u64) and the payload;
+#: kind 0 ends the stream (a footer may follow).
+RRD_STREAM_HEADER, RRD_MESSAGE_HEADER = 12, struct.Struct("<QQ")
+
+
+def rrd_whole_length(path: Path) -> int | None:
+    """Bytes of ``path`` up to its last whole message, if it is cut off inside one (a killed
+    run's ``.rrd.partial``: the SDK's buffered writer stopped mid-message); None if it is not."""
+    size = path.stat().st_size
+    offset = RRD_STREAM_HEADER
+    with path.open("rb") as file:
+        while offset + RRD_MESSAGE_HEADER.size <= size:
+            file.seek(offset)
+            kind, length = RRD_MESSAGE_HEADER.unpack(file.read(RRD_MESSAGE_HEADER.size))
+            if kind == 0:  # the stream's end: whole
+                return None
+            if offset + RRD_MESSAGE_HEADER.size + length > size:
+                return offset
+            offset += RRD_MESSAGE_HEADER.size + length
+    return None if offset == size else offset
+
+
+def rrd_chunks(path: Path) -> Iterator[Any]:
+    """The chunks of ``path`` as ``rerun.chunk.RrdReader`` streams them; of its whole messages if
+    it is cut off inside one (the reader refuses such a file, where Rerun's viewer and ``rrd
+    verify`` read up to the cut), through a copy cut at the last whole message."""
+    from rerun.chunk import RrdReader
+
+    whole = rrd_whole_length(Path(path))
+    if whole is None:
+        yield from RrdReader(str(path)).stream()
+        return
+    with tempfile.TemporaryDirectory() as folder:
+        copy = Path(folder) / Path(path).name
+        shutil.copyfile(path, copy)
+        os.truncate(copy, whole)
+        yield from RrdReader(str(copy)).stream()
+
+
 def rrd_summary(path: Path) -> dict[str, dict]:
     """Per entity path: ``rows`` (total over chunks), ``components`` (column names) and
     ``instances`` (per component, list of instance counts per row), read with
-    ``rerun.chunk.RrdReader``. Works on files without a footer too."""
-    from rerun.chunk import RrdReader
-
+    ``rerun.chunk.RrdReader``. Works on files without a footer, and on files cut off inside a
+    message (what they hold up to the cut), too."""
     summary: dict[str, dict] = defaultdict(lambda: {"rows": 0, "components": set(), "instances": defaultdict(list)})
-    for chunk in RrdReader(str(path)).stream():
+    for chunk in rrd_chunks(path):
         batch = chunk.to_record_batch()
         entry = summary[chunk.entity_path]
         entry["rows"] += chunk.num_rows
@@ -66,10 +109,8 @@ def rrd_summary(path: Path) -> dict[str, dict]:
 def rrd_column(path: Path, entity: str, component: str, index: str = "step") -> tuple[np.ndarray, list]:
     """Rows of one component of one entity, ordered by ``index``: (index values, per-row
     lists of values as numpy arrays)."""
-    from rerun.chunk import RrdReader
-
     keys, values = [], []
-    for chunk in RrdReader(str(path)).stream():
+    for chunk in rrd_chunks(path):
         if chunk.entity_path != entity or chunk.is_static:
             continue
         batch = chunk.to_record_batch()
@@ -88,9 +129,7 @@ def rrd_column(path: Path, entity: str, component: str, index: str = "step") -> 
 
 def rrd_static(path: Path, entity: str, component: str) -> np.ndarray:
     """The static value of one component of one entity, its scalars flattened (empty if none)."""
-    from rerun.chunk import RrdReader
-
-    for chunk in RrdReader(str(path)).stream():
+    for chunk in rrd_chunks(path):
         if chunk.entity_path == entity and chunk.is_static:
             batch = chunk.to_record_batch()
             if component in batch.schema.names:

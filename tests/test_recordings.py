@@ -523,6 +523,39 @@ def test_ctrl_c_on_the_cli_and_a_hard_kill_leave_readable_partials(tmp_path, pro
     assert readers.check_mcap(killed / "recording.mcap.partial", recover=True)[0]
 
 
+def test_a_recording_cut_off_inside_a_message_reads_up_to_its_last_whole_one(recorded, tmp_path):
+    """A hard kill stops the SDK's buffered writer anywhere, inside a message too. Rerun's
+    viewer and ``rrd verify`` read such a file up to the cut; ``rerun.chunk.RrdReader`` refuses
+    it, so falls' readers read its whole messages: what a copy cut at the last message's end
+    holds, which the reader itself accepts."""
+    from rerun.chunk import RrdReader
+
+    source = recorded["fountain"].out_dir / "recording.rrd"
+    data = source.read_bytes()
+    assert readers.rrd_whole_length(source) is None  # a closed recording ends whole
+    cut = tmp_path / "cut.rrd.partial"
+    cut.write_bytes(data[: len(data) // 2])
+    whole = readers.rrd_whole_length(cut)
+    assert whole is not None and readers.RRD_STREAM_HEADER < whole < len(data) // 2
+    at_boundary = tmp_path / "boundary.rrd"
+    at_boundary.write_bytes(data[:whole])
+    assert readers.rrd_whole_length(at_boundary) is None
+    direct = sum(
+        chunk.num_rows for chunk in RrdReader(str(at_boundary)).stream() if chunk.entity_path == "/world/water"
+    )
+    with pytest.raises(RuntimeError):
+        list(RrdReader(str(cut)).stream())
+    summary = readers.rrd_summary(cut)
+    assert summary == readers.rrd_summary(at_boundary) and 0 < summary["/world/water"]["rows"] == direct
+    assert summary["/world/water"]["rows"] < readers.rrd_summary(source)["/world/water"]["rows"]
+    assert readers.verify_rrd(cut, footer=False)[0]
+    for inside_a_header in (whole + 1, whole + readers.RRD_MESSAGE_HEADER.size - 1):
+        cut.write_bytes(data[:inside_a_header])
+        assert readers.rrd_whole_length(cut) == whole
+    keys, _ = readers.rrd_column(cut, "/world/water", "Arrows3D:origins")
+    assert len(keys) == direct
+
+
 # --- audio synthesis ---------------------------------------------------------------------------
 
 
