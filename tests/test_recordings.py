@@ -523,6 +523,7 @@ def test_ctrl_c_on_the_cli_and_a_hard_kill_leave_readable_partials(tmp_path, pro
     assert readers.check_mcap(killed / "recording.mcap.partial", recover=True)[0]
 
 
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # what a cut file is
 def test_a_recording_cut_off_inside_a_message_reads_up_to_its_last_whole_one(recorded, tmp_path):
     """A hard kill stops the SDK's buffered writer anywhere, inside a message too. Rerun's
     viewer and ``rrd verify`` read such a file up to the cut; ``rerun.chunk.RrdReader`` refuses
