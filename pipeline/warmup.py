@@ -11,8 +11,8 @@ way. The machine code is the same either way, so nothing a run computes depends 
 ``FALLS_WARM_UP=0`` turns it off.
 
 On a warm cache the warm-up would only load what the run loads too: a second interpreter, its
-imports and numba's start-up, a second of CPU taken from the run (and from the other jobs of a
-busy machine) for nothing. So a run that found every kernel in the cache leaves a *stamp* beside
+imports and numba's start-up, CPU taken from the run (and from the other jobs of a busy
+machine) for nothing. So a run that found every kernel in the cache leaves a *stamp* beside
 it (:func:`note_warm`): the state of numba's index files of those kernels, of the package's
 sources, of numba itself and of the settings numba compiles by. A later run starts no warm-up
 while the stamp still matches (:func:`is_warm`, a few dozen ``stat`` calls); an edited source, a

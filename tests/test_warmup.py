@@ -62,17 +62,17 @@ def test_a_first_run_with_the_warm_up_gives_the_results_of_one_without(tmp_path)
     empty cache (warm-up on) and one with the warm-up off give the same statistics, and the
     warm-up process leaves no kernel for a later process to compile."""
     runs = {}
-    for name, cache, switch in (("warmed", "warmed", "1"), ("alone", "alone", "0")):
-        runs[name] = _fountain(tmp_path / name, tmp_path / f"cache-{cache}", switch)
+    for name, switch in (("warmed", "1"), ("alone", "0")):
+        runs[name] = _fountain(tmp_path / name, tmp_path / f"cache-{name}", switch)
     assert runs["warmed"]["totals"] == runs["alone"]["totals"] and runs["warmed"]["totals"]
     assert runs["warmed"]["series"] == runs["alone"]["series"]
     later = python(COMPILE_ALL, tmp_path / "cache-warmed")
     assert later.returncode == 0, later.stderr
     assert json.loads(later.stdout)["compiled"] == []
-    # A run that compiled kernels stamps nothing; one that loaded them all stamps the cache warm,
-    # and from then on a run starts no warm-up (its results unchanged).
+    # A run that compiled kernels stamps nothing (the one compiling alone surely did; the warmed
+    # one shares the compiling with its warm-up, how much is timing); one that loaded them all
+    # stamps the cache warm, and from then on a run starts no warm-up (its results unchanged).
     assert not (tmp_path / "cache-alone" / warmup.STAMP).exists()
-    assert not (tmp_path / "cache-warmed" / warmup.STAMP).exists()
     runs["stamped"] = _fountain(tmp_path / "stamped", tmp_path / "cache-warmed", "1")
     assert runs["stamped"]["totals"] == runs["alone"]["totals"]
     stamp = json.loads((tmp_path / "cache-warmed" / warmup.STAMP).read_text())
